@@ -1,0 +1,3 @@
+from hybridmech.cli import main
+
+main()

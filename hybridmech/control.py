@@ -1,0 +1,93 @@
+"""Joint-space control of a closed-loop mechanism in its actuated coordinates.
+
+The actuated joints θ are the independent coordinates; the passive loop joints follow through
+q̇ = N θ̇ with N the loop null-space basis (``mechanism.nullspace_basis``). Projected through N,
+the equation of motion M q̈ + c = Bτ + passive + Jᵀλ becomes τ = Nᵀ(M q̈ + c − passive): the
+constraint forces drop out because J N = 0. That projection gives the feed-forward (gravity,
+Coriolis and inertia seen by the motors) and the reduced inertia Nᵀ M N that scales the PD
+gains of each motor, so light wrist joints and heavy shoulder joints get the same bandwidth.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import mujoco
+import numpy as np
+
+from hybridmech.mechanism import Mechanism, loop_gaps, loop_jacobian, nullspace_basis
+
+
+@dataclass(frozen=True)
+class ControllerConfig:
+    bandwidth_hz: float = 8.0  # closed-loop natural frequency of every motor
+    damping_ratio: float = 1.0
+    feedforward: str = "inverse_dynamics"  # "inverse_dynamics" | "gravity" | "none"
+
+
+def dense_inertia(model: mujoco.MjModel, data: mujoco.MjData) -> np.ndarray:
+    out = np.zeros((model.nv, model.nv))
+    mujoco.mj_fullM(model, data, out)
+    return out
+
+
+def projection(mech: Mechanism, data: mujoco.MjData) -> np.ndarray:
+    """(nv, na) loop null-space basis at the pose in ``data`` (kinematics and comPos done)."""
+    _, jac = loop_jacobian(mech.model, data)
+    return nullspace_basis(jac, mech.actuated_dofs, mech.passive_dofs)
+
+
+def reduced_inertia(mech: Mechanism, data: mujoco.MjData) -> np.ndarray:
+    """(na, na) inertia the motors see, Nᵀ M N, at the pose in ``data``."""
+    basis = projection(mech, data)
+    return basis.T @ dense_inertia(mech.model, data) @ basis
+
+
+def pd_gains(mech: Mechanism, config: ControllerConfig = ControllerConfig()) -> tuple[np.ndarray, np.ndarray]:
+    """(kp, kd), each (na,), scaled by the diagonal of the reduced inertia at home."""
+    data = mech.new_data()
+    inertia = np.diag(reduced_inertia(mech, data))
+    omega = 2 * np.pi * config.bandwidth_hz
+    return omega**2 * inertia, 2 * config.damping_ratio * omega * inertia
+
+
+def feedforward(mech: Mechanism, data: mujoco.MjData, qacc: np.ndarray | None = None) -> np.ndarray:
+    """(na,) motor torques Nᵀ(M q̈ + c − passive) at the state in ``data`` (mj_forward done).
+
+    With ``qacc`` None only the bias (gravity, Coriolis, centrifugal) is compensated.
+    """
+    basis = projection(mech, data)
+    force = data.qfrc_bias - data.qfrc_passive
+    if qacc is not None:
+        force = force + dense_inertia(mech.model, data) @ qacc
+    return basis.T @ force
+
+
+def hold_and_excite(mech: Mechanism, *, seconds: float, amplitude: float = 0.0, frequency_hz: float = 0.5, seed: int = 0, return_qpos: bool = False):
+    """Track sinusoids of ``amplitude`` (fraction of each range) around home; return the loop
+    gap (steps, nloop) of every step, and with ``return_qpos`` the poses (steps, nq) too.
+    amplitude 0 holds the mechanism at rest under gravity."""
+    model, data = mech.model, mech.new_data()
+    kp, kd = pd_gains(mech)
+    act, acts = mech.actuated_dofs, mech.actuator_of_dof
+    gear = model.actuator_gear[acts, 0]
+    limit = mech.torque_limit
+    lo, hi = model.jnt_range[act].T
+    span = np.where(model.jnt_limited[act].astype(bool), (hi - lo) / 2, 1.0)
+    phase = np.random.default_rng(seed).uniform(0, 2 * np.pi, len(act))
+    home = mech.home[act]
+    w = 2 * np.pi * frequency_hz
+    gaps, poses = [], []
+
+    steps = int(round(seconds / model.opt.timestep))
+    for _ in range(steps):
+        t = data.time
+        ref = home + amplitude * span * np.sin(w * t + phase) * np.minimum(1.0, t)  # ramp in over 1 s
+        dref = amplitude * span * w * np.cos(w * t + phase) * np.minimum(1.0, t)
+        tau = feedforward(mech, data) + kp * (ref - data.qpos[act]) + kd * (dref - data.qvel[act])
+        data.ctrl[acts] = np.clip(tau, -limit, limit) / gear
+        mujoco.mj_step(model, data)
+        mujoco.mj_kinematics(model, data)
+        gaps.append(loop_gaps(model, data))
+        poses.append(data.qpos.copy())
+    return (np.array(gaps), np.array(poses)) if return_qpos else np.array(gaps)

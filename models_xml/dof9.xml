@@ -1,0 +1,66 @@
+<!-- hybridmech dof9: palletizing arm with a four-bar wrist and a roll. Base yaw, a shoulder
+     parallelogram, a crank-rocker four-bar wrist (two closed loops) and wrist roll.
+     9 joints, mobility 5. -->
+<mujoco model="hybridmech_dof9">
+  <include file="common.xml"/>
+  <worldbody>
+    <body name="base">
+      <geom name="pedestal" type="cylinder" size="0.09 0.15" pos="0 0 0.15" density="2000"/>
+      <body name="column" pos="0 0 0.3">
+        <joint name="base_yaw" axis="0 0 1" range="-2.6 2.6"/>
+        <geom name="column" fromto="0 0 0 0 0 0.1" size="0.05"/>
+        <body name="upper_arm" pos="0 0 0.1">
+          <joint name="shoulder" range="-0.6 0.6"/>
+          <geom name="upper_arm" class="loop" fromto="0 0 0 0 0 0.5"/>
+          <body name="forearm" pos="0 0 0.5">
+            <joint name="elbow_p" class="passive" range="-1.4 1.4"/>
+            <geom name="forearm_rear" class="loop" fromto="0 0 0 -0.15 0 0"/>
+            <geom name="forearm" fromto="0 0 0 0.6 0 0"/>
+            <site name="loop1_b" pos="-0.15 0.06 0"/>
+            <body name="wrist_crank" pos="0.3 0.06 0">
+              <joint name="wrist_drive" range="-0.5 0.5"/>
+              <geom name="wrist_crank" class="loop" fromto="0 0 0 0 0 0.06" size="0.015"/>
+              <body name="wrist_link" pos="0 0 0.06">
+                <joint name="wrist_link_p" class="passive" range="-1.4 1.4"/>
+                <geom name="wrist_link" class="loop" fromto="0 0 0 0.3 0 0.06" size="0.012"/>
+                <site name="loop2_a" pos="0.3 0 0.06"/>
+              </body>
+            </body>
+            <body name="wrist" pos="0.6 0 0">
+              <joint name="wrist_pitch_p" class="passive" range="-1.4 1.4"/>
+              <geom name="rocker" class="loop" fromto="0 0.06 0 0 0.06 0.12" size="0.015"/>
+              <geom name="wrist" fromto="0 0 0 0.06 0 0" size="0.018"/>
+              <site name="loop2_b" pos="0 0.06 0.12"/>
+              <body name="tool" pos="0.06 0 0">
+                <joint name="wrist_roll" axis="1 0 0" range="-3 3"/>
+                <geom name="tool" fromto="0 0 0 0.06 0 0" size="0.016"/>
+                <geom name="finger" fromto="0.05 0 0 0.05 0 0.04" size="0.008"/>
+                <site name="ee" pos="0.08 0 0"/>
+              </body>
+            </body>
+          </body>
+        </body>
+        <body name="crank" pos="0 0.06 0.1">
+          <joint name="crank" range="-0.6 0.6"/>
+          <geom name="crank" class="loop" fromto="0 0 0 -0.15 0 0"/>
+          <body name="coupler" pos="-0.15 0 0">
+            <joint name="coupler_p" class="passive" range="-1.4 1.4"/>
+            <geom name="coupler" class="loop" fromto="0 0 0 0 0 0.5" size="0.015"/>
+            <site name="loop1_a" pos="0 0 0.5"/>
+          </body>
+        </body>
+      </body>
+    </body>
+  </worldbody>
+  <equality>
+    <connect name="parallelogram" site1="loop1_a" site2="loop1_b"/>
+    <connect name="four_bar" site1="loop2_a" site2="loop2_b"/>
+  </equality>
+  <actuator>
+    <motor name="base_yaw" joint="base_yaw" ctrlrange="-30 30"/>
+    <motor name="shoulder" joint="shoulder" ctrlrange="-60 60"/>
+    <motor name="crank" joint="crank" ctrlrange="-60 60"/>
+    <motor name="wrist_drive" joint="wrist_drive" ctrlrange="-6 6"/>
+    <motor name="wrist_roll" joint="wrist_roll" ctrlrange="-4 4"/>
+  </actuator>
+</mujoco>
