@@ -1,57 +1,21 @@
-"""The ``hybridmech`` command line: a thin typer layer over the package.
-
-Every user mistake is a ``UserError``, caught once in ``main`` and turned into one line on
-stderr and exit code 2; ``--debug`` shows the traceback instead.
-"""
+"""``hybridmech model …``: inspect the mechanisms."""
 
 from __future__ import annotations
 
-import sys
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Optional
 
 import typer
-from rich.console import Console
 from rich.table import Table
 
-from hybridmech import __version__
+from hybridmech.cli.common import Dof, ModelPath, Perturb, console, pick_mechanism
 from hybridmech.errors import UserError
 
-app = typer.Typer(no_args_is_help=True, add_completion=False, pretty_exceptions_enable=False, help=__doc__.splitlines()[0])
 model_app = typer.Typer(no_args_is_help=True, help="Inspect the mechanisms.")
-app.add_typer(model_app, name="model")
-console = Console(width=max(100, Console().width))
-
-Dof = Annotated[int | None, typer.Option("--dof", help="Built-in mechanism with N joints (6–10).")]
-ModelPath = Annotated[Path | None, typer.Option("--model", help="Your own MJCF (hinge/slide joints) instead of --dof.")]
-Perturb = Annotated[
-    list[str] | None,
-    typer.Option("--perturb", "-p", help="Structural edit, e.g. link:coupler=1.05, range:elbow_p=0.5, payload=0.5, or a TOML file. Repeatable."),
-]
 
 
-def _version(value: bool):
-    if value:
-        import mujoco
-
-        console.print(f"hybridmech {__version__} (mujoco {mujoco.__version__})")
-        raise typer.Exit()
-
-
-@app.callback()
-def _root(
-    version: Annotated[bool, typer.Option("--version", callback=_version, is_eager=True, help="Print the version and exit.")] = False,
-    debug: Annotated[bool, typer.Option("--debug", help="Show tracebacks instead of one-line errors.")] = False,
-):
-    """hybridmech: data of hybrid mechanisms, and a bench for their trajectory predictors."""
-
-
-def _mechanism(dof, model, perturb):
-    from hybridmech.mechanism import build
-
-    if dof is None and model is None:
-        dof = 6
-    return build(dof=dof, path=model, perturbations=perturb or ())
+def register(app: typer.Typer) -> None:
+    app.add_typer(model_app, name="model")
 
 
 @model_app.command("show")
@@ -66,7 +30,10 @@ def model_show(
     from hybridmech.control import hold_and_excite
     from hybridmech.mechanism import loop_gaps
 
-    mech = _mechanism(dof, model, perturb)
+    from hybridmech.mechanism import build
+
+    dof, model = pick_mechanism(dof, model)
+    mech = build(dof=dof, path=model, perturbations=perturb or ())
     m = mech.model
     console.print(f"[bold]{mech.source}[/]: {mech.info.title}")
     if mech.perturbations:
@@ -101,15 +68,3 @@ def model_show(
         console.print(f"wrote {png}")
 
 
-def main() -> None:
-    debug = "--debug" in sys.argv[1:]
-    try:
-        app()
-    except UserError as exc:
-        if debug:
-            raise
-        print(f"hybridmech: error: {exc}", file=sys.stderr)
-        sys.exit(2)
-    except KeyboardInterrupt:
-        print("hybridmech: interrupted", file=sys.stderr)
-        sys.exit(130)

@@ -1,0 +1,160 @@
+"""``hybridmech gen | info | verify``: make datasets and look inside them."""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+from typing import Annotated, Optional
+
+import numpy as np
+import typer
+from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
+from rich.table import Table
+
+from hybridmech.cli.common import Dof, ModelPath, console, err_console, pick_mechanism
+from hybridmech.errors import UserError
+
+Data = Annotated[Path, typer.Argument(help="A dataset written by hybridmech gen.")]
+
+
+def register(app: typer.Typer) -> None:
+    app.command("gen")(gen)
+    app.command("info")(info)
+    app.command("verify")(verify)
+
+
+def gen(
+    dof: Dof = None,
+    model: ModelPath = None,
+    scenario: Annotated[str, typer.Option("--scenario", help="A scenario of generators/ by name, or a TOML path.")] = "default",
+    episodes: Annotated[Optional[int], typer.Option("--episodes", help="Number of episodes (default: the scenario's).")] = None,
+    seed: Annotated[Optional[int], typer.Option("--seed", help="Seed (default: the scenario's).")] = None,
+    duration: Annotated[Optional[float], typer.Option("--duration", help="Seconds per episode (default: the scenario's).")] = None,
+    workers: Annotated[Optional[int], typer.Option("--workers", help="Processes (default: all cores). Results do not depend on it.")] = None,
+    out: Annotated[Optional[Path], typer.Option("--out", help="Output file (default: data/dofN.h5 or data/MODEL.h5).")] = None,
+):
+    """Simulate episodes under the 1 kHz fieldbus loop and write one HDF5 dataset (resumable)."""
+    from hybridmech import scenario as scenarios
+    from hybridmech.generate import generate
+
+    dof, model = pick_mechanism(dof, model)
+    if workers is not None and workers < 1:
+        raise UserError("--workers must be ≥ 1")
+    if episodes is not None and episodes < 1:
+        raise UserError("--episodes must be ≥ 1")
+    sc = scenarios.load(scenario)
+    sc = scenarios.validate(sc.replace(episodes=episodes, seed=seed, duration_s=duration), f"scenario {scenario}")
+    if out is None:
+        out = Path("data") / (f"dof{dof}.h5" if model is None else f"{Path(model).stem}.h5")
+        out.parent.mkdir(exist_ok=True)
+    total_steps = sc.episodes * sc.cycles * sc.fieldbus.substeps
+    started = time.perf_counter()
+    with Progress(TextColumn("[bold]gen[/]"), BarColumn(), TextColumn("{task.fields[episodes]}"), TextColumn("{task.fields[rate]}"), TimeElapsedColumn(), console=err_console, transient=True) as bar:
+        task = bar.add_task("gen", total=total_steps, episodes="", rate="")
+
+        def progress(done, total, steps):
+            elapsed = max(time.perf_counter() - started, 1e-9)
+            bar.update(task, completed=steps, episodes=f"episodes {done}/{total}", rate=f"{steps / elapsed / 1e3:.0f}k sim-steps/s")
+
+        summary = generate(dof=dof, model=model, scenario=sc, out=out, workers=workers, on_progress=progress)
+    if summary.already_complete:
+        console.print(f"{out} is already complete (same scenario, seed and model): nothing to do")
+        return
+    table = Table(title=f"generated {out}", show_header=False)
+    for key, value in (
+        ("episodes", f"{summary.episodes} written, {summary.diverged} diverged/rejected"),
+        ("configurations", str(summary.configurations)),
+        ("frames", f"{summary.frames:,} at {1 / sc.fieldbus.cycle_s:g} Hz ({summary.frames * sc.fieldbus.cycle_s:.0f} s of motion)"),
+        ("throughput", f"{summary.steps_per_second / 1e3:.0f}k sim-steps/s over {summary.seconds:.1f} s" + (f" (resumed {summary.resumed_chunks} chunks)" if summary.resumed_chunks else "")),
+        ("file", f"{summary.bytes / 1e6:.1f} MB at {out}"),
+    ):
+        table.add_row(key, value)
+    console.print(table)
+
+
+def info(data: Data):
+    """Schema, composition and statistics of a dataset (the paper's Tables 1 and 3)."""
+    from hybridmech.dataset import open_dataset
+
+    with open_dataset(data) as ds:
+        a = ds.attrs
+        console.print(f"[bold]{data}[/]: {a['mechanism']} — {a['title']}")
+        console.print(f"format {a['format']} v{a['format_version']}, hybridmech {a['hybridmech_version']}, MuJoCo {a['mujoco_version']}, numpy {a['numpy_version']}")
+        console.print(f"joints (J={ds.joints}): " + ", ".join(f"{n}{'' if act else ' (passive)'}" for n, act in zip(ds.joint_names, ds.actuated, strict=True)))
+        _composition(ds)
+        _modal_stats(ds)
+        schema = Table("channel", "shape", "unit", "meaning", title="schema (per frame)")
+        for c in ds.schema:
+            schema.add_row(c["name"], "×".join(map(str, c["shape"])) or "scalar", c["unit"], c["description"])
+        console.print(schema)
+
+
+def _composition(ds) -> None:
+    e = ds.episodes
+    K = ds.frames_per_episode
+    t = Table("split", "episodes", "frames", "windows (T_in=40, H=10 at 100 Hz)", "configurations", "joints", title="composition (Table 3)")
+    decim = max(1, int(round(0.01 / float(ds.attrs["cycle_s"]))))
+    per_episode = max(0, K // decim - 50 + 1)
+    for name in ("train", "val", "test"):
+        mask = ds.split(name)
+        t.add_row(name, str(int(mask.sum())), f"{int(mask.sum()) * K:,}", f"{int(mask.sum()) * per_episode:,}", str(len(set(e.config[mask].tolist()))), str(ds.joints))
+    console.print(t)
+    diverged = int(ds.attrs.get("diverged", 0))
+    configs = Table("config", "id", "perturbation", "episodes", title=f"structural configurations ({diverged} episodes diverged and were not written)")
+    for k in range(ds.configs):
+        g = ds.file["configs"][str(k)]
+        perts = ", ".join(p["text"] for p in json.loads(g.attrs["perturbations"])) or "nominal"
+        configs.add_row(str(k), g.attrs["config_id"], perts, str(int((e.config == k).sum())))
+    console.print(configs)
+
+
+def _modal_stats(ds) -> None:
+    t = Table("modality", "unit", "mean", "std", "max", "min", "mean |x|", title="measured signals of the actuated joints (Table 1)")
+    act = ds.actuated
+    for name, label, unit, scale in (("q", "joint angle", "deg", np.rad2deg(1)), ("qd", "joint velocity", "deg/s", np.rad2deg(1)), ("tau", "driving torque", "N·m", 1.0)):
+        s = ds.stats(name)
+        mean, std = s["mean"][act] * scale, s["std"][act] * scale
+        pooled_mean = mean.mean()
+        pooled_std = np.sqrt(np.mean(std**2 + (mean - pooled_mean) ** 2))
+        abs_mean = _mean_abs(ds, name, act) * scale
+        t.add_row(label, unit, f"{pooled_mean:.2f}", f"{pooled_std:.2f}", f"{(s['max'][act] * scale).max():.2f}", f"{(s['min'][act] * scale).min():.2f}", f"{abs_mean:.2f}")
+    console.print(t)
+    per_joint = Table("joint", "angle mean ± std [deg]", "velocity std [deg/s]", "torque mean ± std [N·m]", title="per joint (exact statistics over all frames)")
+    q, qd, tau = ds.stats("q"), ds.stats("qd"), ds.stats("tau")
+    for j, name in enumerate(ds.joint_names):
+        per_joint.add_row(name, f"{np.rad2deg(q['mean'][j]):+.2f} ± {np.rad2deg(q['std'][j]):.2f}", f"{np.rad2deg(qd['std'][j]):.2f}", f"{tau['mean'][j]:+.3f} ± {tau['std'][j]:.3f}")
+    console.print(per_joint)
+
+
+def _mean_abs(ds, name, act) -> float:
+    channel = ds.channel(name)
+    total, count = 0.0, 0
+    for start in range(0, channel.shape[0], 1 << 17):
+        block = channel[start : start + (1 << 17)][:, act]
+        total += np.abs(block).sum()
+        count += block.size
+    return total / max(count, 1)
+
+
+def verify(
+    data: Data,
+    episodes: Annotated[int, typer.Option("--episodes", help="Episodes to replay.")] = 8,
+    frames: Annotated[int, typer.Option("--frames", help="Frames replayed per episode.")] = 40,
+):
+    """Rebuild the models from the file, replay sampled frames and check kinematics, loop gap and
+    the equation of motion of the logged data."""
+    from hybridmech.dataset import open_dataset
+    from hybridmech.verify import verify as run_checks
+
+    with open_dataset(data) as ds:
+        checks = run_checks(ds, episodes=episodes, frames=frames)
+    t = Table("check", "worst", "limit", "unit", "", "note", title=f"verify {data}")
+    for c in checks:
+        mark = "[green]pass[/]" if c.passed and not c.informational else ("info" if c.informational else "[red]FAIL[/]")
+        t.add_row(c.name, f"{c.value:.3g}", "–" if c.informational else f"{c.limit:g}", c.unit, mark, c.note)
+    console.print(t)
+    failed = [c.name for c in checks if not c.passed]
+    if failed:
+        raise UserError(f"{data}: verification failed: {', '.join(failed)}")
+    console.print("all checks passed")
