@@ -163,11 +163,15 @@ class RawWriter:
     def episode(self, slot: int, channels: dict[str, np.ndarray]) -> None:
         K = self.layout.frames_per_episode
         for name, value in channels.items():
+            if not self.layout.frame_bytes[name]:  # e.g. loop_gap of a mechanism without loops
+                continue
             value = np.ascontiguousarray(value, dtype=self.layout.dtypes[name])
             self._pwrite(value, self.layout.offsets[f"data/{name}"] + slot * K * self.layout.frame_bytes[name])
 
     def array(self, key: str, value: np.ndarray) -> None:
         """The whole of a pre-allocated dataset (``episodes/status``, ``stats/q/mean``, …)."""
+        if self.layout.offsets[key] is None:  # zero-size dataset: no storage
+            return
         self._pwrite(np.ascontiguousarray(value, dtype=self.layout.dtypes.get(key, "<f8")), self.layout.offsets[key])
 
     def _pwrite(self, value: np.ndarray, offset: int) -> None:
@@ -240,19 +244,26 @@ class Dataset:
         value = self.file["configs"][str(k)]["mjcf"][()]
         return value.decode() if isinstance(value, bytes) else value
 
-    def config_model(self, k: int):
-        """The compiled model of configuration ``k``, rebuilt from the file alone."""
+    def config_model(self, k: int, *, source: str = "mjcf"):
+        """The compiled model of configuration ``k``, rebuilt from the file alone.
+
+        ``source="mjcf"`` compiles the stored MJCF text (numbers printed in decimal: the model
+        agrees to ~1e-16 relative); ``"mjb"`` loads MuJoCo's binary copy, bit-identical to the
+        model that generated the data. MJCF that names mesh files falls back to the binary.
+        """
+        import tempfile
+
         import mujoco
 
-        try:
-            return mujoco.MjModel.from_xml_string(self.config_mjcf(k))
-        except ValueError:  # MJCF that names mesh files: the binary copy carries the meshes
-            import tempfile
-
-            with tempfile.NamedTemporaryFile(suffix=".mjb") as tmp:
-                tmp.write(self.file["configs"][str(k)]["mjb"][:].tobytes())
-                tmp.flush()
-                return mujoco.MjModel.from_binary_path(tmp.name)
+        if source == "mjcf":
+            try:
+                return mujoco.MjModel.from_xml_string(self.config_mjcf(k))
+            except ValueError:
+                pass
+        with tempfile.NamedTemporaryFile(suffix=".mjb") as tmp:
+            tmp.write(self.file["configs"][str(k)]["mjb"][:].tobytes())
+            tmp.flush()
+            return mujoco.MjModel.from_binary_path(tmp.name)
 
     @property
     def configs(self) -> int:

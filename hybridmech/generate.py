@@ -54,7 +54,8 @@ def variants(base: Mechanism, scenario: Scenario) -> list[tuple[str, ...]]:
     wanted = scenario.structure.configurations - 1
     if scenario.structure.variants != "auto":
         return [tuple(v) for v in scenario.structure.variants[:wanted]]
-    in_loop = {base.model.body(j.name and base.model.jnt_bodyid[base.model.joint(j.name).id]).name for j in base.joints if j.loop}
+    m = base.model
+    in_loop = {m.body(m.jnt_bodyid[m.joint(j.name).id]).name for j in base.joints if j.loop}
     loop_links = [link.name for link in base.info.links if link.body in in_loop] or [link.name for link in base.info.links]
     passive = [j.name for j in base.joints if not j.actuated and j.range is not None]
     pool: list[tuple[str, ...]] = []

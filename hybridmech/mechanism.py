@@ -76,7 +76,9 @@ class Mechanism:
 
     @property
     def xml(self) -> str:
-        """The compiled, perturbed model as self-contained MJCF."""
+        """The perturbed model as self-contained MJCF, every number saved exactly (it compiles
+        to a model bit-identical to ``self.model``)."""
+        self.spec.compiler.savecompiled = False
         return self.spec.to_xml()
 
     @property
@@ -131,7 +133,7 @@ def _compile(spec: mujoco.MjSpec, source: str) -> mujoco.MjModel:
 
 def _prepare_user_spec(spec: mujoco.MjSpec, source: str) -> None:
     """Make any hinge/slide MJCF fit the pipeline: a torque motor on every joint that is not a
-    passive loop joint, and an ``ee`` site if there is none.
+    passive loop joint, an ``ee`` site if there is none, a solver tolerance of 1e-12.
 
     Servo-type actuators are replaced by motors (they would act on the exact state, not on the
     measured one). Passive joints are chosen so that the actuated ones determine the loops:
@@ -153,6 +155,9 @@ def _prepare_user_spec(spec: mujoco.MjSpec, source: str) -> None:
             motor_joints.add(act.target)
         else:  # servos act on exact state; the controller of this package replaces them
             spec.delete(act)
+    # a converged constraint solver makes the logged constraint forces satisfy the equation of
+    # motion to round-off; MuJoCo's default 1e-8 leaves ~1e-4 N·m with friction loss or contacts
+    spec.option.tolerance = min(spec.option.tolerance, 1e-12)
     passive = _choose_passive(_compile(spec, source), motor_joints)
     for joint in spec.joints:
         if joint.name not in motor_joints and joint.name not in passive:

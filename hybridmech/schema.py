@@ -19,6 +19,7 @@ class Channel:
 
 CHANNELS: tuple[Channel, ...] = (
     Channel("time", (), "s", "real sample timestamp of the cycle (nominal cycle plus jitter, accumulated)"),
+    Channel("dt", (), "s", "duration of this cycle: the physics integrates this long before the next sample (jittered)"),
     Channel("q", ("J",), "rad|m", "measured joint position: exact position quantized to the encoder resolution"),
     Channel("qd", ("J",), "rad/s|m/s", "measured joint velocity: difference of quantized positions over the drive's window, by timestamps"),
     Channel("tau", ("J",), "N·m|N", "measured joint torque: torque sensor (noise, then resolution); 0 on passive joints (no sensor)"),

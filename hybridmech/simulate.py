@@ -202,7 +202,8 @@ def simulate_chunk(configs: list[Mechanism], tasks: list[EpisodeTask], scenario:
     for name in _model_fields_differing([configs[c].model for c in distinct]):
         per_sim = batch.expand(name)
         for i, c in enumerate(config_of):
-            per_sim[i] = getattr(configs[c].model, name)
+            # bvh_aabb expands only its leading (body) rows; the mesh rows after them are shared
+            per_sim[i] = getattr(configs[c].model, name)[: per_sim.shape[1]]
     timestep = batch.expand("opt.timestep")
     time, qpos, qvel, ctrl = batch.bind("time"), batch.bind("qpos"), batch.bind("qvel"), batch.bind("ctrl")
     derived = {name: batch.bind(name) for name in ("qacc", "qfrc_bias", "qfrc_passive", "qfrc_constraint", "qfrc_actuator", "M", "site_xpos", "site_xmat", "xpos", "xmat", "xaxis", "xanchor")}
@@ -264,6 +265,8 @@ def simulate_chunk(configs: list[Mechanism], tasks: list[EpisodeTask], scenario:
             dst[k] = src
         log_xmat[k] = site_xmat[:, ee]
 
+    errstate = np.errstate(all="ignore")  # a diverging episode must not spam warnings: it is caught below
+    errstate.__enter__()
     for k in range(K):
         log_time[k] = time
         log_q[k] = qpos
@@ -319,12 +322,13 @@ def simulate_chunk(configs: list[Mechanism], tasks: list[EpisodeTask], scenario:
                     break
         if progress and k % report_every == report_every - 1:
             progress(report_every * int(alive.sum()) * fb.substeps)
+    errstate.__exit__(None, None, None)
     if progress:
         progress((K % report_every) * int(alive.sum()) * fb.substeps)
 
     results = []
     for i in range(n):
-        channels = _episode(i, log, noise, drop, mechs[i], scenario, kin, ee) if alive[i] else None
+        channels = _episode(i, log, noise, drop, dt, mechs[i], scenario, kin, ee) if alive[i] else None
         reason = reasons[i] if channels is None else _rejection(channels, scenario)
         if channels is None or reason:
             results.append({"status": "diverged", "reason": reason or reasons[i]})
@@ -389,7 +393,7 @@ def _rejection(channels: dict, scenario: Scenario) -> str:
     return ""
 
 
-def _episode(i: int, log: dict, noise: np.ndarray, drop: np.ndarray, mech: Mechanism, scenario: Scenario, kin: _Kinematics, ee: int) -> dict:
+def _episode(i: int, log: dict, noise: np.ndarray, drop: np.ndarray, dt: np.ndarray, mech: Mechanism, scenario: Scenario, kin: _Kinematics, ee: int) -> dict:
     """Every schema channel of episode ``i``, (K, ...) each; views into the logs where possible."""
     fb = scenario.fieldbus
     act = mech.actuated_dofs
@@ -405,6 +409,7 @@ def _episode(i: int, log: dict, noise: np.ndarray, drop: np.ndarray, mech: Mecha
         gap = _body_form_gaps(mech, q_exact)
     return {
         "time": time,
+        "dt": dt[:, i],
         "q": q,
         "qd": window_velocity(q, time, fb.velocity_window_cycles),
         "tau": tau,

@@ -57,7 +57,7 @@ def verify(ds: Dataset, *, episodes: int = 8, frames: int = 40, seed: int = 0) -
             data.qpos[:], data.qvel[:] = ep["q_exact"][k], ep["qd_exact"][k]
             data.ctrl[:] = 0.0
             data.ctrl[acts] = ep["ctrl_applied"][k]
-            model.opt.timestep = ep["time"][k + 1] - ep["time"][k]  # this cycle's (jittered) step
+            model.opt.timestep = ep["dt"][k]  # this cycle's (jittered) step
             mujoco.mj_forward(model, data)
             dense = np.zeros((model.nv, model.nv))
             mujoco.mj_fullM(model, data, dense)

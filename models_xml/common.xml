@@ -4,7 +4,9 @@
      disabled so that the only constraints are the loops and the joint limits. -->
 <mujoco>
   <compiler angle="radian" autolimits="true" inertiafromgeom="true"/>
-  <option timestep="0.001" integrator="implicitfast">
+  <!-- tolerance 1e-12: the constraint solver converges far enough that the logged constraint
+       forces satisfy the equation of motion to round-off (1e-8 or 1e-10 leave ~1e-4 N·m with friction loss or contacts) -->
+  <option timestep="0.001" integrator="implicitfast" tolerance="1e-12">
     <flag contact="disable"/>
   </option>
   <visual>
