@@ -101,7 +101,10 @@ def create(path: Path, *, mechanism, configs, scenario, episodes: int, command: 
                 **(attrs or {}),
             }
         )
-        schema = [{"name": c.name, "shape": list(frame_shape(c, **sizes)), "symbols": list(c.shape), "unit": c.unit, "description": c.description} for c in CHANNELS]
+        schema = [
+            {"name": c.name, "shape": list(frame_shape(c, **sizes)), "symbols": list(c.shape), "unit": c.unit, "description": c.description}
+            for c in CHANNELS
+        ]
         f.create_dataset("schema", data=json.dumps(schema, ensure_ascii=False))
         _allocated(f, "complete", (), "u1")
         data = f.create_group("data")
@@ -113,7 +116,16 @@ def create(path: Path, *, mechanism, configs, scenario, episodes: int, command: 
             frame_bytes[c.name] = int(np.prod(shape, dtype=int)) * _dtype(c.name).itemsize
             dtypes[c.name] = _dtype(c.name).str
         table = f.create_group("episodes")
-        for name, dtype in (("index", "<i8"), ("config", "<i8"), ("seed", "<u8"), ("status", "u1"), ("start", "<i8"), ("length", "<i8"), ("family", f"S{FAMILY_BYTES}"), ("reason", f"S{REASON_BYTES}")):
+        for name, dtype in (
+            ("index", "<i8"),
+            ("config", "<i8"),
+            ("seed", "<u8"),
+            ("status", "u1"),
+            ("start", "<i8"),
+            ("length", "<i8"),
+            ("family", f"S{FAMILY_BYTES}"),
+            ("reason", f"S{REASON_BYTES}"),
+        ):
             offsets[f"episodes/{name}"] = _allocated(table, name, (episodes,), dtype).id.get_offset()
             dtypes[f"episodes/{name}"] = np.dtype(dtype).str
         table.attrs["status_codes"] = json.dumps(STATUS)
@@ -221,7 +233,14 @@ class Dataset:
         self.schema = json.loads(handle["schema"][()])
         t = handle["episodes"]
         self.episodes = Episodes(
-            t["index"][:], t["config"][:], t["seed"][:], t["status"][:], t["start"][:], t["length"][:], [s.decode() for s in t["family"][:]], [s.decode() for s in t["reason"][:]]
+            t["index"][:],
+            t["config"][:],
+            t["seed"][:],
+            t["status"][:],
+            t["start"][:],
+            t["length"][:],
+            [s.decode() for s in t["family"][:]],
+            [s.decode() for s in t["reason"][:]],
         )
 
     @property
@@ -300,7 +319,9 @@ def open_dataset(path: str | Path) -> Dataset:
             raise UserError(f"{path}: not a hybridmech dataset (no format attribute {FORMAT!r})")
         version = int(handle.attrs.get("format_version", -1))
         if version != FORMAT_VERSION:
-            raise UserError(f"{path}: dataset format version {version}, this hybridmech reads version {FORMAT_VERSION}; regenerate it or use a matching hybridmech")
+            raise UserError(
+                f"{path}: dataset format version {version}, this hybridmech reads version {FORMAT_VERSION}; regenerate it or use a matching hybridmech"
+            )
         if "complete" not in handle or int(handle["complete"][()]) != 1:
             raise UserError(f"{path}: incomplete dataset (its generation did not finish); rerun the gen command that made it")
         for required in ("schema", "episodes", "data", "configs", "stats", "splits"):
@@ -312,7 +333,9 @@ def open_dataset(path: str | Path) -> Dataset:
             if column["name"] not in handle["data"]:
                 raise UserError(f"{path}: corrupt dataset: /data/{column['name']} is missing; regenerate it")
             if handle["data"][column["name"]].shape[0] != expected:
-                raise UserError(f"{path}: corrupt dataset: /data/{column['name']} has {handle['data'][column['name']].shape[0]} frames, expected {expected}")
+                raise UserError(
+                    f"{path}: corrupt dataset: /data/{column['name']} has {handle['data'][column['name']].shape[0]} frames, expected {expected}"
+                )
         return dataset
     except UserError:
         handle.close()

@@ -19,6 +19,7 @@ import shlex
 import sys
 import time
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -77,7 +78,9 @@ def configurations(dof, model, scenario: Scenario) -> list[Mechanism]:
 
 
 def _fingerprint(scenario: Scenario, configs: list[Mechanism]) -> str:
-    text = json.dumps({"scenario": scenario.to_json(), "configs": [c.config_id for c in configs], "format": dataset.FORMAT_VERSION, "version": __version__})
+    text = json.dumps(
+        {"scenario": scenario.to_json(), "configs": [c.config_id for c in configs], "format": dataset.FORMAT_VERSION, "version": __version__}
+    )
     return hashlib.sha256(text.encode()).hexdigest()[:20]
 
 
@@ -110,7 +113,13 @@ def _run_chunk(number: int, tasks: list[EpisodeTask]) -> tuple[int, list[dict]]:
     try:
         # No fsync here: bytes handed to the kernel survive the process being killed; only the
         # finished file is synced (power loss is not among the faults guarded against).
-        results = simulate_chunk(w["configs"], tasks, w["scenario"], write=lambda pos, channels: writer.episode(tasks[pos].index, channels), progress=_progress(w["counter"]))
+        results = simulate_chunk(
+            w["configs"],
+            tasks,
+            w["scenario"],
+            write=lambda pos, channels: writer.episode(tasks[pos].index, channels),
+            progress=_progress(w["counter"]),
+        )
     finally:
         writer.close()
     return number, [_jsonable(r) for r in results]
@@ -121,6 +130,85 @@ def _jsonable(result: dict) -> dict:
     if "stats" in result:
         out["stats"] = {name: {k: (v.tolist() if isinstance(v, np.ndarray) else v) for k, v in s.items()} for name, s in result["stats"].items()}
     return out
+
+
+# ---------------------------------------------------------------------------------------------
+# backends: each yields (chunk number, results, sim steps done so far or None) as chunks finish
+
+
+def _run_local(pending, init, *, workers, address):
+    if address:
+        raise UserError("--address needs --backend ray")
+    if workers == 1:
+        counter = multiprocessing.Value("q", 0)
+        _worker_init(*init, counter)
+        for k, chunk in pending:
+            yield (*_run_chunk(k, chunk), counter.value)
+        return
+    # forkserver: workers fork from a clean server that has imported the simulator once, so they
+    # start fast (spawn re-imports everything) without inheriting this process's threads
+    context = multiprocessing.get_context("forkserver")
+    context.set_forkserver_preload(["hybridmech.simulate", "hybridmech.dataset", "hybridmech.mechanism"])
+    counter = context.Value("q", 0)
+    with ProcessPoolExecutor(workers, mp_context=context, initializer=_worker_init, initargs=(*init, counter)) as pool:
+        futures = {pool.submit(_run_chunk, k, chunk) for k, chunk in pending}
+        while futures:
+            finished, futures = wait(futures, timeout=0.2, return_when=FIRST_COMPLETED)
+            for future in finished:
+                try:
+                    yield (*future.result(), counter.value)
+                except BrokenProcessPool:
+                    raise UserError("a generation worker died (out of memory, or killed); rerun the same command to resume") from None
+            if not finished:
+                yield (None, None, counter.value)
+
+
+def _run_ray(pending, init, *, workers, address):
+    try:
+        import ray
+    except ImportError:
+        raise UserError("--backend ray needs Ray: pip install 'hybridmech[cluster]'") from None
+    if address:
+        _probe(address)
+    started_here = not ray.is_initialized()
+    if started_here:
+        options = {"address": address} if address else {"num_cpus": workers}
+        ray.init(include_dashboard=False, log_to_driver=False, configure_logging=False, **options)
+    try:
+        remote = ray.remote(num_cpus=1)(_ray_chunk)
+        futures = {remote.remote(init, k, chunk): k for k, chunk in pending}
+        while futures:
+            ready, _ = ray.wait(list(futures), num_returns=1)
+            futures.pop(ready[0])
+            yield (*ray.get(ready[0]), None)
+    finally:
+        if started_here:
+            ray.shutdown()
+
+
+def _ray_chunk(init, number, tasks):
+    """One chunk as a Ray task: the worker state is built once per worker process."""
+    if _WORKER.get("init") != init:
+        _worker_init(*init, None)
+        _WORKER["init"] = init
+    return _run_chunk(number, tasks)
+
+
+def _probe(address: str) -> None:
+    """Fail in seconds, not minutes, when nothing listens at a Ray address."""
+    import socket
+
+    text = address.removeprefix("ray://")
+    host, _, port = text.rpartition(":")
+    if not host or not port.isdigit():
+        raise UserError(f"--address {address!r}: expected HOST:PORT, e.g. 10.0.0.5:6379 (or 'auto' for a cluster started on this machine)")
+    try:
+        with socket.create_connection((host, int(port)), timeout=5):
+            pass
+    except OSError as exc:
+        raise UserError(
+            f"cannot reach a Ray cluster at {address} ({exc.strerror or exc}); start one with `ray start --head` or leave out --address"
+        ) from None
 
 
 # ---------------------------------------------------------------------------------------------
@@ -156,9 +244,24 @@ def _append(path: Path, entry: dict) -> None:
 # ---------------------------------------------------------------------------------------------
 
 
-def generate(*, dof: int | None, model: str | None, scenario: Scenario, out: Path, workers: int | None = None, command: str | None = None, on_progress=None) -> Summary:
-    """Generate (or resume, or recognise as done) the dataset ``out``. ``on_progress(done_episodes,
-    total_episodes, sim_steps)`` is called about five times a second."""
+def generate(
+    *,
+    dof: int | None,
+    model: str | None,
+    scenario: Scenario,
+    out: Path,
+    workers: int | None = None,
+    backend: str = "local",
+    address: str | None = None,
+    command: str | None = None,
+    on_progress=None,
+) -> Summary:
+    """Generate (or resume, or recognise as done) the dataset ``out``.
+
+    ``backend`` "local" runs chunks in a process pool of ``workers`` (all cores by default);
+    "ray" runs them as Ray tasks, on a local Ray instance or the cluster at ``address`` (whose
+    workers must see ``out``'s folder). ``on_progress(done_episodes, total_episodes, sim_steps)``
+    is called as work finishes (about five times a second locally)."""
     started = time.perf_counter()
     out = Path(out)
     if not out.parent.exists():
@@ -180,13 +283,33 @@ def generate(*, dof: int | None, model: str | None, scenario: Scenario, out: Pat
             same = False
         if not same:
             raise UserError(f"{out} already exists and holds another dataset; choose another --out or delete it")
-        return Summary(out, valid, len(tasks) - valid, len(configs), valid * scenario.cycles, 0, time.perf_counter() - started, out.stat().st_size, already_complete=True)
+        return Summary(
+            out,
+            valid,
+            len(tasks) - valid,
+            len(configs),
+            valid * scenario.cycles,
+            0,
+            time.perf_counter() - started,
+            out.stat().st_size,
+            already_complete=True,
+        )
 
     done = _read_journal(journal, fingerprint) if journal.exists() and partial.exists() else None
     if done is None:
         if journal.exists() and partial.exists():
-            raise UserError(f"{partial} belongs to another run (different scenario, seed or model); delete it and {journal.name}, or choose another --out")
-        layout = dataset.create(partial, mechanism=configs[0], configs=configs, scenario=scenario, episodes=len(tasks), command=command, attrs={"fingerprint": fingerprint})
+            raise UserError(
+                f"{partial} belongs to another run (different scenario, seed or model); delete it and {journal.name}, or choose another --out"
+            )
+        layout = dataset.create(
+            partial,
+            mechanism=configs[0],
+            configs=configs,
+            scenario=scenario,
+            episodes=len(tasks),
+            command=command,
+            attrs={"fingerprint": fingerprint},
+        )
         with open(journal, "w") as f:
             f.write(json.dumps({"fingerprint": fingerprint, "layout": dataclasses.asdict(layout)}) + "\n")
             f.flush()
@@ -198,37 +321,21 @@ def generate(*, dof: int | None, model: str | None, scenario: Scenario, out: Pat
     pending = [(k, c) for k, c in enumerate(chunks) if k not in done]
     workers = max(1, min(workers or os.cpu_count() or 1, len(pending) or 1))
 
-    total_steps = 0
-    context = multiprocessing.get_context("spawn")
-    counter = context.Value("q", 0)
-    init = (dof, str(model) if model else None, scenario.to_json(), partial, layout, counter)
     episodes_done = sum(len(chunks[k]) for k in done)
-
-    def report():
+    steps_done = 0
+    init = (dof, str(model) if model else None, scenario.to_json(), partial, layout)
+    runner = {"local": _run_local, "ray": _run_ray}.get(backend)
+    if runner is None:
+        raise UserError(f"unknown --backend {backend!r}; choose local or ray")
+    for k, results, steps in runner(pending, init, workers=workers, address=address):
+        if k is not None:  # (None, None, steps) is a progress heartbeat
+            _append(journal, {"chunk": k, "results": results})
+            done[k] = results
+            episodes_done += len(chunks[k])
+        steps_done = steps if steps is not None else steps_done + len(chunks[k]) * scenario.cycles * scenario.fieldbus.substeps
         if on_progress:
-            on_progress(episodes_done, len(tasks), counter.value)
-
-    if pending:
-        if workers == 1:
-            _worker_init(*init)
-            for k, chunk in pending:
-                _, results = _run_chunk(k, chunk)
-                _append(journal, {"chunk": k, "results": results})
-                done[k] = results
-                episodes_done += len(chunk)
-                report()
-        else:
-            with ProcessPoolExecutor(workers, mp_context=context, initializer=_worker_init, initargs=init) as pool:
-                futures = {pool.submit(_run_chunk, k, chunk) for k, chunk in pending}
-                while futures:
-                    finished, futures = wait(futures, timeout=0.2, return_when=FIRST_COMPLETED)
-                    for future in finished:
-                        k, results = future.result()
-                        _append(journal, {"chunk": k, "results": results})
-                        done[k] = results
-                        episodes_done += len(chunks[k])
-                    report()
-    total_steps = counter.value
+            on_progress(episodes_done, len(tasks), steps_done)
+    total_steps = steps_done
     results = [r for k in range(len(chunks)) for r in done[k]]
     final = _finalize(partial, layout, scenario, configs, tasks, results, fingerprint, command)
     os.replace(final, out)
@@ -236,7 +343,17 @@ def generate(*, dof: int | None, model: str | None, scenario: Scenario, out: Pat
     if final != partial:
         partial.unlink(missing_ok=True)
     valid = sum(r["status"] == "ok" for r in results)
-    return Summary(out, valid, len(tasks) - valid, len(configs), valid * scenario.cycles, total_steps, time.perf_counter() - started, out.stat().st_size, resumed_chunks=resumed)
+    return Summary(
+        out,
+        valid,
+        len(tasks) - valid,
+        len(configs),
+        valid * scenario.cycles,
+        total_steps,
+        time.perf_counter() - started,
+        out.stat().st_size,
+        resumed_chunks=resumed,
+    )
 
 
 def _finalize(partial: Path, layout: dataset.Layout, scenario: Scenario, configs, tasks, results, fingerprint: str, command: str) -> Path:
@@ -245,10 +362,20 @@ def _finalize(partial: Path, layout: dataset.Layout, scenario: Scenario, configs
     valid = [i for i, r in enumerate(results) if r["status"] == "ok"]
     target, target_layout = partial, layout
     if len(valid) < len(results):
-        rejected = [{"episode": tasks[i].index, "config": tasks[i].config, "family": tasks[i].family, "reason": results[i]["reason"]} for i in range(len(results)) if i not in set(valid)]
+        rejected = [
+            {"episode": tasks[i].index, "config": tasks[i].config, "family": tasks[i].family, "reason": results[i]["reason"]}
+            for i in range(len(results))
+            if i not in set(valid)
+        ]
         target = partial.with_name(partial.name.replace(".partial", ".compact.partial"))
         target_layout = dataset.create(
-            target, mechanism=configs[0], configs=configs, scenario=scenario, episodes=len(valid), command=command, attrs={"fingerprint": fingerprint, "diverged": len(rejected), "diverged_episodes": json.dumps(rejected)}
+            target,
+            mechanism=configs[0],
+            configs=configs,
+            scenario=scenario,
+            episodes=len(valid),
+            command=command,
+            attrs={"fingerprint": fingerprint, "diverged": len(rejected), "diverged_episodes": json.dumps(rejected)},
         )
         source = dataset.h5py.File(partial, "r")
         writer = dataset.RawWriter(target, target_layout)
@@ -266,7 +393,10 @@ def _finalize(partial: Path, layout: dataset.Layout, scenario: Scenario, configs
         rows = len(tasks)
         writer.array("episodes/index", np.array([t.index for t in tasks]))
         writer.array("episodes/config", np.array([t.config for t in tasks]))
-        writer.array("episodes/seed", np.array([np.random.SeedSequence([scenario.seed, t.index]).generate_state(1, np.uint64)[0] for t in tasks], dtype=np.uint64))
+        writer.array(
+            "episodes/seed",
+            np.array([np.random.SeedSequence([scenario.seed, t.index]).generate_state(1, np.uint64)[0] for t in tasks], dtype=np.uint64),
+        )
         writer.array("episodes/status", np.array([dataset.STATUS[r["status"]] for r in results], dtype=np.uint8))
         writer.array("episodes/start", np.arange(rows) * K)
         writer.array("episodes/length", np.full(rows, K))
@@ -275,7 +405,12 @@ def _finalize(partial: Path, layout: dataset.Layout, scenario: Scenario, configs
         if rows:
             for name in STATS_CHANNELS:
                 total = merge_stats([{k: np.asarray(v) if k != "count" else v for k, v in r["stats"][name].items()} for r in results])
-                for what, value in (("mean", total["mean"]), ("std", np.sqrt(total["m2"] / total["count"])), ("min", total["min"]), ("max", total["max"])):
+                for what, value in (
+                    ("mean", total["mean"]),
+                    ("std", np.sqrt(total["m2"] / total["count"])),
+                    ("min", total["min"]),
+                    ("max", total["max"]),
+                ):
                     writer.array(f"stats/{name}/{what}", np.asarray(value, dtype=float))
         for name, mask in split_masks(rows, scenario.seed).items():
             writer.array(f"splits/{name}", mask.astype(np.uint8))

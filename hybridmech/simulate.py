@@ -206,7 +206,23 @@ def simulate_chunk(configs: list[Mechanism], tasks: list[EpisodeTask], scenario:
             per_sim[i] = getattr(configs[c].model, name)[: per_sim.shape[1]]
     timestep = batch.expand("opt.timestep")
     time, qpos, qvel, ctrl = batch.bind("time"), batch.bind("qpos"), batch.bind("qvel"), batch.bind("ctrl")
-    derived = {name: batch.bind(name) for name in ("qacc", "qfrc_bias", "qfrc_passive", "qfrc_constraint", "qfrc_actuator", "M", "site_xpos", "site_xmat", "xpos", "xmat", "xaxis", "xanchor")}
+    derived = {
+        name: batch.bind(name)
+        for name in (
+            "qacc",
+            "qfrc_bias",
+            "qfrc_passive",
+            "qfrc_constraint",
+            "qfrc_actuator",
+            "M",
+            "site_xpos",
+            "site_xmat",
+            "xpos",
+            "xmat",
+            "xaxis",
+            "xanchor",
+        )
+    }
 
     # --- everything random, drawn up front from each episode's own stream --------------------
     dt = np.empty((K, n))
@@ -233,7 +249,10 @@ def simulate_chunk(configs: list[Mechanism], tasks: list[EpisodeTask], scenario:
 
     # --- logs, episode-major (each episode's frames contiguous), from a reused pool ----------
     shapes = {"time": (), "q_exact": (nv,), "qd_exact": (nv,), "ctrl_cmd": (na,), "ctrl_applied": (na,), "ee_xmat": (9,)}
-    shapes |= {name: derived[name].shape[1:] for name in ("qacc", "qfrc_bias", "qfrc_passive", "qfrc_constraint", "qfrc_actuator", "M", "site_xpos", "xanchor")}
+    shapes |= {
+        name: derived[name].shape[1:]
+        for name in ("qacc", "qfrc_bias", "qfrc_passive", "qfrc_constraint", "qfrc_actuator", "M", "site_xpos", "xanchor")
+    }
     log = {name: _buffer(name, (n, K) + shape) for name, shape in shapes.items()}
 
     for i, m in enumerate(mechs):
@@ -247,7 +266,10 @@ def simulate_chunk(configs: list[Mechanism], tasks: list[EpisodeTask], scenario:
     # hot loop: locals only, one numpy call per line, nothing allocated that can be reused
     # frame-major views: log_x[k] is cycle k of every episode
     log_time, log_q, log_qd, log_cmd, log_applied = (log[name].swapaxes(0, 1) for name in ("time", "q_exact", "qd_exact", "ctrl_cmd", "ctrl_applied"))
-    logged = [(log[name].swapaxes(0, 1), derived[name]) for name in ("qacc", "qfrc_bias", "qfrc_passive", "qfrc_constraint", "qfrc_actuator", "M", "site_xpos", "xanchor")]
+    logged = [
+        (log[name].swapaxes(0, 1), derived[name])
+        for name in ("qacc", "qfrc_bias", "qfrc_passive", "qfrc_constraint", "qfrc_actuator", "M", "site_xpos", "xanchor")
+    ]
     log_xmat, site_xmat = log["ee_xmat"].swapaxes(0, 1), derived["site_xmat"]
     q_hist = _buffer("q_hist", (K, n, na))  # measured actuated positions, for the velocity window
     inv_res = 1.0 / res  # quantize() computes the same
@@ -343,7 +365,20 @@ def simulate_chunk(configs: list[Mechanism], tasks: list[EpisodeTask], scenario:
 
 
 # channels whose exact statistics the file carries (the large M and joint_pos are left out)
-STATS_CHANNELS = ("q", "qd", "tau", "q_exact", "qd_exact", "qdd_exact", "tau_exact", "ctrl_applied", "qfrc_bias", "qfrc_constraint", "ee_pos", "loop_gap")
+STATS_CHANNELS = (
+    "q",
+    "qd",
+    "tau",
+    "q_exact",
+    "qd_exact",
+    "qdd_exact",
+    "tau_exact",
+    "ctrl_applied",
+    "qfrc_bias",
+    "qfrc_constraint",
+    "ee_pos",
+    "loop_gap",
+)
 
 
 def partial_stats(x: np.ndarray) -> dict:
@@ -393,7 +428,9 @@ def _rejection(channels: dict, scenario: Scenario) -> str:
     return ""
 
 
-def _episode(i: int, log: dict, noise: np.ndarray, drop: np.ndarray, dt: np.ndarray, mech: Mechanism, scenario: Scenario, kin: _Kinematics, ee: int) -> dict:
+def _episode(
+    i: int, log: dict, noise: np.ndarray, drop: np.ndarray, dt: np.ndarray, mech: Mechanism, scenario: Scenario, kin: _Kinematics, ee: int
+) -> dict:
     """Every schema channel of episode ``i``, (K, ...) each; views into the logs where possible."""
     fb = scenario.fieldbus
     act = mech.actuated_dofs
@@ -449,13 +486,33 @@ def mat_to_quat(xmat: np.ndarray) -> np.ndarray:
     Shepperd's method: take the largest of w, x, y, z from the diagonal for stability.
     """
     r = xmat.reshape(-1, 3, 3)
-    t = np.stack([r[:, 0, 0] + r[:, 1, 1] + r[:, 2, 2], r[:, 0, 0] - r[:, 1, 1] - r[:, 2, 2], -r[:, 0, 0] + r[:, 1, 1] - r[:, 2, 2], -r[:, 0, 0] - r[:, 1, 1] + r[:, 2, 2]], axis=1)
+    t = np.stack(
+        [
+            r[:, 0, 0] + r[:, 1, 1] + r[:, 2, 2],
+            r[:, 0, 0] - r[:, 1, 1] - r[:, 2, 2],
+            -r[:, 0, 0] + r[:, 1, 1] - r[:, 2, 2],
+            -r[:, 0, 0] - r[:, 1, 1] + r[:, 2, 2],
+        ],
+        axis=1,
+    )
     pick = np.argmax(t, axis=1)
     s = np.sqrt(np.maximum(1.0 + t[np.arange(len(t)), pick], 1e-300)) * 2  # 4·|component|
-    w = np.select([pick == 0, pick == 1, pick == 2, pick == 3], [s / 4, (r[:, 2, 1] - r[:, 1, 2]) / s, (r[:, 0, 2] - r[:, 2, 0]) / s, (r[:, 1, 0] - r[:, 0, 1]) / s])
-    x = np.select([pick == 0, pick == 1, pick == 2, pick == 3], [(r[:, 2, 1] - r[:, 1, 2]) / s, s / 4, (r[:, 0, 1] + r[:, 1, 0]) / s, (r[:, 0, 2] + r[:, 2, 0]) / s])
-    y = np.select([pick == 0, pick == 1, pick == 2, pick == 3], [(r[:, 0, 2] - r[:, 2, 0]) / s, (r[:, 0, 1] + r[:, 1, 0]) / s, s / 4, (r[:, 1, 2] + r[:, 2, 1]) / s])
-    z = np.select([pick == 0, pick == 1, pick == 2, pick == 3], [(r[:, 1, 0] - r[:, 0, 1]) / s, (r[:, 0, 2] + r[:, 2, 0]) / s, (r[:, 1, 2] + r[:, 2, 1]) / s, s / 4])
+    w = np.select(
+        [pick == 0, pick == 1, pick == 2, pick == 3],
+        [s / 4, (r[:, 2, 1] - r[:, 1, 2]) / s, (r[:, 0, 2] - r[:, 2, 0]) / s, (r[:, 1, 0] - r[:, 0, 1]) / s],
+    )
+    x = np.select(
+        [pick == 0, pick == 1, pick == 2, pick == 3],
+        [(r[:, 2, 1] - r[:, 1, 2]) / s, s / 4, (r[:, 0, 1] + r[:, 1, 0]) / s, (r[:, 0, 2] + r[:, 2, 0]) / s],
+    )
+    y = np.select(
+        [pick == 0, pick == 1, pick == 2, pick == 3],
+        [(r[:, 0, 2] - r[:, 2, 0]) / s, (r[:, 0, 1] + r[:, 1, 0]) / s, s / 4, (r[:, 1, 2] + r[:, 2, 1]) / s],
+    )
+    z = np.select(
+        [pick == 0, pick == 1, pick == 2, pick == 3],
+        [(r[:, 1, 0] - r[:, 0, 1]) / s, (r[:, 0, 2] + r[:, 2, 0]) / s, (r[:, 1, 2] + r[:, 2, 1]) / s, s / 4],
+    )
     quat = np.stack([w, x, y, z], axis=1)
     quat /= np.linalg.norm(quat, axis=1, keepdims=True)
     return quat * np.where(quat[:, :1] < 0, -1.0, 1.0)

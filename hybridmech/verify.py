@@ -72,7 +72,13 @@ def verify(ds: Dataset, *, episodes: int = 8, frames: int = 40, seed: int = 0) -
         residual = np.einsum("kij,kj->ki", ep["M"], ep["qdd_exact"]) + ep["qfrc_bias"] - ep["tau_exact"] - ep["qfrc_passive"] - ep["qfrc_constraint"]
         residual_rel = max(residual_rel, np.abs(residual).max() / torque_rms)
         fd = np.diff(ep["qd_exact"], axis=0) / np.diff(ep["time"])[:, None]
-        fd_residual = np.einsum("kij,kj->ki", ep["M"][:-1], fd) + ep["qfrc_bias"][:-1] - ep["tau_exact"][:-1] - ep["qfrc_passive"][:-1] - ep["qfrc_constraint"][:-1]
+        fd_residual = (
+            np.einsum("kij,kj->ki", ep["M"][:-1], fd)
+            + ep["qfrc_bias"][:-1]
+            - ep["tau_exact"][:-1]
+            - ep["qfrc_passive"][:-1]
+            - ep["qfrc_constraint"][:-1]
+        )
         fd_rel = max(fd_rel, np.sqrt(np.mean(fd_residual**2)) / torque_rms)
         if hinge.any() and resolution > 0:
             steps = ep["q"][:, hinge] / resolution
@@ -89,7 +95,14 @@ def verify(ds: Dataset, *, episodes: int = 8, frames: int = 40, seed: int = 0) -
         Check("actuator torque from the applied command (replay)", tau_err, 1e-9, "N·m"),
         Check("joint anchors (replay)", anchor_err, 1e-9, "m"),
         Check("equation of motion r = Mq̈ + c − τ − passive − constraint", residual_rel, 1e-6, "of RMS torque", "every frame, logged exact q̈"),
-        Check("same with finite-difference q̈ of the logged q̇ (RMS)", fd_rel, np.inf, "of RMS torque", "implicitfast integrates damping implicitly, so Δq̇/Δt ≠ q̈", informational=True),
+        Check(
+            "same with finite-difference q̈ of the logged q̇ (RMS)",
+            fd_rel,
+            np.inf,
+            "of RMS torque",
+            "implicitfast integrates damping implicitly, so Δq̇/Δt ≠ q̈",
+            informational=True,
+        ),
         Check("acceleration q̈ (replay, constraint solver)", qacc_err, 1e-4, "relative", "iterative solver, warm start differs"),
         Check("measured angles on the encoder grid", grid_err, 1e-6, "of a count"),
         Check("loop gap, all frames", gap_max, 1e-4, "m"),

@@ -50,7 +50,9 @@ def test_verify_passes_with_replay_thresholds(dof6):
     assert checks["equation of motion r = Mq̈ + c − τ − passive − constraint"].value <= 1e-6
     # the finite-difference q̈ of the logged q̇ is not q̈: implicitfast treats damping implicitly
     fd = checks["same with finite-difference q̈ of the logged q̇ (RMS)"].value
-    print(f"equation-of-motion residual: exact q̈ {checks['equation of motion r = Mq̈ + c − τ − passive − constraint'].value:.2e}, finite-difference q̈ {fd:.2e} of RMS torque")
+    print(
+        f"equation-of-motion residual: exact q̈ {checks['equation of motion r = Mq̈ + c − τ − passive − constraint'].value:.2e}, finite-difference q̈ {fd:.2e} of RMS torque"
+    )
     assert fd > 100 * checks["equation of motion r = Mq̈ + c − τ − passive − constraint"].value
     assert checks["loop gap, all frames"].value <= 100e-6
 
@@ -144,7 +146,7 @@ def test_rerun_of_a_finished_command_changes_nothing(dof6):
 def test_kill_9_then_rerun_resumes_to_the_same_file(tmp_path, dof6):
     out = tmp_path / "killed.h5"
     scenario = tmp_path / "small.toml"
-    scenario.write_text(f'episodes = {SMALL["episodes"]}\nduration_s = {SMALL["duration_s"]}\nchunk_episodes = {SMALL["chunk_episodes"]}\n')
+    scenario.write_text(f"episodes = {SMALL['episodes']}\nduration_s = {SMALL['duration_s']}\nchunk_episodes = {SMALL['chunk_episodes']}\n")
     cmd = [sys.executable, "-m", "hybridmech", "gen", "--dof", "6", "--scenario", str(scenario), "--workers", "1", "--out", str(out)]
     proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     journal = tmp_path / "killed.h5.partial.journal"
@@ -212,7 +214,10 @@ def test_diverging_episodes_are_counted_not_written(tmp_path):
     out = tmp_path / "diverge.h5"
     sc = small(episodes=6, chunk_episodes=3)
     # stiff undamped gains behind two cycles of latency: some episodes go unstable, not all
-    sc = sc.replace(controller=type(sc.controller)(bandwidth_hz=30.0, damping_ratio=0.0), fieldbus=type(sc.fieldbus)(**{**sc.fieldbus.__dict__, "latency_cycles": 2}))
+    sc = sc.replace(
+        controller=type(sc.controller)(bandwidth_hz=30.0, damping_ratio=0.0),
+        fieldbus=type(sc.fieldbus)(**{**sc.fieldbus.__dict__, "latency_cycles": 2}),
+    )
     summary = generate(dof=6, model=None, scenario=sc, out=out, workers=1)
     assert 0 < summary.diverged < 6 and summary.episodes == 6 - summary.diverged
     with h5py.File(out) as f:

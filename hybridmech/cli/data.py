@@ -5,7 +5,7 @@ from __future__ import annotations
 import json
 import time
 from pathlib import Path
-from typing import Annotated, Optional
+from typing import Annotated
 
 import numpy as np
 import typer
@@ -28,11 +28,13 @@ def gen(
     dof: Dof = None,
     model: ModelPath = None,
     scenario: Annotated[str, typer.Option("--scenario", help="A scenario of generators/ by name, or a TOML path.")] = "default",
-    episodes: Annotated[Optional[int], typer.Option("--episodes", help="Number of episodes (default: the scenario's).")] = None,
-    seed: Annotated[Optional[int], typer.Option("--seed", help="Seed (default: the scenario's).")] = None,
-    duration: Annotated[Optional[float], typer.Option("--duration", help="Seconds per episode (default: the scenario's).")] = None,
-    workers: Annotated[Optional[int], typer.Option("--workers", help="Processes (default: all cores). Results do not depend on it.")] = None,
-    out: Annotated[Optional[Path], typer.Option("--out", help="Output file (default: data/dofN.h5 or data/MODEL.h5).")] = None,
+    episodes: Annotated[int | None, typer.Option("--episodes", help="Number of episodes (default: the scenario's).")] = None,
+    seed: Annotated[int | None, typer.Option("--seed", help="Seed (default: the scenario's).")] = None,
+    duration: Annotated[float | None, typer.Option("--duration", help="Seconds per episode (default: the scenario's).")] = None,
+    workers: Annotated[int | None, typer.Option("--workers", help="Processes (default: all cores). Results do not depend on it.")] = None,
+    out: Annotated[Path | None, typer.Option("--out", help="Output file (default: data/dofN.h5 or data/MODEL.h5).")] = None,
+    backend: Annotated[str, typer.Option("--backend", help="local (process pool) or ray (needs hybridmech[cluster]).")] = "local",
+    address: Annotated[str | None, typer.Option("--address", help="Ray cluster address HOST:PORT (default: a local Ray instance).")] = None,
 ):
     """Simulate episodes under the 1 kHz fieldbus loop and write one HDF5 dataset (resumable)."""
     from hybridmech import scenario as scenarios
@@ -50,14 +52,22 @@ def gen(
         out.parent.mkdir(exist_ok=True)
     total_steps = sc.episodes * sc.cycles * sc.fieldbus.substeps
     started = time.perf_counter()
-    with Progress(TextColumn("[bold]gen[/]"), BarColumn(), TextColumn("{task.fields[episodes]}"), TextColumn("{task.fields[rate]}"), TimeElapsedColumn(), console=err_console, transient=True) as bar:
+    with Progress(
+        TextColumn("[bold]gen[/]"),
+        BarColumn(),
+        TextColumn("{task.fields[episodes]}"),
+        TextColumn("{task.fields[rate]}"),
+        TimeElapsedColumn(),
+        console=err_console,
+        transient=True,
+    ) as bar:
         task = bar.add_task("gen", total=total_steps, episodes="", rate="")
 
         def progress(done, total, steps):
             elapsed = max(time.perf_counter() - started, 1e-9)
             bar.update(task, completed=steps, episodes=f"episodes {done}/{total}", rate=f"{steps / elapsed / 1e3:.0f}k sim-steps/s")
 
-        summary = generate(dof=dof, model=model, scenario=sc, out=out, workers=workers, on_progress=progress)
+        summary = generate(dof=dof, model=model, scenario=sc, out=out, workers=workers, backend=backend, address=address, on_progress=progress)
     if summary.already_complete:
         console.print(f"{out} is already complete (same scenario, seed and model): nothing to do")
         return
@@ -66,7 +76,11 @@ def gen(
         ("episodes", f"{summary.episodes} written, {summary.diverged} diverged/rejected"),
         ("configurations", str(summary.configurations)),
         ("frames", f"{summary.frames:,} at {1 / sc.fieldbus.cycle_s:g} Hz ({summary.frames * sc.fieldbus.cycle_s:.0f} s of motion)"),
-        ("throughput", f"{summary.steps_per_second / 1e3:.0f}k sim-steps/s over {summary.seconds:.1f} s" + (f" (resumed {summary.resumed_chunks} chunks)" if summary.resumed_chunks else "")),
+        (
+            "throughput",
+            f"{summary.steps_per_second / 1e3:.0f}k sim-steps/s over {summary.seconds:.1f} s"
+            + (f" (resumed {summary.resumed_chunks} chunks)" if summary.resumed_chunks else ""),
+        ),
         ("file", f"{summary.bytes / 1e6:.1f} MB at {out}"),
     ):
         table.add_row(key, value)
@@ -80,8 +94,12 @@ def info(data: Data):
     with open_dataset(data) as ds:
         a = ds.attrs
         console.print(f"[bold]{data}[/]: {a['mechanism']} — {a['title']}")
-        console.print(f"format {a['format']} v{a['format_version']}, hybridmech {a['hybridmech_version']}, MuJoCo {a['mujoco_version']}, numpy {a['numpy_version']}")
-        console.print(f"joints (J={ds.joints}): " + ", ".join(f"{n}{'' if act else ' (passive)'}" for n, act in zip(ds.joint_names, ds.actuated, strict=True)))
+        console.print(
+            f"format {a['format']} v{a['format_version']}, hybridmech {a['hybridmech_version']}, MuJoCo {a['mujoco_version']}, numpy {a['numpy_version']}"
+        )
+        console.print(
+            f"joints (J={ds.joints}): " + ", ".join(f"{n}{'' if act else ' (passive)'}" for n, act in zip(ds.joint_names, ds.actuated, strict=True))
+        )
         _composition(ds)
         _modal_stats(ds)
         schema = Table("channel", "shape", "unit", "meaning", title="schema (per frame)")
@@ -98,10 +116,19 @@ def _composition(ds) -> None:
     per_episode = max(0, K // decim - 50 + 1)
     for name in ("train", "val", "test"):
         mask = ds.split(name)
-        t.add_row(name, str(int(mask.sum())), f"{int(mask.sum()) * K:,}", f"{int(mask.sum()) * per_episode:,}", str(len(set(e.config[mask].tolist()))), str(ds.joints))
+        t.add_row(
+            name,
+            str(int(mask.sum())),
+            f"{int(mask.sum()) * K:,}",
+            f"{int(mask.sum()) * per_episode:,}",
+            str(len(set(e.config[mask].tolist()))),
+            str(ds.joints),
+        )
     console.print(t)
     diverged = int(ds.attrs.get("diverged", 0))
-    configs = Table("config", "id", "perturbation", "episodes", title=f"structural configurations ({diverged} episodes diverged and were not written)")
+    configs = Table(
+        "config", "id", "perturbation", "episodes", title=f"structural configurations ({diverged} episodes diverged and were not written)"
+    )
     for k in range(ds.configs):
         g = ds.file["configs"][str(k)]
         perts = ", ".join(p["text"] for p in json.loads(g.attrs["perturbations"])) or "nominal"
@@ -112,18 +139,37 @@ def _composition(ds) -> None:
 def _modal_stats(ds) -> None:
     t = Table("modality", "unit", "mean", "std", "max", "min", "mean |x|", title="measured signals of the actuated joints (Table 1)")
     act = ds.actuated
-    for name, label, unit, scale in (("q", "joint angle", "deg", np.rad2deg(1)), ("qd", "joint velocity", "deg/s", np.rad2deg(1)), ("tau", "driving torque", "N·m", 1.0)):
+    for name, label, unit, scale in (
+        ("q", "joint angle", "deg", np.rad2deg(1)),
+        ("qd", "joint velocity", "deg/s", np.rad2deg(1)),
+        ("tau", "driving torque", "N·m", 1.0),
+    ):
         s = ds.stats(name)
         mean, std = s["mean"][act] * scale, s["std"][act] * scale
         pooled_mean = mean.mean()
         pooled_std = np.sqrt(np.mean(std**2 + (mean - pooled_mean) ** 2))
         abs_mean = _mean_abs(ds, name, act) * scale
-        t.add_row(label, unit, f"{pooled_mean:.2f}", f"{pooled_std:.2f}", f"{(s['max'][act] * scale).max():.2f}", f"{(s['min'][act] * scale).min():.2f}", f"{abs_mean:.2f}")
+        t.add_row(
+            label,
+            unit,
+            f"{pooled_mean:.2f}",
+            f"{pooled_std:.2f}",
+            f"{(s['max'][act] * scale).max():.2f}",
+            f"{(s['min'][act] * scale).min():.2f}",
+            f"{abs_mean:.2f}",
+        )
     console.print(t)
-    per_joint = Table("joint", "angle mean ± std [deg]", "velocity std [deg/s]", "torque mean ± std [N·m]", title="per joint (exact statistics over all frames)")
+    per_joint = Table(
+        "joint", "angle mean ± std [deg]", "velocity std [deg/s]", "torque mean ± std [N·m]", title="per joint (exact statistics over all frames)"
+    )
     q, qd, tau = ds.stats("q"), ds.stats("qd"), ds.stats("tau")
     for j, name in enumerate(ds.joint_names):
-        per_joint.add_row(name, f"{np.rad2deg(q['mean'][j]):+.2f} ± {np.rad2deg(q['std'][j]):.2f}", f"{np.rad2deg(qd['std'][j]):.2f}", f"{tau['mean'][j]:+.3f} ± {tau['std'][j]:.3f}")
+        per_joint.add_row(
+            name,
+            f"{np.rad2deg(q['mean'][j]):+.2f} ± {np.rad2deg(q['std'][j]):.2f}",
+            f"{np.rad2deg(qd['std'][j]):.2f}",
+            f"{tau['mean'][j]:+.3f} ± {tau['std'][j]:.3f}",
+        )
     console.print(per_joint)
 
 

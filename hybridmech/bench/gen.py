@@ -1,0 +1,86 @@
+"""Generator throughput (SPEC §9): end-to-end ``gen`` against bare ``mj_step``, same run.
+
+Bare is a single-process Python loop of ``mj_step`` on the same compiled model, replaying the
+commands of a generated episode open loop, so both paths integrate the same kind of motion.
+End-to-end is the whole ``generate`` call on all cores: process start, reference motions, the
+vectorized fieldbus loop, every channel, HDF5 writing and the final statistics.
+"""
+
+from __future__ import annotations
+
+import os
+import tempfile
+import time
+from pathlib import Path
+
+import mujoco
+import numpy as np
+
+from hybridmech.bench import Result
+from hybridmech.dataset import open_dataset
+from hybridmech.generate import generate
+from hybridmech.scenario import load
+
+
+def bare_steps_per_second(path: Path, *, seconds: float = 3.0) -> float:
+    with open_dataset(path) as ds:
+        model = ds.config_model(0, source="mjb")
+        ep = ds.episode(0, ["q_exact", "qd_exact", "ctrl_applied"])
+        from hybridmech.verify import _actuators
+
+        acts = _actuators(model, ds)
+    data = mujoco.MjData(model)
+    ctrl = np.zeros((len(ep["ctrl_applied"]), model.nu))
+    ctrl[:, acts] = ep["ctrl_applied"]
+    steps, started = 0, time.perf_counter()
+    while time.perf_counter() - started < seconds:
+        data.qpos[:], data.qvel[:] = ep["q_exact"][0], ep["qd_exact"][0]
+        for u in ctrl:
+            data.ctrl[:] = u
+            mujoco.mj_step(model, data)
+        steps += len(ctrl)
+    return steps / (time.perf_counter() - started)
+
+
+def run(settings: dict, *, out: Path, quick: bool) -> Result:
+    cores = os.cpu_count() or 1
+    rows, data = [], {}
+    with tempfile.TemporaryDirectory() as tmp:
+        for dof in settings["dofs"]:
+            scenario = load().replace(episodes=settings["episodes"], duration_s=settings["duration_s"], chunk_episodes=settings["chunk_episodes"])
+            path = Path(tmp) / f"dof{dof}.h5"
+            summary = generate(dof=dof, model=None, scenario=scenario, out=path, workers=cores, command="bench gen")
+            gen_rate = summary.sim_steps / summary.seconds
+            bare = bare_steps_per_second(path)
+            ratio = gen_rate / bare
+            data[f"dof{dof}"] = {
+                "gen_steps_per_s": gen_rate,
+                "bare_steps_per_s": bare,
+                "ratio": ratio,
+                "seconds": summary.seconds,
+                "sim_steps": summary.sim_steps,
+                "bytes": summary.bytes,
+            }
+            rows.append(
+                {
+                    "mechanism": f"dof{dof}",
+                    "episodes × s": f"{settings['episodes']} × {settings['duration_s']:g}",
+                    "bare mj_step [steps/s, 1 core]": f"{bare:,.0f}",
+                    "end-to-end gen [steps/s, all cores]": f"{gen_rate:,.0f}",
+                    "ratio": f"{ratio:.2f}",
+                    f"target (0.8 × {cores} cores)": f"{0.8 * cores:.2f}",
+                    "file [MB]": f"{summary.bytes / 1e6:.0f}",
+                }
+            )
+            path.unlink()
+        if settings.get("default_run"):
+            path = Path(tmp) / "default.h5"
+            started = time.perf_counter()
+            summary = generate(dof=6, model=None, scenario=load(), out=path, workers=cores, command="bench gen (default)")
+            wall = time.perf_counter() - started
+            data["default_gen_dof6_seconds"] = wall
+    verdict = "; ".join(f"{r['mechanism']}: {r['ratio']}× bare (target {0.8 * cores:.1f}×)" for r in rows)
+    summary = f"Generation throughput on {cores} cores: {verdict}."
+    if "default_gen_dof6_seconds" in data:
+        summary += f" `hybridmech gen --dof 6` (default scenario, 64 episodes × 8 s) took {data['default_gen_dof6_seconds']:.1f} s (target ≤ 60 s)."
+    return Result("gen", summary, {"generator throughput vs bare mj_step (same model, same run)": rows}, data)

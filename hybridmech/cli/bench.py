@@ -1,0 +1,28 @@
+"""``hybridmech bench SUITE``: run a benchmark suite of ``benchmarks/`` and write its results."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+from hybridmech.cli.common import console
+
+
+def register(app: typer.Typer) -> None:
+    app.command("bench")(bench)
+
+
+def bench(
+    suite: Annotated[str, typer.Argument(help="Suite name (a file of benchmarks/), or 'all'.")],
+    quick: Annotated[bool, typer.Option("--quick", help="The few-minute form of the suite.")] = False,
+    out: Annotated[Path | None, typer.Option("--out", help="Results folder (default runs/bench).")] = None,
+):
+    """Run a benchmark suite; writes SUITE.json and SUITE.md (and plots) into the results folder."""
+    from hybridmech import bench as suites
+
+    out = out or Path("runs") / "bench"
+    for result in suites.run(suite, quick=quick, out=out):
+        console.print(result.summary)
+        console.print(f"wrote {out / (result.suite + '.md')} and {out / (result.suite + '.json')}")
