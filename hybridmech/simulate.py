@@ -190,7 +190,7 @@ def simulate_chunk(configs: list[Mechanism], tasks: list[EpisodeTask], scenario:
     mechs = [configs[t.config] for t in tasks]
     lead = mechs[0]
     model = lead.model
-    n, nv, nu = len(tasks), model.nv, model.nu
+    n, nv = len(tasks), model.nv
     act, acts = lead.actuated_dofs, lead.actuator_of_dof
     na = len(act)
     ee = model.site(EE_SITE).id
