@@ -242,7 +242,9 @@ def simulate_chunk(configs: list[Mechanism], tasks: list[EpisodeTask], scenario:
         noise[:, i] = rng.normal(0.0, fb.torque_noise_std, (K, na)) if fb.torque_noise_std > 0 else 0.0
 
     gains = ControllerConfig(ctl.bandwidth_hz, ctl.damping_ratio)
-    kp, kd = map(np.array, zip(*(pd_gains(m, gains) for m in mechs), strict=True))  # (n, na) each
+    per_config = {c: pd_gains(configs[c], gains) for c in distinct}
+    kp = np.array([per_config[t.config][0] for t in tasks])  # (n, na)
+    kd = np.array([per_config[t.config][1] for t in tasks])
     limit = np.array([m.torque_limit for m in mechs])
     gear = np.array([m.model.actuator_gear[acts, 0] for m in mechs])
     res = encoder_resolution(lead, scenario)[act]
@@ -277,6 +279,8 @@ def simulate_chunk(configs: list[Mechanism], tasks: list[EpisodeTask], scenario:
     reduced = np.zeros((n, na, na))
     inverse_dynamics = ctl.feedforward == "inverse_dynamics"
     inv_gear = 1.0 / gear
+    any_drop = drop.any(axis=1)
+    substep = dt / fb.substeps
     applied = None
     ids = None  # None: all simulations
     report_every = 250
@@ -319,10 +323,10 @@ def simulate_chunk(configs: list[Mechanism], tasks: list[EpisodeTask], scenario:
         if applied is None:  # before the first command arrives the drive holds the home pose
             applied = np.clip(ff_bias, -limit, limit) * inv_gear
         fresh = log_cmd[k - L] if k >= L else applied
-        applied = np.where(drop[k][:, None], applied, fresh)
+        applied = np.where(drop[k][:, None], applied, fresh) if any_drop[k] else fresh
         log_applied[k] = applied
         ctrl[:, acts] = applied
-        timestep[:] = dt[k] / fb.substeps
+        timestep[:] = substep[k]
         try:
             batch.step(ids)
             if fb.substeps > 1:
