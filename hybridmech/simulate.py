@@ -225,10 +225,10 @@ def simulate_chunk(configs: list[Mechanism], tasks: list[EpisodeTask], scenario:
     }
 
     # --- everything random, drawn up front from each episode's own stream --------------------
-    dt = np.empty((K, n))
-    ref, dref, ddref = (np.empty((K, n, na)) for _ in range(3))
+    dt = _buffer("dt", (K, n))
+    ref, dref, ddref = (_buffer(name, (K, n, na)) for name in ("ref", "dref", "ddref"))
     drop = np.empty((K, n), bool)
-    noise = np.empty((K, n, na))
+    noise = _buffer("noise", (K, n, na))
     sigma = fb.jitter_std_s
     for i, task in enumerate(tasks):
         rng = episode_rng(scenario, task.index)
