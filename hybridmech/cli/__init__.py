@@ -37,12 +37,14 @@ def _root(
 
 from hybridmech.cli import bench as _bench  # noqa: E402  (command modules register on app)
 from hybridmech.cli import data as _data  # noqa: E402
+from hybridmech.cli import learn as _learn  # noqa: E402
 from hybridmech.cli import model as _model  # noqa: E402, F401
 from hybridmech.cli import view as _view  # noqa: E402
 
 _bench.register(app)
 _data.register(app)
 _model.register(app)
+_learn.register(app)
 _view.register(app)
 
 
