@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Annotated, Optional
+from typing import Annotated
 
 import typer
 from rich.console import Console
@@ -11,10 +11,11 @@ from rich.console import Console
 console = Console(width=max(100, Console().width))
 err_console = Console(stderr=True)
 
-Dof = Annotated[Optional[int], typer.Option("--dof", help="Built-in mechanism with N joints (6–10).")]
-ModelPath = Annotated[Optional[Path], typer.Option("--model", help="Your own MJCF (hinge/slide joints) instead of --dof.")]
+Dof = Annotated[int | None, typer.Option("--dof", help="Built-in mechanism with N joints (6–10).")]
+ModelPath = Annotated[Path | None, typer.Option("--model", help="Your own MJCF (hinge/slide joints) instead of --dof.")]
 Perturb = Annotated[
-    Optional[list[str]], typer.Option("--perturb", "-p", help="Structural edit, e.g. link:coupler=1.05, range:elbow_p=0.5, payload=0.5, or a TOML file. Repeatable.")
+    list[str] | None,
+    typer.Option("--perturb", "-p", help="Structural edit, e.g. link:coupler=1.05, range:elbow_p=0.5, payload=0.5, or a TOML file. Repeatable."),
 ]
 
 

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Annotated, Optional
+from typing import Annotated
 
 import typer
 from rich.table import Table
@@ -28,9 +28,7 @@ def model_show(
 ):
     """Joint table, link lengths, mobility and loop gap of a mechanism (after any perturbation)."""
     from hybridmech.control import hold_and_excite
-    from hybridmech.mechanism import loop_gaps
-
-    from hybridmech.mechanism import build
+    from hybridmech.mechanism import build, loop_gaps
 
     dof, model = pick_mechanism(dof, model)
     mech = build(dof=dof, path=model, perturbations=perturb or ())
@@ -66,5 +64,3 @@ def model_show(
 
         picture(mech, png)
         console.print(f"wrote {png}")
-
-
