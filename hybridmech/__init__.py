@@ -9,3 +9,12 @@ if not _os.environ.get("DISPLAY") and not _os.environ.get("MUJOCO_GL"):
     _os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
 
 __version__ = "0.1.0"
+
+
+def __getattr__(name):
+    # hybridmech.load_predictor without importing torch for everyone who only generates data
+    if name == "load_predictor":
+        from hybridmech.learn.predictor import load_predictor
+
+        return load_predictor
+    raise AttributeError(f"module 'hybridmech' has no attribute {name!r}")

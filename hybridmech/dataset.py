@@ -12,17 +12,22 @@ Writing is designed so that a kill at any moment loses at most the episodes in f
   closes it: the HDF5 metadata is never touched again.
 - Workers write their episodes' bytes straight into that storage with ``os.pwrite``; a journal
   beside the file (``OUT.partial.journal``) records each finished chunk after its data is synced.
-- ``finalize`` writes the episode table, statistics and splits the same way, then the one
-  ``/complete`` byte, then renames ``OUT.partial`` to ``OUT``.
+- ``finalize`` writes the episode table, statistics and splits the same way, then the
+  checksums, then the one ``/complete`` byte, then renames ``OUT.partial`` to ``OUT``.
 
 A file whose ``/complete`` byte is 0, or that is still named ``*.partial``, is refused by
-``open_dataset`` as incomplete.
+``open_dataset`` as incomplete. ``/checksums`` guards a finished file against damage:
+``meta`` (SHA-256 of everything but the bulk ``/data`` contents) is checked on every open,
+``data`` (a CRC-32 per episode and channel, computed by the workers as they write) by
+``Dataset.check_data`` (``hybridmech verify``).
 """
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
+import zlib
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -152,6 +157,14 @@ def create(path: Path, *, mechanism, configs, scenario, episodes: int, command: 
             offsets[f"splits/{name}"] = _allocated(splits, name, (episodes,), "u1").id.get_offset()
             dtypes[f"splits/{name}"] = "|u1"
         splits.attrs["definition"] = "episode-level masks over /episodes rows (valid episodes only), 8:1:1 by a seeded permutation"
+        checks = f.create_group("checksums")
+        crc = _allocated(checks, "data", (episodes, len(CHANNELS)), "<u4")
+        crc.attrs["channels"] = json.dumps([c.name for c in CHANNELS])
+        crc.attrs["definition"] = "zlib CRC-32 of the bytes of each episode row (e) of each /data channel (column, in the order of 'channels')"
+        offsets["checksums/data"], dtypes["checksums/data"] = crc.id.get_offset(), "<u4"
+        meta = _allocated(checks, "meta", (32,), "u1")
+        meta.attrs["definition"] = "SHA-256 of every attribute and dataset outside /data (and of /data's shapes and storage), see docs/format.md"
+        offsets["checksums/meta"], dtypes["checksums/meta"] = meta.id.get_offset(), "|u1"
         offsets["complete"] = f["complete"].id.get_offset()
         dtypes["complete"] = "|u1"
     return Layout(K, episodes, offsets, frame_bytes, dtypes)
@@ -172,17 +185,22 @@ class RawWriter:
         self.fd = os.open(path, os.O_WRONLY)
         self.layout = layout
 
-    def episode(self, slot: int, channels: dict[str, np.ndarray]) -> None:
+    def episode(self, slot: int, channels: dict[str, np.ndarray]) -> dict[str, int]:
+        """Write one episode's channels into row ``slot``; returns each channel's CRC-32."""
         K = self.layout.frames_per_episode
+        crcs = {}
         for name, value in channels.items():
+            crcs[name] = 0  # zlib.crc32(b"")
             if not self.layout.frame_bytes[name]:  # e.g. loop_gap of a mechanism without loops
                 continue
             value = np.ascontiguousarray(value, dtype=self.layout.dtypes[name])
+            crcs[name] = zlib.crc32(memoryview(value).cast("B"))
             self._pwrite(value, self.layout.offsets[f"data/{name}"] + slot * K * self.layout.frame_bytes[name])
+        return crcs
 
     def array(self, key: str, value: np.ndarray) -> None:
         """The whole of a pre-allocated dataset (``episodes/status``, ``stats/q/mean``, …)."""
-        if self.layout.offsets[key] is None:  # zero-size dataset: no storage
+        if self.layout.offsets.get(key) is None:  # zero-size dataset: no storage (or a layout from before checksums)
             return
         self._pwrite(np.ascontiguousarray(value, dtype=self.layout.dtypes.get(key, "<f8")), self.layout.offsets[key])
 
@@ -288,6 +306,28 @@ class Dataset:
     def configs(self) -> int:
         return len(self.file["configs"])
 
+    def check_data(self, on_progress=None) -> int | None:
+        """Compare every episode of every /data channel with its stored CRC-32 (reads the whole
+        file, one episode of one channel at a time). Returns the number of checked
+        (episode, channel) pairs, None for a file written before checksums; raises a one-line
+        UserError naming the first damaged channel and episode."""
+        if "checksums" not in self.file:
+            return None
+        table = self.file["checksums"]["data"]
+        stored, names = table[:], json.loads(table.attrs["channels"])
+        e = self.episodes
+        for c, name in enumerate(names):
+            channel = self.file["data"][name]
+            for row in range(len(e.index)):
+                s, n = int(e.start[row]), int(e.length[row])
+                if zlib.crc32(np.ascontiguousarray(channel[s : s + n]).tobytes()) != stored[row, c]:
+                    raise UserError(
+                        f"{self.path}: corrupt dataset: /data/{name} of episode row {row} (episode {int(e.index[row])}) does not match its checksum; regenerate it"
+                    )
+            if on_progress:
+                on_progress(c + 1, len(names))
+        return len(names) * len(e.index)
+
     def stats(self, channel: str) -> dict[str, np.ndarray]:
         g = self.file["stats"][channel]
         return {k: g[k][()] for k in ("mean", "std", "min", "max")}
@@ -327,6 +367,9 @@ def open_dataset(path: str | Path) -> Dataset:
         for required in ("schema", "episodes", "data", "configs", "stats", "splits"):
             if required not in handle:
                 raise UserError(f"{path}: corrupt dataset: /{required} is missing; regenerate it")
+        for required in REQUIRED_ATTRS:
+            if required not in handle.attrs:
+                raise UserError(f"{path}: corrupt dataset: root attribute {required!r} is missing; regenerate it")
         dataset = Dataset(path, handle)
         expected = len(dataset.episodes.index) * dataset.frames_per_episode
         for column in dataset.schema:
@@ -336,13 +379,65 @@ def open_dataset(path: str | Path) -> Dataset:
                 raise UserError(
                     f"{path}: corrupt dataset: /data/{column['name']} has {handle['data'][column['name']].shape[0]} frames, expected {expected}"
                 )
+        # files written before checksums have none
+        if "checksums" in handle and handle["checksums"]["meta"][:].tobytes() != metadata_digest(handle):
+            raise UserError(
+                f"{path}: corrupt dataset: its metadata does not match the checksum written with it (damaged, or edited after generation); regenerate it"
+            )
         return dataset
     except UserError:
         handle.close()
         raise
-    except (OSError, KeyError, ValueError, json.JSONDecodeError) as exc:
+    except (OSError, KeyError, ValueError, TypeError, RuntimeError, IndexError, json.JSONDecodeError) as exc:
+        # what h5py and the decoders raise on damaged metadata ("incorrect metadata checksum" is
+        # a RuntimeError, a bad object header a KeyError, a bad heap an OSError)
         handle.close()
         raise UserError(f"{path}: corrupt dataset ({_h5_reason(exc)}); regenerate it") from None
+
+
+REQUIRED_ATTRS = ("format", "format_version", "frames_per_episode", "cycle_s", "joint_names", "actuated", "loops", "scenario")
+
+
+def metadata_digest(handle: h5py.File) -> bytes:
+    """SHA-256 over every group, attribute and dataset of the file in name order: names, shapes,
+    dtypes and values, except the bulk contents of ``/data`` (their shapes and storage places
+    count; their bytes have ``/checksums/data``), ``/checksums/meta`` itself and ``/complete``.
+    Reading everything also makes h5py parse every object header now, so damage surfaces when
+    the file is opened rather than in the middle of a command."""
+    h = hashlib.sha256()
+
+    def feed(*parts):
+        for part in parts:
+            b = part if isinstance(part, bytes) else str(part).encode()
+            h.update(len(b).to_bytes(8, "little") + b)
+
+    def value(v) -> bytes:
+        if isinstance(v, str):
+            return v.encode()
+        if isinstance(v, bytes):
+            return v
+        v = np.asarray(v)
+        return repr(v.tolist()).encode() if v.dtype.kind == "O" else v.dtype.str.encode() + v.tobytes()
+
+    def walk(group, path):
+        for key in sorted(group.attrs):
+            feed("A", key, value(group.attrs[key]))
+        for name in sorted(group):
+            obj, where = group[name], f"{path}/{name}"
+            if isinstance(obj, h5py.Group):
+                feed("G", where)
+                walk(obj, where)
+                continue
+            feed("D", where, obj.shape, obj.dtype.str)
+            for key in sorted(obj.attrs):
+                feed("A", key, value(obj.attrs[key]))
+            if where.startswith("/data/"):
+                feed(obj.id.get_offset(), obj.id.get_storage_size())
+            elif where not in ("/complete", "/checksums/meta"):
+                feed(value(obj[()]))
+
+    walk(handle, "")
+    return h.digest()
 
 
 def _h5_reason(exc: Exception) -> str:

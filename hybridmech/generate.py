@@ -10,14 +10,19 @@ complete flag and renames the file into place.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
+import errno
 import hashlib
 import json
 import multiprocessing
 import os
 import shlex
+import shutil
 import sys
+import threading
 import time
+import zlib
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass
@@ -29,6 +34,7 @@ from hybridmech import __version__, dataset
 from hybridmech.errors import UserError
 from hybridmech.mechanism import Mechanism, build
 from hybridmech.scenario import Scenario
+from hybridmech.schema import CHANNELS, frame_shape
 from hybridmech.simulate import STATS_CHANNELS, EpisodeTask, merge_stats, simulate_chunk, tasks_for
 
 
@@ -72,9 +78,35 @@ def variants(base: Mechanism, scenario: Scenario) -> list[tuple[str, ...]]:
     return pool[:wanted]
 
 
+CHUNK_MEMORY = 2 << 30  # bytes of logs one worker holds for a chunk
+
+
+def chunk_size(scenario: Scenario, mech: Mechanism) -> int:
+    """Episodes per chunk: the scenario's ``chunk_episodes``, fewer when their logs would not fit
+    in CHUNK_MEMORY. It depends on the scenario and the mechanism only (never on the workers),
+    so the arrays stay the same whatever runs them."""
+    J, A = mech.model.njnt, len(mech.actuated_dofs)
+    frame_bytes = 8 * (4 + J * (11 + J + 3) + 3 * A + 16 + len(mech.loops))  # the logged channels, roughly
+    return max(1, min(scenario.chunk_episodes, CHUNK_MEMORY // max(1, frame_bytes * scenario.cycles)))
+
+
 def configurations(dof, model, scenario: Scenario) -> list[Mechanism]:
     base = build(dof=dof, path=model)
-    return [base] + [build(dof=dof, path=model, perturbations=v) for v in variants(base, scenario)]
+    wanted, auto = scenario.structure.configurations, scenario.structure.variants == "auto"
+    out = [base]
+    for k, v in enumerate(variants(base, scenario), 1):
+        try:
+            out.append(build(dof=dof, path=model, perturbations=v))
+        except UserError as exc:
+            if not auto:
+                raise
+            # the edits grow with the number of configurations asked for: say where this one came from
+            raise UserError(
+                f"structure.configurations = {wanted}: automatic variant {k} ({', '.join(v)}) cannot be built ({exc}); ask for fewer configurations or list structure.variants"
+            ) from None
+    if len(out) < wanted:
+        raise UserError(f"structure.configurations = {wanted}: only {len(out)} automatic variants exist; ask for fewer or list structure.variants")
+    return out
 
 
 def _fingerprint(scenario: Scenario, configs: list[Mechanism]) -> str:
@@ -98,6 +130,39 @@ def _worker_init(dof, model, scenario_json, partial, layout, counter):
     _WORKER.update(scenario=scenario, configs=configurations(dof, model, scenario), partial=partial, layout=layout, counter=counter)
 
 
+def _local_worker_init(parent: int, *args):
+    _exit_with_parent(parent)
+    _worker_init(*args)
+
+
+def _exit_with_parent(parent: int) -> None:
+    """A pool worker outlives a SIGKILLed parent (it blocks on a queue nobody closes); watch the
+    parent and leave with it, so a killed run leaves no processes behind."""
+
+    def watch():
+        while _alive(parent):
+            time.sleep(0.5)
+        os._exit(1)
+
+    threading.Thread(target=watch, name="parent-watch", daemon=True).start()
+
+
+def _alive(pid: int) -> bool:
+    if os.path.isdir("/proc/self"):  # Linux: a zombie (killed, not yet reaped) is dead too
+        try:
+            with open(f"/proc/{pid}/stat") as f:
+                return f.read().rpartition(")")[2].split()[0] != "Z"
+        except FileNotFoundError:
+            return False
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        pass
+    return True
+
+
 def _progress(counter):
     def report(steps):
         if counter is not None:
@@ -110,19 +175,42 @@ def _progress(counter):
 def _run_chunk(number: int, tasks: list[EpisodeTask]) -> tuple[int, list[dict]]:
     w = _WORKER
     writer = dataset.RawWriter(w["partial"], w["layout"])
+    crcs = {}
+
+    def write(pos, channels):
+        crcs[pos] = writer.episode(tasks[pos].index, channels)
+
     try:
         # No fsync here: bytes handed to the kernel survive the process being killed; only the
         # finished file is synced (power loss is not among the faults guarded against).
-        results = simulate_chunk(
-            w["configs"],
-            tasks,
-            w["scenario"],
-            write=lambda pos, channels: writer.episode(tasks[pos].index, channels),
-            progress=_progress(w["counter"]),
-        )
+        with _quiet_mujoco():
+            results = simulate_chunk(w["configs"], tasks, w["scenario"], write=write, progress=_progress(w["counter"]))
     finally:
         writer.close()
-    return number, [_jsonable(r) for r in results]
+    out = [_jsonable(r) for r in results]
+    for pos, r in enumerate(out):
+        if r["status"] == "ok":
+            r["crc32"] = [crcs[pos].get(c.name, 0) for c in CHANNELS]
+    return number, out
+
+
+@contextlib.contextmanager
+def _quiet_mujoco():
+    """MuJoCo prints every warning and appends it to MUJOCO_LOG.TXT in the current folder; the
+    simulator detects a diverging episode itself and the run reports it, so while chunks run
+    the warnings go nowhere (the previous handler is restored after)."""
+    import mujoco
+
+    previous = mujoco.get_mju_user_warning()
+    mujoco.set_mju_user_warning(_drop_warning)
+    try:
+        yield
+    finally:
+        mujoco.set_mju_user_warning(previous)
+
+
+def _drop_warning(message: str) -> None:
+    pass
 
 
 def _jsonable(result: dict) -> dict:
@@ -137,8 +225,6 @@ def _jsonable(result: dict) -> dict:
 
 
 def _run_local(pending, init, *, workers, address):
-    if address:
-        raise UserError("--address needs --backend ray")
     if workers == 1:
         counter = multiprocessing.Value("q", 0)
         _worker_init(*init, counter)
@@ -150,7 +236,7 @@ def _run_local(pending, init, *, workers, address):
     context = multiprocessing.get_context("forkserver")
     context.set_forkserver_preload(["hybridmech.simulate", "hybridmech.dataset", "hybridmech.mechanism"])
     counter = context.Value("q", 0)
-    with ProcessPoolExecutor(workers, mp_context=context, initializer=_worker_init, initargs=(*init, counter)) as pool:
+    with ProcessPoolExecutor(workers, mp_context=context, initializer=_local_worker_init, initargs=(os.getpid(), *init, counter)) as pool:
         futures = {pool.submit(_run_chunk, k, chunk) for k, chunk in pending}
         while futures:
             finished, futures = wait(futures, timeout=0.2, return_when=FIRST_COMPLETED)
@@ -164,12 +250,8 @@ def _run_local(pending, init, *, workers, address):
 
 
 def _run_ray(pending, init, *, workers, address):
-    try:
-        import ray
-    except ImportError:
-        raise UserError("--backend ray needs Ray: pip install 'hybridmech[cluster]'") from None
-    if address:
-        _probe(address)
+    import ray
+
     started_here = not ray.is_initialized()
     if started_here:
         options = {"address": address} if address else {"num_cpus": workers}
@@ -192,6 +274,21 @@ def _ray_chunk(init, number, tasks):
         _worker_init(*init, None)
         _WORKER["init"] = init
     return _run_chunk(number, tasks)
+
+
+def _check_backend(backend: str, address: str | None) -> None:
+    """Refuse a bad --backend / --address before anything is written."""
+    if backend not in ("local", "ray"):
+        raise UserError(f"unknown --backend {backend!r}; choose local or ray")
+    if backend == "local" and address:
+        raise UserError("--address needs --backend ray")
+    if backend == "ray":
+        try:
+            import ray  # noqa: F401
+        except ImportError:
+            raise UserError("--backend ray needs Ray: pip install 'hybridmech[cluster]'") from None
+        if address:
+            _probe(address)
 
 
 def _probe(address: str) -> None:
@@ -218,8 +315,6 @@ def _probe(address: str) -> None:
 def _read_journal(path: Path, fingerprint: str) -> dict[int, list[dict]] | None:
     """Finished chunks of the run with ``fingerprint``; None if the journal is another run's."""
     lines = path.read_text().splitlines()
-    if not lines:
-        return None
     try:
         header = json.loads(lines[0])
     except json.JSONDecodeError:
@@ -262,16 +357,91 @@ def generate(
     "ray" runs them as Ray tasks, on a local Ray instance or the cluster at ``address`` (whose
     workers must see ``out``'s folder). ``on_progress(done_episodes, total_episodes, sim_steps)``
     is called as work finishes (about five times a second locally)."""
-    started = time.perf_counter()
     out = Path(out)
-    if not out.parent.exists():
+    try:
+        return _generate(dof, model, scenario, out, workers, backend, address, command, on_progress)
+    except OSError as exc:
+        if not _no_space(exc):
+            raise
+        raise UserError(
+            f"{out}: no space left on device in {out.parent.resolve()}; free some space and rerun the same command (finished chunks are kept: it resumes)"
+        ) from None
+
+
+def _no_space(exc: OSError) -> bool:
+    """ENOSPC or EDQUOT, from os or from h5py (which puts errno in the message)."""
+    text = str(exc)
+    return exc.errno in (errno.ENOSPC, errno.EDQUOT) or "No space left" in text or "errno = 28," in text or "Disk quota exceeded" in text
+
+
+def _check_size(out: Path, scenario: Scenario, mech: Mechanism, workers: int | None, *, fresh: bool) -> None:
+    """Refuse, before anything is simulated or written, a run whose data cannot fit on the disk
+    (fresh runs) or whose chunk cannot fit in memory (an extra zero typed into a scenario
+    should be a message, not a swapping machine or a run that dies hours later)."""
+    sizes = {"joints": mech.model.njnt, "actuators": len(mech.actuated_dofs), "loops": len(mech.loops)}
+    frame = sum(int(np.prod(frame_shape(c, **sizes), dtype=np.int64)) * (1 if c.name == "dropped" else 8) for c in CHANNELS)
+    K = scenario.cycles
+    if fresh:
+        need, free = scenario.episodes * K * frame, shutil.disk_usage(out.parent).free
+        if need > free:
+            raise UserError(
+                f"{out}: needs about {need / 1e6:,.1f} MB on disk, {free / 1e6:,.1f} MB are free in {out.parent.resolve()}; free space, or choose another --out, fewer --episodes or a shorter --duration"
+            )
+    available = _available_memory()
+    episodes = min(chunk_size(scenario, mech), scenario.episodes)
+    per_chunk = episodes * K * frame * 2  # the chunk's logs plus scratch
+    parallel = max(1, min(workers or os.cpu_count() or 1, -(-scenario.episodes // episodes)))
+    if available and per_chunk * parallel > available:
+        raise UserError(
+            f"a chunk of {episodes} episodes × {scenario.duration_s:g} s needs about {per_chunk / 1e9:.1f} GB of memory "
+            f"per worker ({parallel} workers), {available / 1e9:.1f} GB are available; use a shorter --duration or fewer --workers"
+        )
+
+
+def _available_memory() -> int | None:
+    try:
+        with open("/proc/meminfo") as f:
+            for line in f:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except OSError:
+        pass
+    return None
+
+
+def _writable_bytes(path: Path) -> int:
+    """Bytes a created (sparse) file still needs on disk to be written in full."""
+    st = path.stat()
+    return max(0, st.st_size - getattr(st, "st_blocks", 0) * 512)
+
+
+def _resumable(partial: Path, layout: dataset.Layout) -> str | None:
+    """Why ``partial`` cannot take the rest of its run (None if it can)."""
+    try:
+        with dataset.h5py.File(partial, "r") as f:
+            for key, offset in layout.offsets.items():
+                if key in f and f[key].id.get_offset() != offset:
+                    return f"/{key} is not where the journal put it"
+    except (OSError, KeyError, RuntimeError, ValueError) as exc:  # what h5py raises on damaged files
+        return dataset._h5_reason(exc)
+    return None
+
+
+def _generate(dof, model, scenario: Scenario, out: Path, workers, backend, address, command, on_progress) -> Summary:
+    started = time.perf_counter()
+    if out.is_dir() or not out.name:
+        raise UserError(f"--out {out} is a folder; give a file name such as {out / 'data.h5'}")
+    if not out.parent.is_dir():
         raise UserError(f"{out}: folder {out.parent} does not exist; create it or choose another --out")
+    _check_backend(backend, address)
     configs = configurations(dof, model, scenario)
     fingerprint = _fingerprint(scenario, configs)
-    tasks = tasks_for(scenario)
-    chunks = [tasks[i : i + scenario.chunk_episodes] for i in range(0, len(tasks), scenario.chunk_episodes)]
     partial = out.with_name(out.name + ".partial")
     journal = out.with_name(out.name + ".partial.journal")
+    _check_size(out, scenario, configs[0], workers, fresh=not (partial.exists() and journal.exists()) and not out.exists())
+    tasks = tasks_for(scenario)
+    per_chunk = chunk_size(scenario, configs[0])
+    chunks = [tasks[i : i + per_chunk] for i in range(0, len(tasks), per_chunk)]
     command = command or " ".join(shlex.quote(a) for a in ["hybridmech", *sys.argv[1:]])
 
     if out.exists():
@@ -279,10 +449,16 @@ def generate(
             with dataset.open_dataset(out) as existing:
                 same = existing.attrs.get("fingerprint") == fingerprint
                 valid = int(existing.episodes.valid.sum())
-        except UserError:
-            same = False
+        except UserError as exc:
+            raise UserError(
+                f"{out} already exists and is not a usable dataset ({str(exc).removeprefix(f'{out}: ')}); choose another --out or delete it"
+            ) from None
         if not same:
             raise UserError(f"{out} already exists and holds another dataset; choose another --out or delete it")
+        # a run killed between its rename and its clean-up leaves these behind
+        if journal.exists() and _read_journal(journal, fingerprint) is not None:
+            for leftover in (journal, partial, partial.with_name(partial.name.replace(".partial", ".compact.partial"))):
+                leftover.unlink(missing_ok=True)
         return Summary(
             out,
             valid,
@@ -295,9 +471,11 @@ def generate(
             already_complete=True,
         )
 
-    done = _read_journal(journal, fingerprint) if journal.exists() and partial.exists() else None
+    # an empty journal: the run was killed while starting (before its header was written)
+    started_before = journal.exists() and partial.exists() and journal.stat().st_size > 0
+    done = _read_journal(journal, fingerprint) if started_before else None
     if done is None:
-        if journal.exists() and partial.exists():
+        if started_before:
             raise UserError(
                 f"{partial} belongs to another run (different scenario, seed or model); delete it and {journal.name}, or choose another --out"
             )
@@ -310,6 +488,12 @@ def generate(
             command=command,
             attrs={"fingerprint": fingerprint},
         )
+        need, free = _writable_bytes(partial), shutil.disk_usage(partial.parent).free
+        if need > free:
+            partial.unlink()
+            raise UserError(
+                f"{out}: needs {need / 1e6:.1f} MB more on disk, {free / 1e6:.1f} MB are free in {out.parent.resolve()}; free space, or choose another --out, fewer --episodes or a shorter --duration"
+            )
         with open(journal, "w") as f:
             f.write(json.dumps({"fingerprint": fingerprint, "layout": dataclasses.asdict(layout)}) + "\n")
             f.flush()
@@ -317,6 +501,9 @@ def generate(
         done = {}
     else:
         layout = dataset.Layout(**json.loads(journal.read_text().splitlines()[0])["layout"])
+        damage = _resumable(partial, layout)
+        if damage:
+            raise UserError(f"{partial} is damaged ({damage}) and cannot be resumed; delete it and {journal.name}, and rerun")
     resumed = len(done)
     pending = [(k, c) for k, c in enumerate(chunks) if k not in done]
     workers = max(1, min(workers or os.cpu_count() or 1, len(pending) or 1))
@@ -324,9 +511,7 @@ def generate(
     episodes_done = sum(len(chunks[k]) for k in done)
     steps_done = 0
     init = (dof, str(model) if model else None, scenario.to_json(), partial, layout)
-    runner = {"local": _run_local, "ray": _run_ray}.get(backend)
-    if runner is None:
-        raise UserError(f"unknown --backend {backend!r}; choose local or ray")
+    runner = {"local": _run_local, "ray": _run_ray}[backend]
     for k, results, steps in runner(pending, init, workers=workers, address=address):
         if k is not None:  # (None, None, steps) is a progress heartbeat
             _append(journal, {"chunk": k, "results": results})
@@ -337,6 +522,14 @@ def generate(
             on_progress(episodes_done, len(tasks), steps_done)
     total_steps = steps_done
     results = [r for k in range(len(chunks)) for r in done[k]]
+    if not any(r["status"] == "ok" for r in results):
+        # an empty dataset helps nobody: say why, and leave the folder as it was
+        partial.unlink(missing_ok=True)
+        journal.unlink(missing_ok=True)
+        raise UserError(
+            f"{out}: all {len(results)} episodes diverged (episode {tasks[0].index}: {results[0]['reason']}); nothing was written: "
+            "the scenario is unstable, lower controller.bandwidth_hz or fieldbus.cycle_s, or check the perturbations"
+        )
     final = _finalize(partial, layout, scenario, configs, tasks, results, fingerprint, command)
     os.replace(final, out)
     journal.unlink(missing_ok=True)
@@ -357,8 +550,17 @@ def generate(
 
 
 def _finalize(partial: Path, layout: dataset.Layout, scenario: Scenario, configs, tasks, results, fingerprint: str, command: str) -> Path:
-    """Write the episode table, statistics, splits and the complete flag; returns the finished
-    file (``partial`` itself, or a compacted copy when episodes diverged)."""
+    """Write the episode table, statistics, splits, checksums and the complete flag; returns the
+    finished file (``partial`` itself, or a compacted copy when episodes diverged)."""
+    try:
+        return _write_final(partial, layout, scenario, configs, tasks, results, fingerprint, command)
+    except BaseException:
+        # a compacted copy is rebuilt from ``partial`` by the rerun: do not leave it taking space
+        partial.with_name(partial.name.replace(".partial", ".compact.partial")).unlink(missing_ok=True)
+        raise
+
+
+def _write_final(partial, layout, scenario, configs, tasks, results, fingerprint, command) -> Path:
     valid = [i for i, r in enumerate(results) if r["status"] == "ok"]
     target, target_layout = partial, layout
     if len(valid) < len(results):
@@ -414,10 +616,30 @@ def _finalize(partial: Path, layout: dataset.Layout, scenario: Scenario, configs
                     writer.array(f"stats/{name}/{what}", np.asarray(value, dtype=float))
         for name, mask in split_masks(rows, scenario.seed).items():
             writer.array(f"splits/{name}", mask.astype(np.uint8))
+        writer.array("checksums/data", _data_crcs(target, results, rows, K))
+        if "checksums/meta" in target_layout.offsets:
+            with dataset.h5py.File(target, "r") as f:  # reads the bytes just pwritten (same page cache)
+                digest = dataset.metadata_digest(f)
+            writer.array("checksums/meta", np.frombuffer(digest, np.uint8))
         writer.array("complete", np.ones((), np.uint8))  # last: pwrites reach the file in order
     finally:
         writer.close()
     return target
+
+
+def _data_crcs(target: Path, results, rows: int, K: int) -> np.ndarray:
+    """The (rows, channels) CRC-32 table; episodes whose worker sent none (a journal written
+    before checksums existed) are read back from ``target``."""
+    table = np.zeros((rows, len(CHANNELS)), np.uint32)
+    missing = [row for row, r in enumerate(results) if "crc32" not in r]
+    for row, r in enumerate(results):
+        if "crc32" in r:
+            table[row] = r["crc32"]
+    if missing:
+        with dataset.h5py.File(target, "r") as f:
+            for row in missing:
+                table[row] = [zlib.crc32(np.ascontiguousarray(f["data"][c.name][row * K : (row + 1) * K]).tobytes()) for c in CHANNELS]
+    return table
 
 
 def split_masks(rows: int, seed: int) -> dict[str, np.ndarray]:

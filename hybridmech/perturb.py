@@ -128,7 +128,7 @@ def parse_file(path: str | Path) -> list[Perturbation]:
             items.append(parse(f"payload={entries}"))
             continue
         if kind not in KINDS or not isinstance(entries, dict):
-            raise UserError(f"{path}: unknown table [{kind}]; use tables {', '.join(k for k in KINDS if k != 'payload')} and payload = KG")
+            raise UserError(f"{path}: unknown table {kind!r}; use tables {', '.join(k for k in KINDS if k != 'payload')} and payload = KG")
         for target, value in entries.items():
             if isinstance(value, list) and len(value) == 2:
                 value = f"{value[0]}:{value[1]}"

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -107,7 +108,12 @@ def _build(cls, table: dict, where: str):
             if not isinstance(value, list):
                 raise UserError(f"{where}: {name} must be a list")
             value = tuple(tuple(v) if isinstance(v, list) else v for v in value)
-        elif isinstance(default, bool) or not isinstance(value, type(default)) and not (isinstance(default, float) and isinstance(value, int)):
+        elif (
+            isinstance(default, bool)
+            or isinstance(value, bool)  # TOML true is not the number 1
+            or not isinstance(value, type(default))
+            and not (isinstance(default, float) and isinstance(value, int))
+        ):
             raise UserError(f"{where}: {name} must be a {type(default).__name__}, not {value!r}")
         elif isinstance(default, float):
             value = float(value)
@@ -120,7 +126,10 @@ def validate(s: Scenario, where: str = "scenario") -> Scenario:
         if not ok:
             raise UserError(f"{where}: {what}")
 
+    for name, value in _numbers(s):  # inf and nan pass comparisons below, then break the run
+        need(math.isfinite(value), f"{name} must be a finite number, not {value!r}")
     need(s.episodes >= 1, "episodes must be ≥ 1")
+    need(s.seed >= 0, "seed must be ≥ 0")
     need(s.duration_s > 0, "duration_s must be > 0")
     need(s.chunk_episodes >= 1, "chunk_episodes must be ≥ 1")
     need(s.structure.configurations >= 1, "structure.configurations must be ≥ 1")
@@ -128,7 +137,10 @@ def validate(s: Scenario, where: str = "scenario") -> Scenario:
     need(variants == "auto" or isinstance(variants, tuple), 'structure.variants must be "auto" or a list of lists of perturbations')
     if isinstance(variants, tuple):
         need(all(isinstance(v, tuple) for v in variants), "structure.variants: each variant is a list of perturbations")
-        need(len(variants) >= s.structure.configurations - 1, f"structure.variants lists {len(variants)} variants, fewer than configurations - 1 = {s.structure.configurations - 1}")
+        need(
+            len(variants) >= s.structure.configurations - 1,
+            f"structure.variants lists {len(variants)} variants, fewer than configurations - 1 = {s.structure.configurations - 1}",
+        )
     unknown = [f for f in s.motion.families if f not in MOTION_FAMILIES]
     need(s.motion.families and not unknown, f"motion.families: unknown family {unknown[:1]}; choose from {', '.join(MOTION_FAMILIES)}")
     need(0 < s.motion.range_fraction <= 1, "motion.range_fraction must be in (0, 1]")
@@ -147,6 +159,16 @@ def validate(s: Scenario, where: str = "scenario") -> Scenario:
     need(s.cycles >= 2 * max(fb.velocity_window_cycles, fb.latency_cycles + 1), "duration_s is too short for the fieldbus windows")
     need(s.checks.max_loop_gap > 0 and s.checks.max_speed > 0, "checks must be > 0")
     return s
+
+
+def _numbers(obj, prefix: str = ""):
+    """(dotted name, value) of every float field of a scenario and its sections."""
+    for f in dataclasses.fields(obj):
+        value = getattr(obj, f.name)
+        if dataclasses.is_dataclass(value):
+            yield from _numbers(value, f"{prefix}{f.name}.")
+        elif isinstance(value, float):
+            yield f"{prefix}{f.name}", value
 
 
 def load(name_or_path: str | Path = "default") -> Scenario:

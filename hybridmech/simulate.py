@@ -274,7 +274,8 @@ def simulate_chunk(configs: list[Mechanism], tasks: list[EpisodeTask], scenario:
     ]
     log_xmat, site_xmat = log["ee_xmat"].swapaxes(0, 1), derived["site_xmat"]
     q_hist = _buffer("q_hist", (K, n, na))  # measured actuated positions, for the velocity window
-    inv_res = 1.0 / res  # quantize() computes the same
+    quantized = bool(np.all(res > 0))  # encoder_resolution_deg = 0: exact readings
+    inv_res = 1.0 / np.where(res > 0, res, 1.0)  # quantize() computes the same
     ff_bias = np.zeros((n, na))
     reduced = np.zeros((n, na, na))
     inverse_dynamics = ctl.feedforward == "inverse_dynamics"
@@ -299,7 +300,10 @@ def simulate_chunk(configs: list[Mechanism], tasks: list[EpisodeTask], scenario:
         log_qd[k] = qvel
         # the drive's measurement
         q_meas = q_hist[k]
-        np.multiply(np.rint(qpos[:, act] * inv_res), res, out=q_meas)
+        if quantized:
+            np.multiply(np.rint(qpos[:, act] * inv_res), res, out=q_meas)
+        else:
+            q_meas[:] = quantize(qpos[:, act], res)
         if k:
             past = max(k - W, 0)
             v_meas = (q_meas - q_hist[past]) / (log_time[k] - log_time[past])[:, None]

@@ -71,9 +71,10 @@ def settings(suite: str, quick: bool) -> dict:
 
 
 def _suites() -> dict:
-    from hybridmech.bench import gen
+    """Every suite, in the order ``all`` runs them (ablation first: disturbance and physics reuse its runs)."""
+    from hybridmech.bench import ablation, disturbance, gen, latency, physics
 
-    return {"gen": gen.run}
+    return {"gen": gen.run, "ablation": ablation.run, "disturbance": disturbance.run, "physics": physics.run, "latency": latency.run}
 
 
 def run(suite: str, *, quick: bool, out: Path) -> Result:

@@ -16,7 +16,12 @@ from hybridmech import __version__
 from hybridmech.cli.common import console
 from hybridmech.errors import UserError
 
-app = typer.Typer(no_args_is_help=True, add_completion=False, pretty_exceptions_enable=False, help="hybridmech: data of hybrid mechanisms, and a bench for their trajectory predictors.")
+app = typer.Typer(
+    no_args_is_help=True,
+    add_completion=False,
+    pretty_exceptions_enable=False,
+    help="hybridmech: data of hybrid mechanisms, and a bench for their trajectory predictors.",
+)
 
 
 def _version(value: bool):
@@ -49,14 +54,54 @@ _view.register(app)
 
 
 def main() -> None:
+    try:  # typer vendors click: its exceptions live in typer._click (older typer: in click)
+        from typer._click.exceptions import ClickException, NoArgsIsHelpError
+    except ImportError:  # pragma: no cover
+        from click.exceptions import ClickException, NoArgsIsHelpError
+    from typer import Abort
+
     debug = "--debug" in sys.argv[1:]
     try:
-        app()
+        # standalone_mode=False: usage errors come here as exceptions, so they get the same
+        # one-line form as every other error instead of typer's boxed panel
+        code = app(standalone_mode=False)
     except UserError as exc:
         if debug:
             raise
-        print(f"hybridmech: error: {exc}", file=sys.stderr)
-        sys.exit(2)
-    except KeyboardInterrupt:
-        print("hybridmech: interrupted; rerun the same command to resume", file=sys.stderr)
-        sys.exit(130)
+        _fail(str(exc), 2)
+    except NoArgsIsHelpError:
+        sys.exit(2)  # the help has been printed
+    except ClickException as exc:  # unknown command or option, a value of the wrong type, …
+        ctx = getattr(exc, "ctx", None)
+        _fail(exc.format_message() + (f" (see {ctx.command_path} --help)" if ctx is not None else ""), exc.exit_code)
+    except (KeyboardInterrupt, Abort):
+        _fail(_interrupted(), 130)
+    except OSError as exc:
+        if debug or not _no_space(exc):
+            raise
+        _fail(f"no space left on device{f' writing {exc.filename}' if exc.filename else ''}; free some space and rerun the same command", 2)
+    if code == 130:  # typer turns Ctrl-C (KeyboardInterrupt) into exit code 130
+        _fail(_interrupted(), 130)
+    sys.exit(code if isinstance(code, int) else 0)
+
+
+def _interrupted() -> str:
+    command = next((a for a in sys.argv[1:] if not a.startswith("-")), "")
+    if command == "train":
+        return "interrupted; the run keeps its last checkpoint: add --resume to the same command to continue"
+    if command == "gen":
+        return "interrupted; rerun the same command to resume"
+    return "interrupted"
+
+
+def _fail(message: str, code: int) -> None:
+    """One line on stderr (whatever the message holds), then exit ``code``."""
+    print("hybridmech: error: " + "; ".join(line.strip() for line in str(message).splitlines() if line.strip()), file=sys.stderr)
+    sys.exit(code)
+
+
+def _no_space(exc: OSError) -> bool:
+    import errno
+
+    text = str(exc)
+    return exc.errno in (errno.ENOSPC, errno.EDQUOT) or "No space left" in text or "errno = 28," in text

@@ -60,6 +60,7 @@ def gen(
         TimeElapsedColumn(),
         console=err_console,
         transient=True,
+        disable=not err_console.is_terminal,  # in a log or a pipe: no bar, and no blank line where it was
     ) as bar:
         task = bar.add_task("gen", total=total_steps, episodes="", rate="")
 
@@ -194,7 +195,10 @@ def verify(
     from hybridmech.verify import verify as run_checks
 
     with open_dataset(data) as ds:
+        checked = ds.check_data()  # every byte of /data against its CRC-32 (a one-line error if damaged)
         checks = run_checks(ds, episodes=episodes, frames=frames)
+    if checked is not None:
+        console.print(f"checksums: all {checked} (episode, channel) blocks of /data and the metadata match")
     t = Table("check", "worst", "limit", "unit", "", "note", title=f"verify {data}")
     for c in checks:
         mark = "[green]pass[/]" if c.passed and not c.informational else ("info" if c.informational else "[red]FAIL[/]")

@@ -1,0 +1,364 @@
+"""What the learning suites share: cached datasets and training runs, evaluation with per-episode
+detail, the bootstrap over test episodes, the significance rule and plotting.
+
+Caching. Datasets and run folders live in a *work* folder (``$HYBRIDMECH_BENCH_WORK``, else
+``runs/bench-work``), never in the results folder. A dataset is named by a hash of everything that
+makes it (dof, scenario); a run by a hash of its resolved training configuration, its data and the
+source code of ``hybridmech/learn`` — so ``bench all`` trains each (model, seed) once and the
+``disturbance`` and ``physics`` suites reuse the ``ablation`` runs, while any change of code or
+settings trains afresh. Training is deterministic on CPU (fixed seed, one torch thread per
+process), so a cached run and a fresh one give the same weights.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import os
+import time
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass
+from multiprocessing import get_context
+from pathlib import Path
+
+import numpy as np
+
+# the paper's published numbers (seed-paper §V, Figs. 3, 7 and 10); nothing else here is a
+# hard-coded result: every number of ours is measured in the run
+PAPER_FIG3 = {  # end-effector RMSE / MAE in mm on the paper's standard test set
+    "lstm": (3.87, 2.95),
+    "mamba": (2.58, 1.92),
+    "transformer": (2.74, 2.08),
+    "st": (2.18, 1.61),
+    "st-dgcn": (1.78, 1.32),
+    "full": (1.42, 1.06),
+}
+PAPER_FIG7_LATENCY_MS = {"transformer": 28.0, "st": 24.9, "st-dgcn": 22.5, "full": 18.7}  # at 100 input frames
+PAPER_FIG10 = {"transformer": (12e6, 10.3), "st": (15e6, 11.8), "st-dgcn": (19e6, 15.4), "full": (20e6, 18.7)}  # (parameters, ms)
+
+TRAINED = ("linear", "lstm", "mamba", "transformer", "st", "st-dgcn", "full")
+TRIVIAL = ("zero-velocity", "constant-velocity")
+
+
+def work_dir() -> Path:
+    path = Path(os.environ.get("HYBRIDMECH_BENCH_WORK", "runs/bench-work"))
+    path.mkdir(parents=True, exist_ok=True)
+    return path
+
+
+def digest(obj) -> str:
+    return hashlib.sha256(json.dumps(obj, sort_keys=True, default=str).encode()).hexdigest()[:12]
+
+
+def learn_code_hash() -> str:
+    """Hash of the learning code: a cached run is reused only by the code that made it."""
+    root = Path(__file__).resolve().parents[1] / "learn"
+    h = hashlib.sha256()
+    for path in sorted(root.rglob("*.py")):
+        h.update(path.relative_to(root).as_posix().encode())
+        h.update(path.read_bytes())
+    return h.hexdigest()[:12]
+
+
+# ---------------------------------------------------------------------------------------------
+# datasets
+
+
+def dataset(
+    name: str, *, dof: int = 6, episodes: int, duration_s: float, seed: int, configurations: int = 1, variants=(), workers: int | None = None
+) -> Path:
+    """A generated dataset in the work folder, made once per distinct content."""
+    from hybridmech.dataset import open_dataset
+    from hybridmech.errors import UserError
+    from hybridmech.generate import generate
+    from hybridmech.scenario import Structure, load
+
+    variants = tuple(tuple(v) for v in variants) if configurations > 1 else "auto"
+    scenario = load().replace(
+        episodes=episodes, duration_s=duration_s, seed=seed, structure=Structure(configurations=configurations, variants=variants)
+    )
+    from hybridmech import __version__
+
+    key = digest({"dof": dof, "scenario": scenario.to_json(), "version": __version__})
+    path = work_dir() / "data" / f"{name}-{key}.h5"
+    if path.exists():
+        try:
+            with open_dataset(path):
+                return path
+        except UserError:
+            path.unlink()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    generate(dof=dof, model=None, scenario=scenario, out=path, workers=workers or os.cpu_count(), command=f"hybridmech bench (dataset {name})")
+    return path
+
+
+def config_ids(path: Path) -> list[str]:
+    from hybridmech.dataset import open_dataset
+
+    with open_dataset(path) as ds:
+        return [str(ds.file["configs"][str(k)].attrs["config_id"]) for k in range(ds.configs)]
+
+
+# ---------------------------------------------------------------------------------------------
+# training (cached, in a process pool)
+
+
+@dataclass(frozen=True)
+class Budget:
+    """The tuning budget every learned model gets: the recipe's model sizes and optimizer, no
+    hyperparameter search, the same number of epochs × windows per epoch, selection on validation."""
+
+    recipe: str = "cpu-small"
+    epochs: int = 2
+    window_stride: int = 5
+    batch_size: int = 64
+    warmup_steps: int = 10
+    threads: int = 1
+
+    @classmethod
+    def of(cls, settings: dict) -> Budget:
+        known = {f.name for f in dataclasses.fields(cls)}
+        return cls(**{k: v for k, v in settings.get("budget", {}).items() if k in known})
+
+
+def train_config(model: str, seed: int, budget: Budget):
+    from hybridmech.learn.train import load_recipe
+
+    config = load_recipe(budget.recipe, model)
+    return dataclasses.replace(
+        config,
+        seed=seed,
+        epochs=budget.epochs,
+        window_stride=budget.window_stride,
+        batch_size=budget.batch_size,
+        warmup_steps=budget.warmup_steps,
+        threads=budget.threads,
+        device="cpu",
+        workers=0,
+        patience=max(budget.epochs, 1),  # a fixed budget: no early stop (the best epoch is still chosen on validation)
+        max_minutes=0.0,
+        checkpoint_every_s=1e9,
+    )
+
+
+def run_dir(model: str, seed: int, budget: Budget, data: Path) -> Path:
+    config = train_config(model, seed, budget)
+    key = digest({"config": dataclasses.asdict(config), "data": data.name, "code": learn_code_hash()})
+    return work_dir() / "runs" / f"{model}-s{seed}-{key}"
+
+
+def _train_one(task) -> dict:
+    model, seed, budget, data = task
+    import torch
+
+    torch.set_num_threads(budget.threads)
+    from hybridmech.learn.train import train
+
+    run = run_dir(model, seed, budget, data)
+    summary_path = run / "summary.json"
+    if summary_path.exists() and (run / "best.pt").exists():
+        return {**json.loads(summary_path.read_text()), "cached": True}
+    if run.exists():  # an interrupted run: start it again cleanly (training is deterministic)
+        import shutil
+
+        shutil.rmtree(run)
+    started = time.perf_counter()
+    quiet = type("Quiet", (), {"print": staticmethod(lambda *a, **k: None)})()
+    summary = train(train_config(model, seed, budget), [data], run, console=quiet)
+    summary["train_s"] = time.perf_counter() - started
+    summary_path.write_text(json.dumps(summary, indent=2))
+    return {**summary, "cached": False}
+
+
+def pool_map(fn, tasks: list, workers: int) -> list:
+    """``fn`` over ``tasks`` in ``workers`` spawned processes (in order); in-process when workers ≤ 1."""
+    if workers <= 1 or len(tasks) <= 1:
+        return [fn(t) for t in tasks]
+    with ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn")) as pool:
+        return list(pool.map(fn, tasks))
+
+
+def train_all(models: list[str], seeds: list[int], budget: Budget, data: Path, workers: int) -> dict[tuple[str, int], Path]:
+    """Train (or reuse) every (model, seed); parameter-free models once (they have no seed)."""
+    tasks = []
+    for model in models:
+        for seed in [seeds[0]] if model in TRIVIAL else seeds:
+            tasks.append((model, seed, budget, data))
+    tasks.sort(key=lambda t: -COST.get(t[0], 0))  # slow ones first: the pool finishes together
+    summaries = pool_map(_train_one, tasks, workers)
+    runs = {}
+    for (model, seed, *_), summary in zip(tasks, summaries, strict=True):
+        runs[(model, seed)] = Path(summary["run"])
+    for model in models:
+        if model in TRIVIAL:
+            for seed in seeds:
+                runs[(model, seed)] = runs[(model, seeds[0])]
+    return runs
+
+
+COST = {"full": 5, "st-dgcn": 5, "st": 5, "mamba": 3, "transformer": 1, "lstm": 1, "linear": 0}
+
+
+# ---------------------------------------------------------------------------------------------
+# evaluation with per-episode detail
+
+
+@dataclass
+class Detail:
+    metrics: dict  # compute_metrics of hybridmech.learn.evaluate (definitions in its DEFINITIONS)
+    e: np.ndarray  # (N, H) per-frame Euclidean end-effector error, mm
+    joint_e: np.ndarray  # (N, H, J) per-joint anchor-position error, mm
+    episode: np.ndarray  # (N,) episode row in its file
+    config: np.ndarray  # (N,) structural configuration
+    t: np.ndarray  # (N,) last input frame (decimated)
+    ee_pred: np.ndarray  # (N, H, 3) m
+    ee_true: np.ndarray  # (N, H, 3) m
+    q_pred: np.ndarray  # (N, H, J)
+    q_true: np.ndarray
+    q_anchor: np.ndarray  # (N, J) exact q(t) (measured q(t) without physics fields)
+    mask: np.ndarray  # (N, J)
+    joint_names: list[str]
+    rate_hz: float
+
+
+def evaluate_detail(run: Path, data: list[Path], split: str, *, physics: bool = False, window_stride: int = 1) -> Detail:
+    """``hybridmech.learn.evaluate.evaluate_run`` without writing files, keeping per-window errors
+    (for the bootstrap over episodes) and optionally every ``window_stride``-th window only."""
+    import torch
+
+    from hybridmech.learn import checkpoint, evaluate
+    from hybridmech.learn.windows import WindowSpec, WindowStream
+
+    ckpt = checkpoint.load(run)
+    spec = WindowSpec(**ckpt["spec"])
+    layout = evaluate.eval_layout(ckpt, [str(p) for p in data], spec)
+    model = checkpoint.rebuild_model(ckpt)
+    fields = ("kinematics", "physics") if physics else ("kinematics",)
+    stream = WindowStream(layout, spec, split, batch_size=512, shuffle=False, fields=fields, window_stride=window_stride)
+    pred = evaluate.run_model(model, stream, torch.device("cpu"), spec.rate_hz, with_physics=physics)
+    fks = evaluate.config_kinematics(layout)
+    names = list(max(layout.sources, key=lambda s: s.joints).joint_names)
+    names += [f"pad{j}" for j in range(len(names), layout.joints)]
+    metrics, detail = evaluate.compute_metrics(pred, fks, names)
+    rows = np.array([stream.episodes[i][1] for i in pred.meta[:, 2]])
+    anchor = pred.q_anchor if pred.q_anchor is not None else pred.q_last
+    return Detail(
+        metrics,
+        detail["ee_error"],
+        detail["joint_error"],
+        rows,
+        pred.meta[:, 1],
+        pred.meta[:, 3],
+        detail["ee_pred"],
+        pred.ee_true,
+        pred.q_pred,
+        pred.q_true,
+        anchor,
+        pred.mask,
+        names,
+        spec.rate_hz,
+    )
+
+
+# ---------------------------------------------------------------------------------------------
+# statistics
+
+
+def episode_sums(e: np.ndarray, episode: np.ndarray, episodes: np.ndarray | None = None) -> np.ndarray:
+    """Per episode (rows of ``episodes``, default the sorted unique ids): (Σe², Σe, count) over
+    its windows and steps; (E, 3)."""
+    ids = np.unique(episode) if episodes is None else episodes
+    index = np.searchsorted(ids, episode)
+    flat = e.reshape(len(e), -1)
+    out = np.zeros((len(ids), 3))
+    np.add.at(out[:, 0], index, (flat**2).sum(1))
+    np.add.at(out[:, 1], index, flat.sum(1))
+    np.add.at(out[:, 2], index, flat.shape[1])
+    return out
+
+
+def rmse_mae(sums: np.ndarray) -> tuple[float, float]:
+    total = sums.sum(0)
+    return float(np.sqrt(total[0] / total[2])), float(total[1] / total[2])
+
+
+def resamples(n_episodes: int, n_boot: int, seed: int = 0) -> np.ndarray:
+    """(n_boot, n_episodes) episode indices drawn with replacement (one draw shared by every model:
+    a paired bootstrap)."""
+    return np.random.default_rng(seed).integers(0, n_episodes, size=(n_boot, n_episodes))
+
+
+def boot_stats(sums_per_seed: list[np.ndarray], draws: np.ndarray) -> dict:
+    """Seed-mean RMSE and MAE, with their 95 % percentile bootstrap CI over test episodes.
+
+    ``sums_per_seed``: one (E, 3) episode-sum array per seed, episodes in the same order. Each
+    bootstrap draw resamples the episodes and recomputes every seed's RMSE/MAE; the statistic is
+    their mean over seeds."""
+    S = np.stack(sums_per_seed)  # (seeds, E, 3)
+    per_seed = np.array([rmse_mae(s) for s in S])  # (seeds, 2)
+    boot = S[:, draws].sum(2)  # (seeds, B, 3)
+    rmse_b = np.sqrt(boot[..., 0] / boot[..., 2]).mean(0)
+    mae_b = (boot[..., 1] / boot[..., 2]).mean(0)
+    return {
+        "rmse": float(per_seed[:, 0].mean()),
+        "rmse_std": float(per_seed[:, 0].std(ddof=1)) if len(S) > 1 else 0.0,
+        "rmse_ci": [float(np.percentile(rmse_b, 2.5)), float(np.percentile(rmse_b, 97.5))],
+        "mae": float(per_seed[:, 1].mean()),
+        "mae_std": float(per_seed[:, 1].std(ddof=1)) if len(S) > 1 else 0.0,
+        "mae_ci": [float(np.percentile(mae_b, 2.5)), float(np.percentile(mae_b, 97.5))],
+        "per_seed_rmse": per_seed[:, 0].tolist(),
+        "per_seed_mae": per_seed[:, 1].tolist(),
+        "_boot_rmse": rmse_b,
+        "_boot_mae": mae_b,
+    }
+
+
+def bootstrap_ci(
+    values: np.ndarray, weights: np.ndarray | None = None, n_boot: int = 2000, seed: int = 0, level: float = 0.95
+) -> tuple[float, float]:
+    """Percentile CI of a (weighted) mean over independent units (episodes)."""
+    values = np.asarray(values, float)
+    weights = np.ones_like(values) if weights is None else np.asarray(weights, float)
+    draws = resamples(len(values), n_boot, seed)
+    means = (values[draws] * weights[draws]).sum(1) / weights[draws].sum(1)
+    alpha = (1 - level) / 2
+    return float(np.quantile(means, alpha)), float(np.quantile(means, 1 - alpha))
+
+
+def significant_best(estimates: dict[str, float], cis: dict[str, tuple[float, float]]) -> str | None:
+    """The best (lowest) entry, if its 95 % CI excludes the runner-up's estimate; else None.
+
+    This is the table's significance rule: a mark only where the best model's CI lies wholly below
+    the runner-up's value."""
+    if len(estimates) < 2:
+        return None
+    order = sorted(estimates, key=estimates.get)
+    best, runner_up = order[0], order[1]
+    return best if cis[best][1] < estimates[runner_up] else None
+
+
+def fmt_ci(ci) -> str:
+    return f"[{ci[0]:.3f}, {ci[1]:.3f}]"
+
+
+def clean(obj):
+    """JSON-ready copy: drop keys starting with '_' (bootstrap arrays), numpy to lists."""
+    if isinstance(obj, dict):
+        return {k: clean(v) for k, v in obj.items() if not str(k).startswith("_")}
+    if isinstance(obj, list | tuple):
+        return [clean(v) for v in obj]
+    if isinstance(obj, np.ndarray):
+        return obj.tolist()
+    if isinstance(obj, np.floating | np.integer):
+        return obj.item()
+    return obj
+
+
+def pyplot():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt

@@ -1,0 +1,127 @@
+"""``hybridmech train | eval``: train a trajectory predictor on datasets, evaluate it in mm."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated
+
+import typer
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+from rich.table import Table
+
+from hybridmech.cli.common import console, err_console
+from hybridmech.errors import UserError
+
+
+def register(app: typer.Typer) -> None:
+    app.command("train")(train)
+    app.command("eval")(evaluate)
+
+
+def train(
+    data: Annotated[list[Path], typer.Argument(help="Dataset(s) written by hybridmech gen; several files (e.g. dof6 and dof10) train one model.")],
+    model: Annotated[
+        str, typer.Option("--model", help="Model name: zero-velocity, constant-velocity, linear, lstm, mamba, transformer, st, st-dgcn, full.")
+    ] = "full",
+    recipe: Annotated[str, typer.Option("--recipe", help="A recipe of training/ by name (cpu-small, paper) or a TOML path.")] = "cpu-small",
+    track: Annotated[str | None, typer.Option("--track", help="forecast (past only) or commanded (plus the future commands).")] = None,
+    epochs: Annotated[int | None, typer.Option("--epochs", help="Epochs (default: the recipe's).")] = None,
+    device: Annotated[str | None, typer.Option("--device", help="auto, cpu or cuda (default: the recipe's, auto).")] = None,
+    seed: Annotated[int | None, typer.Option("--seed", help="Seed (default: the recipe's, 0).")] = None,
+    horizon: Annotated[int | None, typer.Option("--horizon", help="Predicted frames H (default: the recipe's, 10).")] = None,
+    holdout_config: Annotated[
+        list[int] | None,
+        typer.Option("--holdout-config", help="Keep structural configuration K out of training (evaluate it with --split ood). Repeatable."),
+    ] = None,
+    out: Annotated[Path | None, typer.Option("--out", help="Run folder (default: runs/MODEL).")] = None,
+    resume: Annotated[bool, typer.Option("--resume", help="Continue the run in --out from its last checkpoint.")] = False,
+):
+    """Train a predictor; writes checkpoints, per-epoch metrics and the resolved config to the run folder."""
+    import dataclasses
+
+    from hybridmech.learn.models import check_name
+    from hybridmech.learn.train import load_recipe, resolve_device
+    from hybridmech.learn.train import train as run_training
+
+    check_name(model)
+    config = load_recipe(recipe, model)
+    spec = dataclasses.replace(
+        config.spec,
+        track=track or config.spec.track,
+        horizon=horizon or config.spec.horizon,
+        holdout_configs=list(holdout_config or config.spec.holdout_configs),
+    )
+    config = dataclasses.replace(
+        config, spec=spec, epochs=epochs or config.epochs, device=device or config.device, seed=config.seed if seed is None else seed
+    )
+    resolve_device(config.device)  # fail before reading any data
+    if epochs is not None and epochs < 1:
+        raise UserError("--epochs must be ≥ 1")
+    out = out or Path("runs") / model
+    columns = (
+        TextColumn("[bold]{task.description}[/]"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TextColumn("{task.fields[loss]}"),
+        TextColumn("{task.fields[rate]}"),
+        TimeElapsedColumn(),
+    )
+    with Progress(*columns, console=err_console, transient=True) as bar:
+        summary = run_training(config, data, out, resume=resume, console=console, progress=bar)
+    console.print(
+        f"best validation EE RMSE {summary['best_val_ee_rmse_mm']:.3f} mm at epoch {summary['best_epoch']}; run in {summary['run']} ({summary['minutes']:.1f} min)"
+    )
+
+
+def evaluate(
+    run: Annotated[Path, typer.Argument(help="A run folder (or a checkpoint .pt) written by hybridmech train.")],
+    data: Annotated[
+        list[Path] | None, typer.Option("--data", help="Dataset(s) to evaluate on (default: the ones it was trained on). Repeatable.")
+    ] = None,
+    split: Annotated[str, typer.Option("--split", help="test, val, train, ood (held-out configurations), config:K or all.")] = "test",
+    out: Annotated[Path | None, typer.Option("--out", help="Folder for metrics.json and plots (default: RUN/eval-SPLIT).")] = None,
+    device: Annotated[str, typer.Option("--device", help="auto, cpu or cuda.")] = "cpu",
+):
+    """Metrics in physical units (printed with their definitions), metrics JSON and PNG plots."""
+    from hybridmech.learn.evaluate import DEFINITIONS, evaluate_run
+    from hybridmech.learn.train import resolve_device
+
+    dev = resolve_device(device)
+    m = evaluate_run(run, [str(d) for d in data] if data else None, split, out, str(dev))
+    table = Table(
+        "metric",
+        "value",
+        "definition",
+        title=f"{m['model']} on {split} ({m['windows']:,} windows, H = {m['horizon']} at {m['rate_hz']:g} Hz, {m['track']} track)",
+    )
+    fmt = lambda v: f"{v:,}" if isinstance(v, int) else f"{v:.4g}"  # noqa: E731
+    for key in (
+        "ee_rmse_mm",
+        "ee_mae_mm",
+        "ee_rmse_final_mm",
+        "loop_violation_mm",
+        "loop_violation_max_mm",
+        "loop_violation_true_mm",
+        "smoothness_hf_ratio",
+        "physics_residual",
+        "physics_residual_true",
+        "parameters",
+        "latency_ms",
+    ):
+        if key in m:
+            table.add_row(key, fmt(m[key]), DEFINITIONS[key])
+    table.add_row("ee_rmse_by_step_mm", " ".join(f"{v:.3g}" for v in m["ee_rmse_by_step_mm"]), DEFINITIONS["ee_rmse_by_step_mm"])
+    console.print(table)
+    joints = Table(
+        "joint", "position RMSE [mm]", "position MAE [mm]", "angle RMSE [deg]", "angle MAE [deg]", title="per joint (all windows and horizon steps)"
+    )
+    for name in m["joint_pos_rmse_mm"]:
+        joints.add_row(
+            name,
+            f"{m['joint_pos_rmse_mm'][name]:.3f}",
+            f"{m['joint_pos_mae_mm'][name]:.3f}",
+            f"{m['joint_angle_rmse_deg'][name]:.4f}",
+            f"{m['joint_angle_mae_deg'][name]:.4f}",
+        )
+    console.print(joints)
+    console.print(f"metrics and plots in {m['out']}")

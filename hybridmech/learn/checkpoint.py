@@ -1,0 +1,67 @@
+"""Self-describing checkpoints: a checkpoint alone rebuilds its model, its data layout and its
+normalization. Written atomically (tmp + fsync + os.replace): a kill leaves the old file or the
+new one, never half of one."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import torch
+
+from hybridmech.errors import UserError
+
+FORMAT = "hybridmech.checkpoint"
+VERSION = 1
+
+
+def save(path: Path, payload: dict) -> None:
+    path = Path(path)
+    tmp = path.with_name(path.name + ".tmp")
+    with open(tmp, "wb") as f:
+        torch.save({"format": FORMAT, "version": VERSION, **payload}, f)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+def load(path: Path, map_location="cpu") -> dict:
+    """Load and validate; a one-line UserError for anything that is not a complete checkpoint."""
+    path = Path(path)
+    if path.is_dir():
+        for name in ("best.pt", "last.pt"):
+            if (path / name).is_file():
+                path = path / name
+                break
+        else:
+            raise UserError(f"{path}: no checkpoint (best.pt or last.pt) in this run folder; train it first with hybridmech train")
+    if not path.is_file():
+        raise UserError(f"{path}: no such checkpoint or run folder")
+    try:
+        ckpt = torch.load(path, map_location=map_location, weights_only=True)
+    except Exception as exc:  # torch raises many types for truncated or foreign files
+        reason = str(exc).strip().splitlines()[0][:120] if str(exc).strip() else type(exc).__name__
+        raise UserError(f"{path}: corrupt or unreadable checkpoint ({reason}); use the run's other checkpoint (best.pt/last.pt) or retrain") from None
+    if not isinstance(ckpt, dict) or ckpt.get("format") != FORMAT:
+        raise UserError(f"{path}: not a hybridmech checkpoint")
+    if ckpt.get("version") != VERSION:
+        raise UserError(f"{path}: checkpoint version {ckpt.get('version')}, this hybridmech reads version {VERSION}; retrain with this version")
+    for key in ("model", "state_dict", "spec", "data"):
+        if key not in ckpt:
+            raise UserError(f"{path}: corrupt checkpoint: {key!r} is missing; retrain")
+    ckpt["path"] = str(path)
+    return ckpt
+
+
+def rebuild_model(ckpt: dict):
+    """The model of a checkpoint, with its weights, in eval mode."""
+    from hybridmech.learn.models import build_model
+
+    model = build_model(ckpt["model"]["name"], **ckpt["model"]["args"])
+    try:
+        model.load_state_dict(ckpt["state_dict"])
+    except RuntimeError as exc:
+        raise UserError(
+            f"{ckpt.get('path', 'checkpoint')}: weights do not fit model {ckpt['model']['name']} ({str(exc).splitlines()[0][:120]}); the checkpoint is corrupt"
+        ) from None
+    return model.eval()

@@ -1,0 +1,332 @@
+"""Metrics in physical units (SPEC §5) and the plots a reader of the paper expects.
+
+Every metric is computed on every window of the split (none dropped) and printed next to its
+definition (``DEFINITIONS``). End-effector and joint positions come from forward kinematics of
+the predicted angles with the kinematics of each episode's own structural configuration, against
+the logged (exact) positions.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from hybridmech.errors import UserError
+from hybridmech.learn import checkpoint, physics
+from hybridmech.learn.kinematics import ForwardKinematics
+from hybridmech.learn.windows import Layout, Normalizer, Source, WindowSpec, WindowStream
+
+DEFINITIONS = {
+    "ee_rmse_mm": "end-effector position error e = ‖p̂ − p‖ (Euclidean, per frame); RMSE = sqrt(mean e²) over all windows and horizon steps 1..H",
+    "ee_mae_mm": "mean e over all windows and horizon steps 1..H",
+    "ee_rmse_final_mm": "RMSE of e at the last horizon step k = H only",
+    "ee_rmse_by_step_mm": "RMSE of e at each horizon step k = 1..H (not averaged over 1..k)",
+    "joint_pos_rmse_mm": "per joint: RMSE of the Euclidean error of its anchor position (forward kinematics), all steps",
+    "joint_pos_mae_mm": "per joint: mean Euclidean error of its anchor position, all steps",
+    "joint_angle_rmse_deg": "per joint: RMSE of the joint angle, all steps",
+    "joint_angle_mae_deg": "per joint: mean absolute joint-angle error, all steps",
+    "loop_violation_mm": "mean over loops, windows and steps of the gap ‖s_a − s_b‖ between the two sites closing each loop, at the predicted angles",
+    "loop_violation_max_mm": "largest loop gap at the predicted angles",
+    "loop_violation_true_mm": "the same mean gap at the true angles (the simulator's own, µm level)",
+    "smoothness_hf_ratio": "high-frequency energy of the predicted acceleration (second difference over the horizon, anchored at q(t); spectral bins above 1/4 of the sample rate) divided by that of the true acceleration; 1 = as smooth as the truth",
+    "physics_residual": "L_phy of the predictions (physics.py: mean squared Lagrange residual in normalized position units)",
+    "physics_residual_true": "L_phy of the true future (the finite-difference floor)",
+    "parameters": "trainable parameters",
+    "latency_ms": "median wall time of one prediction at batch 1 (input window to future angles), current torch threads",
+    "windows": "windows evaluated (every window of the split; none dropped)",
+}
+
+
+@dataclass
+class Predictions:
+    q_pred: np.ndarray  # (N, H, J) rad
+    q_true: np.ndarray  # (N, H, J) rad
+    q_last: np.ndarray  # (N, J)
+    q_anchor: np.ndarray | None  # (N, J) exact q(t)
+    mask: np.ndarray  # (N, J)
+    meta: np.ndarray  # (N, 4) file slot, config, episode, t
+    ee_true: np.ndarray | None  # (N, H, 3)
+    anchors_true: np.ndarray | None  # (N, H, J, 3)
+    physics_pred: float = float("nan")
+    physics_true: float = float("nan")
+
+
+@torch.no_grad()
+def run_model(model, stream: WindowStream, device: torch.device, rate_hz: float, with_physics: bool = False) -> Predictions:
+    model.eval()
+    parts: dict[str, list] = {k: [] for k in ("q_pred", "q_true", "q_last", "q_anchor", "mask", "meta", "ee", "anchors")}
+    phy_pred = phy_true = 0.0
+    count = 0
+    for batch in stream:
+        batch = {k: v.to(device) for k, v in batch.items()}
+        q_pred = batch["q_last"].unsqueeze(1) + model(batch)
+        if with_physics and "acc" in batch:
+            n = len(q_pred)
+            phy_pred += physics.physics_loss(q_pred, batch, rate_hz).item() * n
+            phy_true += physics.physics_loss(batch["y"], batch, rate_hz).item() * n
+            count += n
+        parts["q_pred"].append(q_pred.double().cpu().numpy())
+        parts["q_true"].append(batch["y"].double().cpu().numpy())
+        parts["q_last"].append(batch["q_last"].double().cpu().numpy())
+        parts["mask"].append(batch["mask"].cpu().numpy())
+        parts["meta"].append(batch["meta"].cpu().numpy())
+        for key in ("q_anchor", "ee", "anchors"):
+            if key in batch:
+                parts[key].append(batch[key].double().cpu().numpy())
+    if not parts["q_pred"]:
+        raise UserError(f"the {stream.split} split has no windows (episodes shorter than t_in + horizon?)")
+    cat = {k: np.concatenate(v) if v else None for k, v in parts.items()}
+    return Predictions(
+        cat["q_pred"],
+        cat["q_true"],
+        cat["q_last"],
+        cat["q_anchor"],
+        cat["mask"],
+        cat["meta"],
+        cat["ee"],
+        cat["anchors"],
+        phy_pred / max(count, 1) if count else float("nan"),
+        phy_true / max(count, 1) if count else float("nan"),
+    )
+
+
+def config_kinematics(layout: Layout) -> list[ForwardKinematics]:
+    """Float64 forward kinematics of every structural configuration, in the stream's global config order."""
+    import mujoco
+
+    return [ForwardKinematics(mujoco.MjModel.from_xml_string(xml), torch.float64) for src in layout.sources for xml in src.config_mjcf]
+
+
+def kinematics_of(pred: Predictions, fks: list[ForwardKinematics], q: np.ndarray) -> dict[str, np.ndarray]:
+    """FK of angles q (N, H, J) per window's configuration: ee (N, H, 3), anchors (N, H, J, 3), gaps (N, H, L)."""
+    N, H, J = q.shape
+    ee = np.zeros((N, H, 3))
+    anchors = np.zeros((N, H, J, 3))
+    loops = max(len(fk.loop_pairs) for fk in fks)
+    gaps = np.full((N, H, loops), np.nan)
+    for c in np.unique(pred.meta[:, 1]):
+        rows = np.flatnonzero(pred.meta[:, 1] == c)
+        fk = fks[c]
+        qt = torch.from_numpy(q[rows][..., : fk.nq])
+        out = fk(qt)
+        ee[rows] = out["sites"][..., fk.ee_site, :].numpy()
+        anchors[rows, :, : fk.njnt] = out["anchors"].numpy()
+        if fk.loop_pairs:
+            gaps[rows, :, : len(fk.loop_pairs)] = fk.loop_gaps(qt, out).numpy()
+    return {"ee": ee, "anchors": anchors, "gaps": gaps}
+
+
+def ee_error_mm(pred: Predictions, fks) -> np.ndarray:
+    """Per-frame Euclidean end-effector error e (N, H) in mm."""
+    ee = kinematics_of(pred, fks, pred.q_pred)["ee"]
+    return np.linalg.norm(ee - pred.ee_true, axis=-1) * 1e3
+
+
+def _hf_energy(q_seq: np.ndarray) -> np.ndarray:
+    """(N, H+1, J) -> high-frequency energy of the second difference, per window (N,)."""
+    acc = q_seq[:, 2:] - 2 * q_seq[:, 1:-1] + q_seq[:, :-2]  # (N, H-1, J)
+    spectrum = np.abs(np.fft.rfft(acc - acc.mean(1, keepdims=True), axis=1)) ** 2  # (N, F, J)
+    freqs = np.fft.rfftfreq(acc.shape[1])  # cycles per sample, 0..0.5
+    return spectrum[:, freqs > 0.25].sum((1, 2))
+
+
+def compute_metrics(pred: Predictions, fks, joint_names: list[str], model=None, latency_batch=None) -> dict:
+    mask = pred.mask
+    kin = kinematics_of(pred, fks, pred.q_pred)
+    kin_true_gaps = kinematics_of(pred, fks, pred.q_true)["gaps"]
+    e = np.linalg.norm(kin["ee"] - pred.ee_true, axis=-1) * 1e3  # (N, H) mm
+    joint_e = np.linalg.norm(kin["anchors"] - pred.anchors_true, axis=-1) * 1e3  # (N, H, J) mm
+    angle_e = np.rad2deg(np.abs(pred.q_pred - pred.q_true))  # (N, H, J) deg
+    J = len(joint_names)
+    per_joint = lambda a, f: [float(f(a[:, :, j][mask[:, j]])) for j in range(J)]  # noqa: E731
+    rms = lambda a: np.sqrt(np.mean(a**2))  # noqa: E731
+    anchor = pred.q_anchor if pred.q_anchor is not None else pred.q_last
+    hf_pred = _hf_energy(np.concatenate([anchor[:, None], pred.q_pred], 1))
+    hf_true = _hf_energy(np.concatenate([anchor[:, None], pred.q_true], 1))
+    metrics = {
+        "windows": int(len(e)),
+        "ee_rmse_mm": float(rms(e)),
+        "ee_mae_mm": float(e.mean()),
+        "ee_rmse_final_mm": float(rms(e[:, -1])),
+        "ee_rmse_by_step_mm": [float(rms(e[:, k])) for k in range(e.shape[1])],
+        "ee_mae_by_step_mm": [float(e[:, k].mean()) for k in range(e.shape[1])],
+        "joint_pos_rmse_mm": dict(zip(joint_names, per_joint(joint_e, rms), strict=True)),
+        "joint_pos_mae_mm": dict(zip(joint_names, per_joint(joint_e, np.mean), strict=True)),
+        "joint_angle_rmse_deg": dict(zip(joint_names, per_joint(angle_e, rms), strict=True)),
+        "joint_angle_mae_deg": dict(zip(joint_names, per_joint(angle_e, np.mean), strict=True)),
+        "loop_violation_mm": float(np.nanmean(kin["gaps"]) * 1e3) if np.isfinite(kin["gaps"]).any() else 0.0,
+        "loop_violation_max_mm": float(np.nanmax(kin["gaps"]) * 1e3) if np.isfinite(kin["gaps"]).any() else 0.0,
+        "loop_violation_true_mm": float(np.nanmean(kin_true_gaps) * 1e3) if np.isfinite(kin_true_gaps).any() else 0.0,
+        "smoothness_hf_ratio": float(hf_pred.sum() / max(hf_true.sum(), 1e-300)),
+        "physics_residual": pred.physics_pred,
+        "physics_residual_true": pred.physics_true,
+    }
+    if model is not None:
+        from hybridmech.learn.models import count_parameters
+
+        metrics["parameters"] = count_parameters(model)
+        if latency_batch is not None:
+            metrics["latency_ms"] = latency_ms(model, latency_batch)
+    return metrics, {"ee_error": e, "joint_error": joint_e, "ee_pred": kin["ee"]}
+
+
+@torch.no_grad()
+def latency_ms(model, batch: dict, repeats: int = 50) -> float:
+    """Median batch-1 latency of the model's forward pass, in ms."""
+    one = {k: v[:1] for k, v in batch.items()}
+    for _ in range(5):
+        model(one)
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        model(one)
+        times.append(time.perf_counter() - t0)
+    return float(np.median(times) * 1e3)
+
+
+# ---------------------------------------------------------------------------------------------
+# evaluating a run
+
+
+def eval_layout(ckpt: dict, data: list[str] | None, spec: WindowSpec) -> Layout:
+    """The layout of the evaluation files, mapped onto the model's training files; a one-line
+    error when a file's joints differ from every training file's and the model cannot handle it."""
+    trained = ckpt["data"]["files"]
+    normalizers = [Normalizer(**n) for n in ckpt["data"]["normalizers"]]
+    paths = data or [f["path"] for f in trained]
+    sources = [Source.open(p) for p in paths]
+    slots, norms = [], []
+    joint_agnostic = ckpt["model"]["name"] in ("zero-velocity", "constant-velocity")
+    for src in sources:
+        match = [k for k, f in enumerate(trained) if f["joint_names"] == src.joint_names]
+        if match:
+            slots.append(match[0])
+            norms.append(normalizers[match[0]])
+        elif joint_agnostic:  # parameter-free, per joint: any mechanism works (normalization only feeds x)
+            slots.append(0)
+            norms.append(
+                Normalizer.fit(
+                    src,
+                    src.episodes_of("train", spec.holdout_configs)
+                    if len(src.episodes_of("train", spec.holdout_configs))
+                    else src.episodes_of("all", []),
+                    spec,
+                )
+            )
+        else:
+            want = " / ".join(",".join(f["joint_names"]) for f in trained)
+            raise UserError(
+                f"{src.path}: its joints ({','.join(src.joint_names)}) differ from the joints model {ckpt['model']['name']} was trained on ({want}); evaluate on a dataset of the same mechanism or retrain"
+            )
+    joints = (
+        max([len(f["joint_names"]) for f in trained] + [s.joints for s in sources]) if joint_agnostic else max(len(f["joint_names"]) for f in trained)
+    )
+    return Layout(sources, norms, slots, joints)
+
+
+def evaluate_run(
+    run: str | Path, data: list[str] | None = None, split: str = "test", out: Path | None = None, device: str = "cpu", plots: bool = True
+) -> dict:
+    run = Path(run)
+    ckpt = checkpoint.load(run)
+    spec = WindowSpec(**ckpt["spec"])
+    layout = eval_layout(ckpt, data, spec)
+    model = checkpoint.rebuild_model(ckpt).to(device)
+    stream = WindowStream(layout, spec, split, batch_size=512, shuffle=False, fields=("physics", "kinematics"))
+    if stream.windows == 0:
+        raise UserError(f"split {split!r} of {', '.join(s.path for s in layout.sources)} has no windows")
+    pred = run_model(model, stream, torch.device(device), spec.rate_hz, with_physics=True)
+    fks = config_kinematics(layout)
+    first = next(iter(WindowStream(layout, spec, split, batch_size=1, shuffle=False)))
+    metrics, detail = compute_metrics(pred, fks, _joint_names(layout), model, {k: v.to(device) for k, v in first.items()})
+    metrics |= {
+        "model": ckpt["model"]["name"],
+        "split": split,
+        "data": [s.path for s in layout.sources],
+        "checkpoint": ckpt["path"],
+        "track": spec.track,
+        "horizon": spec.horizon,
+        "rate_hz": spec.rate_hz,
+    }
+    out = Path(out) if out else run / f"eval-{split.replace(':', '-')}"
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "metrics.json").write_text(json.dumps({"definitions": DEFINITIONS, **metrics}, indent=2))
+    if plots:
+        write_plots(out, pred, detail, spec, _joint_names(layout), ckpt["model"]["name"])
+    metrics["out"] = str(out)
+    return metrics
+
+
+def _joint_names(layout: Layout) -> list[str]:
+    widest = max(layout.sources, key=lambda s: s.joints)
+    names = list(widest.joint_names)
+    return names + [f"pad{j}" for j in range(len(names), layout.joints)]
+
+
+def write_plots(out: Path, pred: Predictions, detail: dict, spec: WindowSpec, joint_names: list[str], model_name: str) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    e, ee_pred = detail["ee_error"], detail["ee_pred"]
+    # one test episode, predictions tiled every H frames: the trajectory a reader can follow
+    episode = pred.meta[0, 2]
+    rows = np.flatnonzero(pred.meta[:, 2] == episode)
+    rows = rows[np.argsort(pred.meta[rows, 3])][:: spec.horizon]
+    true_path = pred.ee_true[rows].reshape(-1, 3) * 1e3
+    pred_path = ee_pred[rows].reshape(-1, 3) * 1e3
+    t = (pred.meta[rows, 3][:, None] + np.arange(1, spec.horizon + 1)).reshape(-1) / spec.rate_hz
+
+    fig = plt.figure(figsize=(6, 5))
+    ax = fig.add_subplot(projection="3d")
+    ax.plot(*true_path.T, color="tab:blue", label="true")
+    ax.plot(*pred_path.T, "--", color="tab:red", label=f"{model_name} (every {spec.horizon}-step forecast)")
+    ax.scatter(*true_path[0], color="green", label="start")
+    ax.scatter(*true_path[-1], color="black", label="end")
+    ax.set_xlabel("x [mm]"), ax.set_ylabel("y [mm]"), ax.set_zlabel("z [mm]")
+    ax.legend(fontsize=7)
+    ax.set_title(f"end-effector trajectory, test episode {episode}")
+    fig.tight_layout()
+    fig.savefig(out / "ee_trajectory_3d.png", dpi=120)
+    plt.close(fig)
+
+    fig, axes = plt.subplots(3, 1, figsize=(8, 6), sharex=True)
+    for i, axis in enumerate("xyz"):
+        axes[i].plot(t, true_path[:, i], color="tab:blue", label="true")
+        axes[i].plot(t, pred_path[:, i], "--", color="tab:red", label="predicted")
+        axes[i].set_ylabel(f"{axis} [mm]")
+    axes[0].legend(fontsize=8)
+    axes[-1].set_xlabel("time [s]")
+    fig.suptitle("end-effector position: x / y / z time response")
+    fig.tight_layout()
+    fig.savefig(out / "ee_xyz_time.png", dpi=120)
+    plt.close(fig)
+
+    fig, ax = plt.subplots(figsize=(8, 4))
+    joint_e = detail["joint_error"]
+    data = [joint_e[:, :, j][pred.mask[:, j]].ravel() for j in range(len(joint_names)) if pred.mask[:, j].any()]
+    ax.boxplot(data, showfliers=False)
+    ax.set_xticks(range(1, len(data) + 1), [n for j, n in enumerate(joint_names) if pred.mask[:, j].any()], rotation=30)
+    ax.set_ylabel("joint position error [mm]")
+    ax.set_title("per-joint position error (forward kinematics), all windows and steps")
+    fig.tight_layout()
+    fig.savefig(out / "joint_error_box.png", dpi=120)
+    plt.close(fig)
+
+    fig, ax = plt.subplots(figsize=(6, 4))
+    steps = np.arange(1, e.shape[1] + 1)
+    ax.plot(steps * 1e3 / spec.rate_hz, np.sqrt((e**2).mean(0)), "o-", label="RMSE at step k")
+    ax.plot(steps * 1e3 / spec.rate_hz, e.mean(0), "s-", label="MAE at step k")
+    ax.set_xlabel("horizon [ms]")
+    ax.set_ylabel("end-effector error [mm]")
+    ax.set_title("error vs horizon")
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(out / "error_vs_horizon.png", dpi=120)
+    plt.close(fig)

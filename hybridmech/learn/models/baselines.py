@@ -1,0 +1,79 @@
+"""Baselines every table needs (benchmark pitfall 11): they show how hard the task really is."""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+
+class ZeroVelocity(nn.Module):
+    """The future equals the last measured angle (the end effector stays at FK of the last q)."""
+
+    uses_physics_loss = False
+
+    def __init__(self, *, joints: int, t_in: int, horizon: int, rate_hz: float, commanded: bool = False, **_):
+        super().__init__()
+        self.horizon = horizon
+
+    def forward(self, batch: dict[str, torch.Tensor]) -> torch.Tensor:
+        q_last = batch["q_last"]  # (B, J)
+        return q_last.new_zeros(q_last.shape[0], self.horizon, q_last.shape[1])
+
+
+def extrapolate(batch: dict[str, torch.Tensor], steps: torch.Tensor) -> torch.Tensor:
+    """Constant-velocity Δq (B, H, J): the last measured velocity times the time ahead ``steps`` (H,)."""
+    return batch["qd_last"].unsqueeze(1) * steps[None, :, None]
+
+
+def learned_output(batch: dict[str, torch.Tensor], correction: torch.Tensor, steps: torch.Tensor) -> torch.Tensor:
+    """The output of every learned model: constant-velocity extrapolation plus a learned
+    correction (B, H, J) in units of ``dq_scale`` (the training RMS of what extrapolation misses)."""
+    return extrapolate(batch, steps) + correction * batch["dq_scale"].unsqueeze(1)
+
+
+def zero_(layer: nn.Linear) -> nn.Linear:
+    """Zero the output layer, so a learned model starts exactly at constant-velocity extrapolation."""
+    nn.init.zeros_(layer.weight)
+    nn.init.zeros_(layer.bias)
+    return layer
+
+
+def horizon_steps(horizon: int, rate_hz: float) -> torch.Tensor:
+    return torch.arange(1, horizon + 1, dtype=torch.float32) / rate_hz  # (H,) seconds ahead
+
+
+class ConstantVelocity(nn.Module):
+    """Every joint keeps its last measured velocity (the drive's velocity estimate)."""
+
+    uses_physics_loss = False
+
+    def __init__(self, *, joints: int, t_in: int, horizon: int, rate_hz: float, commanded: bool = False, **_):
+        super().__init__()
+        self.register_buffer("steps", horizon_steps(horizon, rate_hz), persistent=False)
+
+    def forward(self, batch):
+        return extrapolate(batch, self.steps)  # (B, H, J)
+
+
+class Linear(nn.Module):
+    """One linear map per joint from its own history to its future (NLinear): the history of each
+    input channel is taken relative to its last value, so the model sees shapes, not offsets."""
+
+    uses_physics_loss = False
+
+    def __init__(self, *, joints: int, t_in: int, horizon: int, rate_hz: float, commanded: bool = False, **_):
+        super().__init__()
+        features = 3 * t_in + (horizon if commanded else 0)
+        self.commanded = commanded
+        self.weight = nn.Parameter(torch.zeros(joints, features, horizon))  # (J, F, H): zero = the constant-velocity start
+        self.bias = nn.Parameter(torch.zeros(joints, horizon))
+        self.register_buffer("steps", horizon_steps(horizon, rate_hz), persistent=False)
+
+    def forward(self, batch):
+        x = batch["x"]  # (B, T, J, 3)
+        x = x - x[:, -1:]  # last-value normalization
+        feats = x.permute(0, 2, 1, 3).flatten(2)  # (B, J, 3T)
+        if self.commanded:
+            feats = torch.cat([feats, batch["cmd"].transpose(1, 2)], -1)  # (B, J, 3T + H)
+        out = torch.einsum("bjf,jfh->bjh", feats, self.weight) + self.bias  # (B, J, H)
+        return learned_output(batch, out.transpose(1, 2), self.steps)

@@ -1,0 +1,460 @@
+"""Windowed training data from hybridmech datasets, read lazily through h5py.
+
+A *window* ends at decimated frame ``t`` of one episode: the model sees the past ``t_in`` frames of
+measured (angle, velocity, torque) per joint, frames ``t - t_in + 1 .. t``, and predicts the exact
+joint angles of frames ``t + 1 .. t + horizon``. On the *commanded* track it also sees the motor
+commands issued over the horizon. Frames are decimated from the 1 kHz log to ``rate_hz`` (every
+``cycle_rate / rate_hz``-th frame, the instants the drives sampled); windows never cross an
+episode, so they never cross a split.
+
+How reading works, and why it stays fast and bounded in memory:
+
+- ``Source`` holds only a path and the file's metadata; every process (DataLoader workers
+  included) opens its own h5py handle on first use (h5py handles must not cross a fork).
+- ``WindowStream`` is an ``IterableDataset`` of whole batches. Each epoch has a *plan*: episodes
+  are shuffled (seeded by ``(seed, epoch)``), taken ``group_episodes`` at a time, and the windows of
+  each group are shuffled and cut into batches (a shuffle buffer of a few episodes, as in
+  tf.data/WebDataset). An episode is read with one contiguous read per channel, decimated and
+  reduced to float32 in numpy, and kept only while its group is in use: memory is bounded by the
+  group size, not by the dataset, and one read serves hundreds of windows.
+- Batch ``b`` of the plan goes to worker ``b % workers`` and DataLoader returns batches in plan
+  order, so the batch sequence does not depend on the number of workers, and ``skip_batches``
+  resumes an epoch in the middle without reading what it skips.
+
+Normalization (``Normalizer``) is fit on the training episodes only, per file (each file is one
+mechanism; mixed-dof training pads J to the largest mechanism and carries a joint mask).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import h5py
+import numpy as np
+import torch
+
+from hybridmech.errors import UserError
+
+MODALITIES = ("q", "qd", "tau")  # the paper's three input modes: angle, velocity, torque
+TRACKS = ("forecast", "commanded")
+MIN_STD = 1e-8  # below this a channel is constant (passive-joint torque): it is centred, not scaled
+
+
+@dataclass
+class WindowSpec:
+    """What one window holds; stored in every checkpoint."""
+
+    t_in: int = 40  # input frames
+    horizon: int = 10  # predicted frames (the paper uses 10, 25, 50)
+    rate_hz: float = 100.0  # training rate (the log is 1 kHz)
+    track: str = "forecast"  # "forecast" | "commanded"
+    holdout_configs: list[int] = field(default_factory=list)  # structural configurations kept out of train/val/test ("ood" split)
+
+    def __post_init__(self):
+        if self.track not in TRACKS:
+            raise UserError(f"unknown track {self.track!r}; choose one of: {', '.join(TRACKS)}")
+        if self.t_in < 2 or self.horizon < 2:
+            raise UserError("t_in and horizon must be at least 2 frames")
+
+
+# ---------------------------------------------------------------------------------------------
+# files
+
+
+@dataclass
+class Source:
+    """One dataset file: its path and what a window needs to know about it (no open handle)."""
+
+    path: str
+    joint_names: list[str]
+    actuated: list[bool]
+    actuator_joints: list[str]
+    cycle_s: float
+    episode_start: np.ndarray
+    episode_length: np.ndarray
+    episode_config: np.ndarray
+    splits: dict[str, np.ndarray]
+    config_mjcf: list[str]
+    fingerprint: str
+
+    @property
+    def joints(self) -> int:
+        return len(self.joint_names)
+
+    @classmethod
+    def open(cls, path: str | Path) -> Source:
+        from hybridmech.dataset import open_dataset
+
+        with open_dataset(path) as ds:
+            ok = ds.episodes.valid
+            return cls(
+                path=str(Path(path).resolve()),
+                joint_names=list(ds.joint_names),
+                actuated=[bool(a) for a in ds.actuated],
+                actuator_joints=json.loads(ds.attrs["actuator_joints"]),
+                cycle_s=float(ds.attrs["cycle_s"]),
+                episode_start=ds.episodes.start.astype(np.int64),
+                episode_length=np.where(ok, ds.episodes.length, 0).astype(np.int64),
+                episode_config=ds.episodes.config.astype(np.int64),
+                splits={name: ds.split(name) & ok for name in ("train", "val", "test")},
+                config_mjcf=[ds.config_mjcf(k) for k in range(ds.configs)],
+                fingerprint=str(ds.attrs.get("fingerprint", "")),
+            )
+
+    def dynamics(self, config: int) -> tuple[float, np.ndarray]:
+        """(timestep, joint damping) of configuration ``config``: what the physics loss needs of the simulator."""
+        key = (self.path, config)
+        if key not in _DYNAMICS:
+            import mujoco
+
+            model = mujoco.MjModel.from_xml_string(self.config_mjcf[config])
+            _DYNAMICS[key] = (float(model.opt.timestep), model.dof_damping.copy())
+        return _DYNAMICS[key]
+
+    def decimation(self, rate_hz: float) -> int:
+        factor = round(1.0 / (self.cycle_s * rate_hz))
+        if factor < 1 or abs(factor * self.cycle_s * rate_hz - 1) > 1e-6:
+            raise UserError(f"{self.path}: a training rate of {rate_hz:g} Hz does not divide the {1 / self.cycle_s:g} Hz log; choose a divisor of it")
+        return factor
+
+    def episodes_of(self, split: str, holdout: list[int]) -> np.ndarray:
+        """Episode rows of a split: train/val/test (minus held-out configurations), ood (the held-out
+        configurations), config:K (every episode of configuration K), all."""
+        held = np.isin(self.episode_config, holdout)
+        valid = self.episode_length > 0
+        if split in ("train", "val", "test"):
+            mask = self.splits[split] & ~held
+        elif split == "ood":
+            mask = held & valid
+        elif split == "all":
+            mask = valid
+        elif split.startswith("config:") and split[7:].isdigit():
+            mask = (self.episode_config == int(split[7:])) & valid
+        else:
+            raise UserError(f"unknown split {split!r}; choose one of: train, val, test, ood (held-out configurations), config:K, all")
+        return np.flatnonzero(mask)
+
+
+_HANDLES: dict[str, tuple[int, h5py.File]] = {}
+_DYNAMICS: dict[tuple[str, int], tuple[float, np.ndarray]] = {}
+
+
+def _handle(path: str) -> h5py.File:
+    """This process's read handle of ``path`` (reopened after a fork)."""
+    pid = os.getpid()
+    cached = _HANDLES.get(path)
+    if cached is None or cached[0] != pid:
+        _HANDLES[path] = (pid, h5py.File(path, "r"))
+    return _HANDLES[path][1]
+
+
+# ---------------------------------------------------------------------------------------------
+# one episode, decimated
+
+
+def read_episode(src: Source, row: int, spec: WindowSpec, fields: set[str]) -> dict[str, np.ndarray]:
+    """Decimated arrays of one episode: ``q, qd, tau, q_exact`` (n, J) always; ``cmd`` (n, J) on the
+    commanded track; with "physics": ``time`` (n,), ``acc`` (n, J) and ``M`` (n, J, J); with
+    "kinematics": ``ee`` (n, 3) and ``anchors`` (n, J, 3)."""
+    f = _handle(src.path)["data"]
+    s, length = int(src.episode_start[row]), int(src.episode_length[row])
+    step = src.decimation(spec.rate_hz)
+    n = (length - 1) // step + 1
+    pick = slice(s, s + (n - 1) * step + 1, step)
+    out = {name: f[name][pick].astype(np.float32) for name in ("q", "qd", "tau", "q_exact")}
+    if spec.track == "commanded":
+        # the mean command over each decimated interval [i, i + 1): what the drives were told to do
+        raw = f["ctrl_cmd"][s : s + length]
+        raw = np.concatenate([raw, np.repeat(raw[-1:], n * step - length, 0)])  # pad the last interval with the last command
+        blocks = raw.reshape(n, step, -1).mean(1)
+        cmd = np.zeros((n, src.joints), np.float32)
+        cmd[:, [src.joint_names.index(name) for name in src.actuator_joints]] = blocks
+        out["cmd"] = cmd
+    if "physics" in fields:
+        from hybridmech.learn.physics import coarse_acceleration
+
+        raw = {name: f[name][s : s + length] for name in ("time", "M", "tau_exact", "qfrc_passive", "qfrc_constraint", "qfrc_bias")}
+        out["time"] = raw["time"][::step][:n].astype(np.float64)
+        timestep, damping = src.dynamics(int(src.episode_config[row]))
+        out["acc"] = coarse_acceleration(raw, step, n, timestep, damping).astype(np.float32)
+        out["damping"] = damping.astype(np.float32)
+        out["M"] = raw["M"][::step][:n].astype(np.float32)
+    if "kinematics" in fields:
+        out["ee"] = f["ee_pos"][pick].astype(np.float32)
+        out["anchors"] = f["joint_pos"][pick].astype(np.float32)
+    return out
+
+
+# ---------------------------------------------------------------------------------------------
+# normalization
+
+
+@dataclass
+class Normalizer:
+    """Per-joint statistics of one file's training episodes (lists, so a checkpoint stays plain)."""
+
+    mean: list[list[float]]  # (3, J) of q, qd, tau
+    std: list[list[float]]  # (3, J); 1 where a channel is constant
+    dq_scale: list[float]  # (J,) RMS of q_exact[t+H] − (q[t] + H·Δt·qd[t]) on train: the output scale of every learned model
+    cmd_mean: list[float]  # (J,)
+    cmd_std: list[float]  # (J,)
+
+    @classmethod
+    def fit(cls, src: Source, rows: np.ndarray, spec: WindowSpec) -> Normalizer:
+        if len(rows) == 0:
+            raise UserError(f"{src.path}: no training episodes (all held out?); generate more episodes or hold out fewer configurations")
+        J, H = src.joints, spec.horizon
+        total = np.zeros((3, J)), np.zeros((3, J))  # sum, sum of squares
+        count, dq2, dq_count = 0, np.zeros(J), 0
+        cmd_sum, cmd_sq = np.zeros(J), np.zeros(J)
+        for row in rows:
+            ep = read_episode(src, int(row), spec, set())
+            x = np.stack([ep[m] for m in MODALITIES]).astype(np.float64)  # (3, n, J)
+            total[0][:] += x.sum(1)
+            total[1][:] += (x**2).sum(1)
+            count += x.shape[1]
+            # what constant-velocity extrapolation misses at the last horizon step: the part the models learn
+            dq = ep["q_exact"][H:].astype(np.float64) - ep["q"][:-H] - ep["qd"][:-H] * (H / spec.rate_hz)
+            dq2 += (dq**2).sum(0)
+            dq_count += len(dq)
+            if "cmd" in ep:
+                cmd_sum += ep["cmd"].sum(0)
+                cmd_sq += (ep["cmd"].astype(np.float64) ** 2).sum(0)
+        mean = total[0] / count
+        std = np.sqrt(np.maximum(total[1] / count - mean**2, 0))
+        std = np.where(std < MIN_STD * (1 + np.abs(mean)), 1.0, std)  # zero-variance guard
+        dq_scale = np.sqrt(dq2 / max(dq_count, 1))
+        dq_scale = np.where(dq_scale < 1e-6, 1e-6, dq_scale)  # a joint that never moves (still finite)
+        cmd_mean = cmd_sum / count
+        cmd_std = np.sqrt(np.maximum(cmd_sq / count - cmd_mean**2, 0))
+        cmd_std = np.where(cmd_std < MIN_STD * (1 + np.abs(cmd_mean)), 1.0, cmd_std)
+        return cls(mean.tolist(), std.tolist(), dq_scale.tolist(), cmd_mean.tolist(), cmd_std.tolist())
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        return {k: np.asarray(v, np.float32) for k, v in asdict(self).items()}
+
+
+# ---------------------------------------------------------------------------------------------
+# batches
+
+
+@dataclass
+class Layout:
+    """How the files map onto the padded joint axis of one model."""
+
+    sources: list[Source]
+    normalizers: list[Normalizer]
+    slots: list[int] | None = None  # model slot (training file) of each source; None: the identity
+    joints_override: int | None = None  # the model's padded J when evaluating on fewer files
+
+    def slot(self, k: int) -> int:
+        return k if self.slots is None else self.slots[k]
+
+    @property
+    def joints(self) -> int:
+        return self.joints_override or max(s.joints for s in self.sources)
+
+
+def collate(
+    episodes: list[dict[str, np.ndarray]], which: np.ndarray, ends: np.ndarray, file_of: list[int], layout: Layout, spec: WindowSpec, meta: np.ndarray
+) -> dict[str, torch.Tensor]:
+    """Gather the windows (episode ``which[i]`` of ``episodes``, ending at ``ends[i]``) into padded
+    tensors. ``meta`` (B, 3) carries (file, global config, global episode) per window."""
+    B, J, T, H = len(which), layout.joints, spec.t_in, spec.horizon
+    past = ends[:, None] + np.arange(-T + 1, 1)  # (B, T)
+    future = ends[:, None] + np.arange(1, H + 1)  # (B, H)
+    x = np.zeros((B, T, J, 3), np.float32)
+    raw_last = np.zeros((B, J, 3), np.float32)
+    q_hist = np.zeros((B, T, J), np.float32)
+    y = np.zeros((B, H, J), np.float32)
+    mask = np.zeros((B, J), bool)
+    dq_scale = np.ones((B, J), np.float32)
+    cmd = np.zeros((B, H, J), np.float32) if spec.track == "commanded" else None
+    physics = "acc" in episodes[0]
+    kinematic = "ee" in episodes[0]
+    if physics:
+        times = np.zeros((B, H + 1), np.float32)
+        acc = np.zeros((B, H - 1, J), np.float32)
+        M = np.tile(np.eye(J, dtype=np.float32), (B, H - 1, 1, 1))
+        q_anchor = np.zeros((B, J), np.float32)
+        damping = np.zeros((B, J), np.float32)
+    if kinematic:
+        ee = np.zeros((B, H, 3), np.float32)
+        anchors = np.zeros((B, H, J, 3), np.float32)
+    for e in np.unique(which):
+        rows = np.flatnonzero(which == e)
+        ep, k = episodes[e], file_of[e]
+        n_j = ep["q"].shape[1]
+        norm = layout.normalizers[k].arrays()
+        p, fu = past[rows], future[rows]
+        hist = np.stack([ep[m][p] for m in MODALITIES], -1)  # (b, T, J_k, 3)
+        x[rows, :, :n_j] = (hist - norm["mean"].T) / norm["std"].T
+        raw_last[rows, :n_j] = hist[:, -1]
+        q_hist[rows, :, :n_j] = hist[..., 0]
+        y[rows, :, :n_j] = ep["q_exact"][fu]
+        mask[rows, :n_j] = True
+        dq_scale[rows, :n_j] = norm["dq_scale"]
+        if cmd is not None:
+            cmd[rows, :, :n_j] = (ep["cmd"][fu - 1] - norm["cmd_mean"]) / norm["cmd_std"]
+        if physics:
+            t0 = ep["time"][ends[rows]]
+            times[rows] = (ep["time"][np.concatenate([ends[rows, None], fu], 1)] - t0[:, None]).astype(np.float32)
+            acc[rows, :, :n_j] = ep["acc"][fu[:, :-1]]
+            M[np.ix_(rows, np.arange(H - 1), np.arange(n_j), np.arange(n_j))] = ep["M"][fu[:, :-1]]
+            q_anchor[rows, :n_j] = ep["q_exact"][ends[rows]]
+            damping[rows, :n_j] = ep["damping"]
+        if kinematic:
+            ee[rows] = ep["ee"][fu]
+            anchors[rows, :, :n_j] = ep["anchors"][fu]
+    batch = {
+        "x": torch.from_numpy(x),  # (B, T, J, 3) normalized angle, velocity, torque
+        "q_hist": torch.from_numpy(q_hist),  # (B, T, J) raw measured angles (for forward kinematics)
+        "q_last": torch.from_numpy(raw_last[..., 0].copy()),  # (B, J) raw measured angle at t
+        "qd_last": torch.from_numpy(raw_last[..., 1].copy()),  # (B, J) raw measured velocity at t
+        "mask": torch.from_numpy(mask),  # (B, J) real (not padded) joints
+        "dq_scale": torch.from_numpy(dq_scale),  # (B, J)
+        "y": torch.from_numpy(y),  # (B, H, J) exact future angles, rad
+        "meta": torch.from_numpy(np.concatenate([meta, ends[:, None]], 1)),  # (B, 4) file, config, episode, t
+    }
+    if cmd is not None:
+        batch["cmd"] = torch.from_numpy(cmd)  # (B, H, J) normalized future commands
+    if physics:
+        batch |= {
+            "times": torch.from_numpy(times),
+            "acc": torch.from_numpy(acc),
+            "M": torch.from_numpy(M),
+            "q_anchor": torch.from_numpy(q_anchor),
+            "damping": torch.from_numpy(damping),
+        }
+    if kinematic:
+        batch |= {"ee": torch.from_numpy(ee), "anchors": torch.from_numpy(anchors)}
+    return batch
+
+
+class WindowStream(torch.utils.data.IterableDataset):
+    """Batches of windows of one split of several files (see the module docstring)."""
+
+    def __init__(
+        self,
+        layout: Layout,
+        spec: WindowSpec,
+        split: str,
+        *,
+        batch_size: int,
+        shuffle: bool,
+        seed: int = 0,
+        group_episodes: int = 8,
+        fields: tuple[str, ...] = (),
+        window_stride: int = 1,
+    ):
+        super().__init__()
+        self.layout, self.spec, self.split = layout, spec, split
+        self.batch_size, self.shuffle, self.seed, self.group_episodes = batch_size, shuffle, seed, group_episodes
+        self.fields, self.window_stride = set(fields), window_stride
+        self.epoch, self.skip_batches = 0, 0
+        # (file, row, windows) of every episode of the split
+        self.episodes: list[tuple[int, int, int]] = []
+        config_offset = 0
+        self.config_offsets = []
+        for k, src in enumerate(layout.sources):
+            self.config_offsets.append(config_offset)
+            config_offset += len(src.config_mjcf)
+            step = src.decimation(spec.rate_hz)
+            for row in src.episodes_of(split, spec.holdout_configs):
+                n = (int(src.episode_length[row]) - 1) // step + 1
+                windows = n - spec.t_in - spec.horizon + 1
+                if windows > 0:
+                    self.episodes.append((k, int(row), windows))
+        self.episode_ids = {(k, r): i for i, (k, r, _) in enumerate(self.episodes)}
+
+    @property
+    def windows(self) -> int:
+        return sum(len(range(self._phase(), w, self.window_stride)) for *_, w in self.episodes)
+
+    def _phase(self) -> int:
+        """First window of each episode this epoch: strided training sees every window over ``stride`` epochs."""
+        return self.epoch % self.window_stride if self.shuffle else 0
+
+    def plan(self) -> list[list[tuple[int, np.ndarray]]]:
+        """This epoch's batches: per batch, a list of (group, window indices within the group).
+        Groups are lists of episode indices; see ``groups``."""
+        groups = self.groups()
+        rng = np.random.default_rng([self.seed, self.epoch])
+        order = []  # (group, local window) in stream order
+        for g, members in enumerate(groups):
+            count = sum(len(range(self._phase(), self.episodes[e][2], self.window_stride)) for e in members)
+            local = rng.permutation(count) if self.shuffle else np.arange(count)
+            order.append(np.stack([np.full(count, g), local], 1))
+        stream = np.concatenate(order) if order else np.zeros((0, 2), int)
+        batches = []
+        for start in range(0, len(stream), self.batch_size):  # the last batch is kept: no window is ever dropped
+            chunk = stream[start : start + self.batch_size]
+            batches.append([(int(g), chunk[chunk[:, 0] == g, 1]) for g in np.unique(chunk[:, 0])])
+        return batches
+
+    def groups(self) -> list[list[int]]:
+        order = np.random.default_rng([self.seed, self.epoch, 1]).permutation(len(self.episodes)) if self.shuffle else np.arange(len(self.episodes))
+        return [order[i : i + self.group_episodes].tolist() for i in range(0, len(order), self.group_episodes)]
+
+    def __len__(self) -> int:
+        return -(-self.windows // self.batch_size)
+
+    def _load_group(self, members: list[int]):
+        episodes, file_of, index = [], [], []
+        for i, e in enumerate(members):
+            k, row, windows = self.episodes[e]
+            episodes.append(read_episode(self.layout.sources[k], row, self.spec, self.fields))
+            file_of.append(k)
+            ends = np.arange(self._phase(), windows, self.window_stride) + self.spec.t_in - 1
+            index.append(np.stack([np.full(len(ends), i), ends], 1))
+        return episodes, file_of, np.concatenate(index), members
+
+    def __iter__(self):
+        info = torch.utils.data.get_worker_info()
+        worker, workers = (info.id, info.num_workers) if info else (0, 1)
+        groups = self.groups()
+        cache: dict[int, tuple] = {}
+        for b, parts in enumerate(self.plan()):
+            if b < self.skip_batches or b % workers != worker:
+                continue
+            pieces = []
+            for g, local in parts:
+                if g not in cache:
+                    if len(cache) >= 2:  # a batch touches at most two consecutive groups
+                        cache.pop(min(cache))
+                    cache[g] = self._load_group(groups[g])
+                episodes, file_of, index, members = cache[g]
+                pieces.append((g, local, index))
+            yield self._collate(pieces, cache)
+
+    def _collate(self, pieces, cache):
+        episodes, file_of, which, ends, meta = [], [], [], [], []
+        for g, local, index in pieces:
+            eps, fof, _, members = cache[g]
+            base = len(episodes)
+            episodes += eps
+            file_of += fof
+            which.append(index[local, 0] + base)
+            ends.append(index[local, 1])
+            for i in index[local, 0]:
+                k, row, _ = self.episodes[members[i]]
+                src = self.layout.sources[k]
+                meta.append((self.layout.slot(k), self.config_offsets[k] + int(src.episode_config[row]), self.episode_ids[(k, row)]))
+        return collate(episodes, np.concatenate(which), np.concatenate(ends), file_of, self.layout, self.spec, np.asarray(meta, np.int64))
+
+
+def loader(stream: WindowStream, workers: int = 0) -> torch.utils.data.DataLoader:
+    """A DataLoader over a stream of whole batches (the stream batches itself)."""
+    return torch.utils.data.DataLoader(stream, batch_size=None, num_workers=workers, persistent_workers=False, prefetch_factor=4 if workers else None)
+
+
+def build_layout(paths: list[str | Path], spec: WindowSpec) -> Layout:
+    """Open the files, fit one normalizer per file on its training episodes."""
+    if not paths:
+        raise UserError("give at least one dataset")
+    sources = [Source.open(p) for p in paths]
+    normalizers = [Normalizer.fit(src, src.episodes_of("train", spec.holdout_configs), spec) for src in sources]
+    return Layout(sources, normalizers)

@@ -1,0 +1,45 @@
+"""The statistics of the suites: episode sums, the bootstrap over test episodes, the significance rule."""
+
+import numpy as np
+import pytest
+
+from hybridmech.bench.common import boot_stats, bootstrap_ci, episode_sums, resamples, rmse_mae, significant_best
+
+
+def test_episode_sums_give_pooled_rmse_and_mae():
+    rng = np.random.default_rng(0)
+    e = rng.random((50, 10))
+    episode = np.repeat(np.arange(5), 10)
+    sums = episode_sums(e, episode)
+    assert sums.shape == (5, 3)
+    rmse, mae = rmse_mae(sums)
+    assert rmse == pytest.approx(np.sqrt((e**2).mean()))
+    assert mae == pytest.approx(e.mean())
+
+
+def test_bootstrap_ci_covers_the_mean_and_shrinks_with_more_episodes():
+    rng = np.random.default_rng(1)
+    few, many = rng.normal(2.0, 1.0, 10), rng.normal(2.0, 1.0, 1000)
+    lo, hi = bootstrap_ci(few, n_boot=2000)
+    assert lo < few.mean() < hi
+    lo2, hi2 = bootstrap_ci(many, n_boot=2000)
+    assert lo2 < 2.0 < hi2
+    assert hi2 - lo2 < (hi - lo) / 3
+    assert bootstrap_ci(few, n_boot=500, seed=4) == bootstrap_ci(few, n_boot=500, seed=4)  # seeded: reproducible
+
+
+def test_boot_stats_resamples_episodes_not_windows():
+    # two episodes, one easy and one hard: the CI over episodes spans both, however many windows each has
+    e_easy, e_hard = np.full((1000, 10), 1.0), np.full((1000, 10), 3.0)
+    sums = episode_sums(np.concatenate([e_easy, e_hard]), np.repeat([0, 1], 1000))
+    stats = boot_stats([sums, sums], resamples(2, 2000))
+    assert stats["rmse_ci"][0] == pytest.approx(1.0) and stats["rmse_ci"][1] == pytest.approx(3.0)
+    assert stats["rmse_std"] == 0.0  # identical seeds
+    assert stats["mae"] == pytest.approx(2.0)
+
+
+def test_significance_mark_only_where_the_ci_excludes_the_runner_up():
+    est = {"a": 1.0, "b": 1.5, "c": 3.0}
+    assert significant_best(est, {"a": (0.8, 1.2), "b": (1.3, 1.7), "c": (2, 4)}) == "a"
+    assert significant_best(est, {"a": (0.8, 1.6), "b": (1.3, 1.7), "c": (2, 4)}) is None  # b inside a's CI
+    assert significant_best({"a": 1.0}, {"a": (0.9, 1.1)}) is None

@@ -1,0 +1,155 @@
+"""hybridmech train / eval end to end on real (small) data: run folder, metrics, plots, the
+Python predictor, resume after kill -9, and the one-line errors."""
+
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+import torch
+
+import hybridmech
+from hybridmech.dataset import open_dataset
+from tests.conftest import assert_one_line_error, run_cli
+
+
+@pytest.fixture(scope="module")
+def run6(data6, tiny_recipe, tmp_path_factory):
+    out = tmp_path_factory.mktemp("runs") / "full"
+    proc = run_cli("train", data6, "--model", "full", "--recipe", tiny_recipe, "--out", out)
+    assert proc.returncode == 0, proc.stderr
+    return out
+
+
+def test_train_writes_a_self_describing_run(run6):
+    for name in ("config.json", "last.pt", "best.pt", "metrics.jsonl", "summary.json"):
+        assert (run6 / name).is_file(), name
+    history = [json.loads(line) for line in (run6 / "metrics.jsonl").read_text().splitlines()]
+    assert [h["epoch"] for h in history] == [1, 2]
+    assert all(np.isfinite(h["val_ee_rmse_mm"]) and h["train_phy"] is not None for h in history)
+    ckpt = torch.load(run6 / "best.pt", weights_only=True)
+    assert ckpt["model"]["name"] == "full" and ckpt["model"]["args"]["t_in"] == 20 and ckpt["data"]["normalizers"]
+
+
+def test_eval_writes_metrics_and_plots(run6):
+    proc = run_cli("eval", run6)
+    assert proc.returncode == 0, proc.stderr
+    assert "ee_rmse_mm" in proc.stdout and "Euclidean" in proc.stdout  # each metric is printed with its definition
+    out = run6 / "eval-test"
+    metrics = json.loads((out / "metrics.json").read_text())
+    for key in (
+        "ee_rmse_mm",
+        "ee_mae_mm",
+        "ee_rmse_by_step_mm",
+        "joint_pos_rmse_mm",
+        "joint_angle_rmse_deg",
+        "loop_violation_mm",
+        "smoothness_hf_ratio",
+        "physics_residual",
+        "parameters",
+        "latency_ms",
+    ):
+        assert key in metrics and key in metrics["definitions"], key
+    assert len(metrics["ee_rmse_by_step_mm"]) == 10 and metrics["ee_mae_mm"] <= metrics["ee_rmse_mm"]
+    assert metrics["physics_residual_true"] < 1e-6 < metrics["physics_residual"]
+    for png in ("ee_trajectory_3d.png", "ee_xyz_time.png", "joint_error_box.png", "error_vs_horizon.png"):
+        assert (out / png).stat().st_size > 5000, png
+
+
+def test_predictor_predicts_from_raw_measurements(run6, data6):
+    predictor = hybridmech.load_predictor(run6)
+    assert predictor.horizon == 10 and predictor.joint_names[0] == "base_yaw"
+    with open_dataset(data6) as ds:
+        row = int(np.flatnonzero(ds.split("test"))[0])
+        ep = ds.episode(row, ["q", "qd", "tau", "q_exact", "ee_pos"])
+    t = 100  # the present, in 100 Hz frames
+    window = {k: ep[k][(t - 19) * 10 : t * 10 + 1 : 10] for k in ("q", "qd", "tau")}
+    future = predictor.predict(window["q"], window["qd"], window["tau"])
+    truth = ep["q_exact"][(t + 1) * 10 : (t + 11) * 10 : 10]
+    assert future.shape == (10, 6)
+    assert np.abs(future - truth).max() < 0.05  # radians: a forecast, not noise
+    ee = predictor.fk(future)
+    assert ee.shape == (10, 3) and np.linalg.norm(ee - ep["ee_pos"][(t + 1) * 10 : (t + 11) * 10 : 10], axis=1).max() < 0.05
+
+
+def _weights(path):
+    return torch.load(path, weights_only=True)["state_dict"]
+
+
+@pytest.mark.slow
+def test_resume_after_kill_gives_the_same_result(data6, tiny_recipe, tmp_path):
+    recipe = tmp_path / "resume.toml"
+    recipe.write_text(tiny_recipe.read_text().replace("epochs = 2", "epochs = 3\ncheckpoint_every_s = 0.0"))
+    args = ["train", data6, "--model", "full", "--recipe", recipe, "--seed", "7"]
+    whole = run_cli(*args, "--out", tmp_path / "whole")
+    assert whole.returncode == 0, whole.stderr
+
+    killed = tmp_path / "killed"
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "hybridmech", *map(str, args), "--out", str(killed)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL
+    )
+    deadline = time.time() + 300
+    caught = False
+    while time.time() < deadline and proc.poll() is None:
+        try:
+            progress = torch.load(killed / "last.pt", weights_only=True)["progress"]
+        except Exception:  # not written yet
+            time.sleep(0.02)
+            continue
+        if progress["epoch"] >= 1 and progress["batch"] > 0:  # in the middle of the second epoch
+            os.kill(proc.pid, signal.SIGKILL)
+            caught = True
+            break
+        time.sleep(0.02)
+    proc.wait()
+    assert caught, "the run finished before it could be killed mid-epoch"
+    resumed = run_cli("train", data6, "--out", killed, "--resume")
+    assert resumed.returncode == 0, resumed.stderr
+    a, b = _weights(tmp_path / "whole" / "last.pt"), _weights(killed / "last.pt")
+    assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+    history = lambda run: [(h["epoch"], h["val_ee_rmse_mm"]) for h in map(json.loads, (run / "metrics.jsonl").read_text().splitlines())]  # noqa: E731
+    assert history(tmp_path / "whole") == history(killed)
+
+
+def test_unknown_model_lists_the_valid_ones(data6):
+    assert_one_line_error(run_cli("train", data6, "--model", "gpt"), "unknown model", "full", "lstm", "constant-velocity")
+
+
+@pytest.mark.skipif(torch.cuda.is_available(), reason="this machine has CUDA")
+def test_cuda_without_cuda(data6, tmp_path):
+    assert_one_line_error(run_cli("train", data6, "--model", "lstm", "--device", "cuda", "--out", tmp_path / "r"), "cuda", "not available")
+
+
+def test_eval_on_other_joints_fails(run6, data10):
+    assert_one_line_error(run_cli("eval", run6, "--data", data10), "joints", "differ")
+
+
+def test_corrupt_checkpoint(run6, tmp_path):
+    broken = tmp_path / "broken"
+    shutil.copytree(run6, broken)
+    data = (broken / "best.pt").read_bytes()
+    (broken / "best.pt").write_bytes(data[: len(data) // 2])
+    assert_one_line_error(run_cli("eval", broken), "corrupt")
+
+
+def test_existing_run_needs_resume(run6, data6, tiny_recipe):
+    assert_one_line_error(run_cli("train", data6, "--model", "full", "--recipe", tiny_recipe, "--out", run6), "already holds a run", "--resume")
+
+
+def test_nan_loss_stops_with_a_clear_message_and_keeps_the_checkpoint(data6, tiny_recipe, tmp_path):
+    recipe = tmp_path / "explode.toml"
+    recipe.write_text(
+        tiny_recipe.read_text()
+        .replace("lr = 2e-3", "lr = 1e30")
+        .replace("warmup_steps = 5", "warmup_steps = 1\ngrad_clip = 0.0\ncheckpoint_every_s = 0.0")
+    )
+    proc = run_cli("train", data6, "--model", "lstm", "--recipe", recipe, "--out", tmp_path / "r")
+    assert_one_line_error(proc, "diverged", "last.pt")
+    assert (tmp_path / "r" / "last.pt").is_file()
+    weights = _weights(tmp_path / "r" / "last.pt")
+    assert all(torch.isfinite(w).all() for w in weights.values())
