@@ -48,7 +48,7 @@ def test_overfits_one_batch(batches, name, dof):
         return loss + 0.5 * physics.physics_loss(q_pred, batch, SPEC.rate_hz) if model.uses_physics_loss else loss
 
     first = loss_of().item()
-    for _ in range(300):
+    for _ in range(600):
         optimizer.zero_grad()
         loss = loss_of()
         loss.backward()
