@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 from typing import Annotated
 
@@ -66,11 +67,13 @@ def train(
         TextColumn("{task.fields[rate]}"),
         TimeElapsedColumn(),
     )
-    with Progress(*columns, console=err_console, transient=True) as bar:
-        summary = run_training(config, data, out, resume=resume, console=console, progress=bar)
-    console.print(
-        f"best validation EE RMSE {summary['best_val_ee_rmse_mm']:.3f} mm at epoch {summary['best_epoch']}; run in {summary['run']} ({summary['minutes']:.1f} min)"
-    )
+    lead = int(os.environ.get("RANK", "0")) == 0  # under torchrun only rank 0 reports
+    with Progress(*columns, console=err_console, transient=True, disable=not lead) as bar:
+        summary = run_training(config, data, out, resume=resume, console=console, progress=bar if lead else None)
+    if lead:
+        console.print(
+            f"best validation EE RMSE {summary['best_val_ee_rmse_mm']:.3f} mm at epoch {summary['best_epoch']}; run in {summary['run']} ({summary['minutes']:.1f} min)"
+        )
 
 
 def evaluate(

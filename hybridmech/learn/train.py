@@ -131,14 +131,21 @@ def train(config: TrainConfig, data: list[str | Path], out: Path, resume: bool =
         data = [f["path"] for f in state["data"]["files"]]
     elif last_path.exists():
         raise UserError(f"{out} already holds a run; pass --resume to continue it, or choose another --out")
+    rank, world = _distributed()
     device = resolve_device(config.device)
+    if world > 1 and device.type == "cuda":
+        device = torch.device("cuda", int(os.environ.get("LOCAL_RANK", 0)))
+    lead = rank == 0  # only rank 0 writes checkpoints, metrics and logs
     if config.threads:
         torch.set_num_threads(config.threads)
     if device.type == "cpu":
         torch.use_deterministic_algorithms(True, warn_only=True)
     torch.manual_seed(config.seed)
     np.random.seed(config.seed)
-    out.mkdir(parents=True, exist_ok=True)
+    if world > 1:
+        torch.distributed.barrier()  # every rank has checked the run folder before rank 0 writes to it
+    if lead:
+        out.mkdir(parents=True, exist_ok=True)
 
     spec = config.spec
     layout = build_layout(data, spec)
@@ -147,6 +154,9 @@ def train(config: TrainConfig, data: list[str | Path], out: Path, resume: bool =
     args = model_arguments(config, layout) if state is None else state["model"]["args"]
     model = build_model(config.model, **args).to(device)
     trainable = count_parameters(model) > 0
+    net = model  # what the step calls: model itself, or its DDP wrapper (same parameters)
+    if world > 1 and trainable:
+        net = torch.nn.parallel.DistributedDataParallel(model, device_ids=[device.index] if device.type == "cuda" else None)
     optimizer = torch.optim.AdamW(model.parameters(), lr=config.lr, weight_decay=config.weight_decay) if trainable else None
     fields_needed = ("physics",) if model.uses_physics_loss else ()
     train_stream = WindowStream(
@@ -195,19 +205,21 @@ def train(config: TrainConfig, data: list[str | Path], out: Path, resume: bool =
             "rng": {"torch": torch.get_rng_state()},
         }
 
-    (out / "config.json").write_text(
-        json.dumps(
-            {
-                "model": config.model,
-                "model_args_resolved": {k: v for k, v in args.items() if k != "mjcf"},
-                "data": [str(d) for d in data],
-                **_config_json(config),
-            },
-            indent=2,
+    if lead:
+        (out / "config.json").write_text(
+            json.dumps(
+                {
+                    "model": config.model,
+                    "model_args_resolved": {k: v for k, v in args.items() if k != "mjcf"},
+                    "data": [str(d) for d in data],
+                    **_config_json(config),
+                },
+                indent=2,
+            )
         )
-    )
-    writer = _tensorboard(out)
-    say = console.print if console is not None else print
+    writer = _tensorboard(out) if lead else None
+    say = (console.print if console is not None else print) if lead else (lambda *a, **k: None)
+    steps_log = open(out / "steps.jsonl", "a") if lead else None  # noqa: SIM115  per-step loss (DDP equivalence), closed below
     say(
         f"{config.model}: {count_parameters(model):,} parameters, {train_stream.windows:,} train / {val_stream.windows:,} val windows, device {device}"
     )
@@ -226,9 +238,12 @@ def train(config: TrainConfig, data: list[str | Path], out: Path, resume: bool =
         )
         for batch in loader(train_stream, config.workers) if trainable else []:
             batch = {k: v.to(device, non_blocking=True) for k, v in batch.items()}
+            global_rows = len(batch["q_last"])
+            if world > 1:  # this rank's share of the global batch: rows rank, rank + world, …
+                batch = {k: v[rank::world] for k, v in batch.items()}
             for group in optimizer.param_groups:
                 group["lr"] = lr_at(progress_state["step"], total_steps, config)
-            q_pred = batch["q_last"].unsqueeze(1) + model(batch)
+            q_pred = batch["q_last"].unsqueeze(1) + net(batch)
             loss_mse = masked_mse(q_pred, batch)
             loss = config.lambda_mse * loss_mse
             loss_phy = physics.physics_loss(q_pred, batch, spec.rate_hz) if model.uses_physics_loss else None
@@ -239,12 +254,19 @@ def train(config: TrainConfig, data: list[str | Path], out: Path, resume: bool =
                     f"training diverged: the loss became {loss.item()} at epoch {epoch + 1}, batch {progress_state['batch'] + 1}; {last_path} keeps the last good state (lower lr in the recipe and retrain, or --resume)"
                 )
             optimizer.zero_grad(set_to_none=True)
-            loss.backward()
+            # DDP averages gradients over ranks; weighting by this rank's share of the rows makes
+            # that average the gradient of the global batch's mean loss, as on one process
+            (loss * (len(q_pred) * world / global_rows)).backward()
             if config.grad_clip:
                 torch.nn.utils.clip_grad_norm_(model.parameters(), config.grad_clip)
             optimizer.step()
             progress_state["step"] += 1
             progress_state["batch"] += 1
+            step_loss = loss.detach() * (len(q_pred) / global_rows)
+            if world > 1:
+                torch.distributed.all_reduce(step_loss)
+            if steps_log is not None:
+                steps_log.write(json.dumps({"step": progress_state["step"], "loss": step_loss.item()}) + "\n")
             n = len(q_pred)
             seen, batches = seen + n, batches + 1
             loss_sum += loss.item() * n
@@ -252,9 +274,9 @@ def train(config: TrainConfig, data: list[str | Path], out: Path, resume: bool =
             if task is not None:
                 rate = seen / max(time.perf_counter() - epoch_start, 1e-9)
                 progress.update(task, advance=1, loss=f"loss {loss_sum / seen:.4g}", rate=f"{rate:,.0f} samples/s")
-            if config.max_minutes and time.perf_counter() - started > 60 * config.max_minutes:
+            if _agree(config.max_minutes and time.perf_counter() - started > 60 * config.max_minutes, world):
                 break  # the time budget ends the run mid-epoch: validate what we have and stop
-            if time.perf_counter() - last_save > config.checkpoint_every_s:
+            if lead and time.perf_counter() - last_save > config.checkpoint_every_s:
                 progress_state["elapsed_s"] = time.perf_counter() - started
                 checkpoint.save(last_path, payload())
                 last_save = time.perf_counter()
@@ -290,11 +312,13 @@ def train(config: TrainConfig, data: list[str | Path], out: Path, resume: bool =
         over_budget = bool(config.max_minutes) and progress_state["elapsed_s"] > 60 * config.max_minutes
         if stop or over_budget:
             progress_state["stopped"] = "early stopping on validation" if stop else f"time budget of {config.max_minutes:g} min"
-        if improved:  # best before last: a kill between the two redoes this epoch from the previous last.pt
-            checkpoint.save(best_path, payload())
-        checkpoint.save(last_path, payload())
+        over_budget = _agree(over_budget, world)
+        if lead:
+            if improved:  # best before last: a kill between the two redoes this epoch from the previous last.pt
+                checkpoint.save(best_path, payload())
+            checkpoint.save(last_path, payload())
+            _write_jsonl(out / "metrics.jsonl", progress_state["history"])
         last_save = time.perf_counter()
-        _write_jsonl(out / "metrics.jsonl", progress_state["history"])
         if writer is not None:
             for key, value in record.items():
                 if isinstance(value, int | float) and key != "epoch":
@@ -308,6 +332,8 @@ def train(config: TrainConfig, data: list[str | Path], out: Path, resume: bool =
             break
     if writer is not None:
         writer.close()
+    if steps_log is not None:
+        steps_log.close()
     summary = {
         "run": str(out),
         "model": config.model,
@@ -317,8 +343,31 @@ def train(config: TrainConfig, data: list[str | Path], out: Path, resume: bool =
         "epochs": progress_state["epoch"],
         "minutes": progress_state["elapsed_s"] / 60,
     }
-    (out / "summary.json").write_text(json.dumps(summary, indent=2))
+    if lead:
+        (out / "summary.json").write_text(json.dumps(summary, indent=2))
+    if world > 1:
+        torch.distributed.barrier()
+        torch.distributed.destroy_process_group()
     return summary
+
+
+def _distributed() -> tuple[int, int]:
+    """(rank, world size) under torchrun; starts the process group (gloo on CPU, NCCL on CUDA)."""
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    if world <= 1:
+        return 0, 1
+    if not torch.distributed.is_initialized():
+        torch.distributed.init_process_group("nccl" if torch.cuda.is_available() else "gloo")
+    return torch.distributed.get_rank(), world
+
+
+def _agree(flag: bool, world: int) -> bool:
+    """Rank 0's decision on every rank (time budgets differ by a few ms between processes)."""
+    if world <= 1:
+        return bool(flag)
+    value = torch.tensor([1.0 if flag else 0.0])
+    torch.distributed.broadcast(value, 0)
+    return bool(value.item())
 
 
 def _config_json(config: TrainConfig) -> dict:
