@@ -142,11 +142,6 @@ def train(config: TrainConfig, data: list[str | Path], out: Path, resume: bool =
         torch.use_deterministic_algorithms(True, warn_only=True)
     torch.manual_seed(config.seed)
     np.random.seed(config.seed)
-    if world > 1:
-        torch.distributed.barrier()  # every rank has checked the run folder before rank 0 writes to it
-    if lead:
-        out.mkdir(parents=True, exist_ok=True)
-
     spec = config.spec
     layout = build_layout(data, spec)
     if state is not None:  # the statistics this run was started with (identical unless the data changed)
@@ -205,7 +200,11 @@ def train(config: TrainConfig, data: list[str | Path], out: Path, resume: bool =
             "rng": {"torch": torch.get_rng_state()},
         }
 
+    # the run folder appears only once the data has been read and found usable
+    if world > 1:
+        torch.distributed.barrier()  # every rank has checked the run folder before rank 0 writes to it
     if lead:
+        out.mkdir(parents=True, exist_ok=True)
         (out / "config.json").write_text(
             json.dumps(
                 {
@@ -250,8 +249,9 @@ def train(config: TrainConfig, data: list[str | Path], out: Path, resume: bool =
             if loss_phy is not None:
                 loss = loss + config.lambda_phy * loss_phy
             if not torch.isfinite(loss):
+                kept = f"{last_path} keeps the last good state" if last_path.exists() else "no checkpoint was written yet"
                 raise UserError(
-                    f"training diverged: the loss became {loss.item()} at epoch {epoch + 1}, batch {progress_state['batch'] + 1}; {last_path} keeps the last good state (lower lr in the recipe and retrain, or --resume)"
+                    f"training diverged: the loss became {loss.item()} at epoch {epoch + 1}, batch {progress_state['batch'] + 1}; {kept} (lower lr in the recipe and retrain, or --resume)"
                 )
             optimizer.zero_grad(set_to_none=True)
             # DDP averages gradients over ranks; weighting by this rank's share of the rows makes

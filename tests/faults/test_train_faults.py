@@ -164,11 +164,10 @@ def test_nan_in_the_data_stops_training_with_one_line(data, tmp_path):
     assert_clean_failure(run(["verify", "nan.h5"], data), "nan.h5", "/data/q", "checksum")
     proc = run(["train", "nan.h5", "--model", "lstm", "--recipe", "tiny.toml", "--out", "nan-run"], data, timeout=300)
     line = assert_clean_failure(proc, "diverged", "epoch 1, batch 1")
-    if "keeps the last good state" in line and not (data / "nan-run" / "last.pt").exists():
-        pytest.xfail(f"learn/train.py names a checkpoint that was never written: {line}")
+    if not (data / "nan-run" / "last.pt").exists():  # never name a checkpoint that does not exist
+        assert "keeps the last good state" not in line and "no checkpoint was written yet" in line, line
 
 
-@pytest.mark.xfail(strict=True, reason="learn/train.py creates the run folder before it has read the data (reported)")
 def test_train_on_a_corrupt_dataset_writes_nothing(data, tmp_path):
     bad = tmp_path / "bad.h5"
     bad.write_bytes((data / "d.h5").read_bytes()[:4096])
