@@ -70,12 +70,29 @@ def time_forward(model, batch, runs: int, warmup: int, device: str = "cpu") -> d
 
 
 def macs(model, batch) -> float:
+    """Multiply-accumulates of one forward pass: FlopCounterMode FLOPs / 2, in training mode (the
+    fused inference kernels of nn.MultiheadAttention / nn.TransformerEncoderLayer are invisible to
+    the counter; dropout adds no products), plus nn.LSTM counted analytically (a fused op the
+    counter has no formula for): 4·h·(in + h) per step, layer and sample."""
     import torch
+    from torch import nn
     from torch.utils.flop_counter import FlopCounterMode
 
-    with torch.no_grad(), FlopCounterMode(display=False) as counter:
-        model(batch)
-    return counter.get_total_flops() / 2
+    was_training = model.training
+    model.train()
+    try:
+        with torch.no_grad(), FlopCounterMode(display=False) as counter:
+            model(batch)
+    finally:
+        model.train(was_training)
+    total = counter.get_total_flops() / 2
+    B, T = batch["x"].shape[:2]
+    for module in model.modules():
+        if isinstance(module, nn.LSTM):
+            for layer in range(module.num_layers):
+                width = module.input_size if layer == 0 else module.hidden_size
+                total += B * T * 4 * module.hidden_size * (width + module.hidden_size)
+    return total
 
 
 def run(settings: dict, *, out: Path, quick: bool) -> Result:
@@ -107,7 +124,7 @@ def run(settings: dict, *, out: Path, quick: bool) -> Result:
             for recipe in ("cpu-small", "paper"):
                 for L in settings["complexity_lengths"]:
                     model, batch, params = _setup(m, recipe, L, data)
-                    row[f"{recipe} params"] = f"{params:,}"
+                    row[f"{recipe} params T={L}"] = f"{params:,}"  # time embeddings and heads grow with T_in
                     row[f"{recipe} MACs T={L}"] = f"{macs(model, batch) / 1e6:,.2f} M"
             paper = PAPER_FIG10.get(m)
             row["paper params / latency (Fig. 10)"] = f"{paper[0] / 1e6:.0f} M / {paper[1]} ms" if paper else "—"
@@ -132,8 +149,9 @@ def run(settings: dict, *, out: Path, quick: bool) -> Result:
     )
     caption_paper = f"Batch-1 latency, paper sizes (≈20M parameters for full): median / p95 of {settings.get('paper_runs', runs)} passes after {warmup} warm-up passes."
     caption_cx = (
-        "Complexity (Fig. 10): trainable parameters and multiply-accumulates of one batch-1 forward pass (FlopCounterMode FLOPs / 2: matrix products, "
-        "convolutions and attention; elementwise work uncounted), at the cpu-small and paper recipes' sizes."
+        "Complexity (Fig. 10): trainable parameters and multiply-accumulates of one batch-1 forward pass at input lengths T (FlopCounterMode FLOPs / 2 in "
+        "training mode, so fused attention kernels are counted: matrix products, convolutions and attention; nn.LSTM counted analytically; elementwise work "
+        "and the Mamba scan's elementwise recurrence uncounted), at the cpu-small and paper recipes' sizes (the recipes train at T = 40)."
     )
     tables = {caption_small: small_rows}
     if paper_rows:
