@@ -76,13 +76,25 @@ def main() -> None:
         _fail(exc.format_message() + (f" (see {ctx.command_path} --help)" if ctx is not None else ""), exc.exit_code)
     except (KeyboardInterrupt, Abort):
         _fail(_interrupted(), 130)
-    except OSError as exc:
-        if debug or not _no_space(exc):
+    except Exception as exc:
+        if _caused_by_interrupt(exc):  # a library that turned Ctrl-C into an error of its own
+            _fail(_interrupted(), 130)
+        if debug or not (isinstance(exc, OSError) and _no_space(exc)):
             raise
         _fail(f"no space left on device{f' writing {exc.filename}' if exc.filename else ''}; free some space and rerun the same command", 2)
     if code == 130:  # typer turns Ctrl-C (KeyboardInterrupt) into exit code 130
         _fail(_interrupted(), 130)
     sys.exit(code if isinstance(code, int) else 0)
+
+
+def _caused_by_interrupt(exc: BaseException) -> bool:
+    seen = set()
+    while exc is not None and id(exc) not in seen:
+        if isinstance(exc, KeyboardInterrupt):
+            return True
+        seen.add(id(exc))
+        exc = exc.__cause__ or exc.__context__
+    return False
 
 
 def _interrupted() -> str:

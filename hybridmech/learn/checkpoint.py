@@ -4,7 +4,10 @@ new one, never half of one."""
 
 from __future__ import annotations
 
+import contextlib
 import os
+import signal
+import threading
 from pathlib import Path
 
 import torch
@@ -18,11 +21,34 @@ VERSION = 1
 def save(path: Path, payload: dict) -> None:
     path = Path(path)
     tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "wb") as f:
-        torch.save({"format": FORMAT, "version": VERSION, **payload}, f)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
+    with _ctrl_c_after():
+        with open(tmp, "wb") as f:
+            torch.save({"format": FORMAT, "version": VERSION, **payload}, f)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+
+
+@contextlib.contextmanager
+def _ctrl_c_after():
+    """Hold a Ctrl-C that arrives inside the block until the block is done.
+
+    Interrupted mid-record, torch's zip writer raises a second error on its way out
+    ("unexpected pos …") that hides the KeyboardInterrupt; the user would see a traceback instead
+    of "interrupted; add --resume". A save takes milliseconds, so finishing it first costs
+    nothing. Only the main thread can own signal handlers; elsewhere the block runs as is.
+    """
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    held: list[int] = []
+    previous = signal.signal(signal.SIGINT, lambda signum, frame: held.append(signum))
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, previous)
+    if held and callable(previous):
+        previous(signal.SIGINT, None)  # Python's default handler raises KeyboardInterrupt
 
 
 def load(path: Path, map_location="cpu") -> dict:

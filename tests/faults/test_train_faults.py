@@ -175,3 +175,24 @@ def test_train_on_a_corrupt_dataset_writes_nothing(data, tmp_path):
     proc = run(["train", bad, "--model", "lstm", "--recipe", data / "tiny.toml", "--out", tmp_path / "r"], tmp_path, timeout=300)
     assert_clean_failure(proc, "bad.h5", "truncated")
     assert snapshot(tmp_path) == before
+
+
+class _CtrlCWhilePickled:
+    """Sends this process SIGINT from inside torch.save: a Ctrl-C in the middle of a record."""
+
+    def __reduce__(self):
+        os.kill(os.getpid(), signal.SIGINT)
+        return (int, (7,))
+
+
+def test_ctrl_c_inside_a_checkpoint_save_lands_after_the_file_is_complete(tmp_path):
+    from hybridmech.learn import checkpoint
+
+    path = tmp_path / "last.pt"
+    checkpoint.save(path, {"step": 1})
+    with pytest.raises(KeyboardInterrupt):
+        checkpoint.save(path, {"step": 2, "weights": torch.zeros(4096), "probe": _CtrlCWhilePickled()})
+    saved = torch.load(path, weights_only=False)  # the new file, whole: the interrupt came after it
+    assert saved["step"] == 2 and saved["probe"] == 7 and saved["weights"].shape == (4096,)
+    assert not (tmp_path / "last.pt.tmp").exists()
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
