@@ -187,15 +187,19 @@ class RawWriter:
 
     def episode(self, slot: int, channels: dict[str, np.ndarray]) -> dict[str, int]:
         """Write one episode's channels into row ``slot``; returns each channel's CRC-32."""
+        return self.frames(slot, 0, channels, {})
+
+    def frames(self, slot: int, start: int, channels: dict[str, np.ndarray], crcs: dict[str, int]) -> dict[str, int]:
+        """Write frames [start, start + B) of row ``slot``, B the channels' length; ``crcs``
+        (each channel's CRC-32 of the frames before ``start``) is carried on and returned."""
         K = self.layout.frames_per_episode
-        crcs = {}
         for name, value in channels.items():
-            crcs[name] = 0  # zlib.crc32(b"")
-            if not self.layout.frame_bytes[name]:  # e.g. loop_gap of a mechanism without loops
-                continue
-            value = np.ascontiguousarray(value, dtype=self.layout.dtypes[name])
-            crcs[name] = zlib.crc32(memoryview(value).cast("B"))
-            self._pwrite(value, self.layout.offsets[f"data/{name}"] + slot * K * self.layout.frame_bytes[name])
+            crc = crcs.get(name, 0)  # zlib.crc32(b"")
+            if self.layout.frame_bytes[name]:  # e.g. loop_gap of a mechanism without loops has none
+                value = np.ascontiguousarray(value, dtype=self.layout.dtypes[name])
+                crc = zlib.crc32(memoryview(value).cast("B"), crc)
+                self._pwrite(value, self.layout.offsets[f"data/{name}"] + (slot * K + start) * self.layout.frame_bytes[name])
+            crcs[name] = crc
         return crcs
 
     def array(self, key: str, value: np.ndarray) -> None:

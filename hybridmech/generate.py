@@ -35,7 +35,7 @@ from hybridmech.errors import UserError
 from hybridmech.mechanism import Mechanism, build
 from hybridmech.scenario import Scenario
 from hybridmech.schema import CHANNELS, frame_shape
-from hybridmech.simulate import STATS_CHANNELS, EpisodeTask, merge_stats, simulate_chunk, tasks_for
+from hybridmech.simulate import STATS_CHANNELS, EpisodeTask, chunk_memory, merge_stats, simulate_chunk, tasks_for
 
 
 @dataclass
@@ -78,16 +78,14 @@ def variants(base: Mechanism, scenario: Scenario) -> list[tuple[str, ...]]:
     return pool[:wanted]
 
 
-CHUNK_MEMORY = 2 << 30  # bytes of logs one worker holds for a chunk
+CHUNK_MEMORY = 2 << 30  # bytes one worker holds for a chunk (simulate.chunk_memory)
 
 
 def chunk_size(scenario: Scenario, mech: Mechanism) -> int:
-    """Episodes per chunk: the scenario's ``chunk_episodes``, fewer when their logs would not fit
-    in CHUNK_MEMORY. It depends on the scenario and the mechanism only (never on the workers),
+    """Episodes per chunk: the scenario's ``chunk_episodes``, fewer when they would not fit in
+    CHUNK_MEMORY. It depends on the scenario and the mechanism only (never on the workers),
     so the arrays stay the same whatever runs them."""
-    J, A = mech.model.njnt, len(mech.actuated_dofs)
-    frame_bytes = 8 * (4 + J * (11 + J + 3) + 3 * A + 16 + len(mech.loops))  # the logged channels, roughly
-    return max(1, min(scenario.chunk_episodes, CHUNK_MEMORY // max(1, frame_bytes * scenario.cycles)))
+    return max(1, min(scenario.chunk_episodes, CHUNK_MEMORY // max(1, chunk_memory(1, scenario.cycles, mech))))
 
 
 def configurations(dof, model, scenario: Scenario) -> list[Mechanism]:
@@ -175,10 +173,10 @@ def _progress(counter):
 def _run_chunk(number: int, tasks: list[EpisodeTask]) -> tuple[int, list[dict]]:
     w = _WORKER
     writer = dataset.RawWriter(w["partial"], w["layout"])
-    crcs = {}
+    crcs: dict[int, dict[str, int]] = {}
 
-    def write(pos, channels):
-        crcs[pos] = writer.episode(tasks[pos].index, channels)
+    def write(pos, start, channels):
+        writer.frames(tasks[pos].index, start, channels, crcs.setdefault(pos, {}))
 
     try:
         # No fsync here: bytes handed to the kernel survive the process being killed; only the
@@ -389,7 +387,7 @@ def _check_size(out: Path, scenario: Scenario, mech: Mechanism, workers: int | N
             )
     available = _available_memory()
     episodes = min(chunk_size(scenario, mech), scenario.episodes)
-    per_chunk = episodes * K * frame * 2  # the chunk's logs plus scratch
+    per_chunk = chunk_memory(episodes, K, mech)
     parallel = max(1, min(workers or os.cpu_count() or 1, -(-scenario.episodes // episodes)))
     if available and per_chunk * parallel > available:
         raise UserError(

@@ -34,9 +34,10 @@ def _smoothstep(t: np.ndarray, ramp: float):
 def _sinusoids(t, amplitude, omega, phase):
     """Sum over the last axis of a·sin(ωt + φ) and its two derivatives; shapes (K, na)."""
     arg = omega[None] * t[:, None, None] + phase[None]
-    f = (amplitude[None] * np.sin(arg)).sum(-1)
+    sin = np.sin(arg)
+    f = (amplitude[None] * sin).sum(-1)
     df = (amplitude[None] * omega[None] * np.cos(arg)).sum(-1)
-    ddf = (-amplitude[None] * omega[None] ** 2 * np.sin(arg)).sum(-1)
+    ddf = (-amplitude[None] * omega[None] ** 2 * sin).sum(-1)
     return f, df, ddf
 
 

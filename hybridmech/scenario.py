@@ -85,7 +85,8 @@ class Scenario:
         return json.dumps(dataclasses.asdict(self), sort_keys=True)
 
     def replace(self, **changes) -> Scenario:
-        return dataclasses.replace(self, **{k: v for k, v in changes.items() if v is not None})
+        """A copy with ``changes`` (None leaves a field as it is), checked like a loaded file."""
+        return validate(dataclasses.replace(self, **{k: v for k, v in changes.items() if v is not None}))
 
 
 _SECTIONS = {"structure": Structure, "motion": Motion, "controller": Controller, "fieldbus": Fieldbus, "checks": Checks}

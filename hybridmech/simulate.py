@@ -112,12 +112,15 @@ class _Kinematics:
             else:
                 ends = ((-1, a, m.eq_data[e, 0:3].copy()), (-1, b, m.eq_data[e, 3:6].copy()))
             self.points.append(ends)
-        self.ancestors = ancestors
+        # the loop Jacobian of each end is ±(Σ over the joints above it): first end +, second −
+        self.end_signs = np.array(
+            [sign * ancestors[body] for ends in self.points for sign, (_, body, _) in zip((1.0, -1.0), ends, strict=True)]
+        ).reshape(-1, m.njnt)
 
     def dense_inertia(self, m_sparse: np.ndarray) -> np.ndarray:
         """(n, nv, nv) from MuJoCo's sparse M rows (n, nM)."""
         padded = np.concatenate([m_sparse, np.zeros((len(m_sparse), 1))], axis=1)
-        return padded[:, self.m_index]
+        return np.take(padded, self.m_index, axis=1)  # take, not fancy indexing: 4x faster
 
     def loop_points(self, site_xpos, xpos, xmat) -> list[tuple[np.ndarray, np.ndarray]]:
         out = []
@@ -134,22 +137,19 @@ class _Kinematics:
     def basis(self, site_xpos, xpos, xmat, xaxis, xanchor) -> np.ndarray:
         """(n, nv, na) null-space basis N at the sampled state."""
         n = len(xaxis)
-        rows = []
-        for (pa, pb), ends in zip(self.loop_points(site_xpos, xpos, xmat), self.points, strict=True):
-            jac = np.zeros((n, 3, self.nv))
-            for sign, p, (_, body, _) in ((1.0, pa, ends[0]), (-1.0, pb, ends[1])):
-                cols = np.flatnonzero(self.ancestors[body])
-                axis, anchor = xaxis[:, cols], xanchor[:, cols]
-                lever = np.where(self.is_hinge[cols][None, :, None], np.cross(axis, p[:, None, :] - anchor), axis)
-                jac[:, :, cols] += sign * lever.transpose(0, 2, 1)
-            rows.append(jac)
         basis = np.zeros((n, self.nv, len(self.act)))
         basis[:, self.act, np.arange(len(self.act))] = 1.0
-        if rows and len(self.passive):
-            jac = np.concatenate(rows, axis=1)
-            jp, ja = jac[:, :, self.passive], jac[:, :, self.act]
-            jpt = jp.transpose(0, 2, 1)
-            basis[:, self.passive] = -np.linalg.solve(jpt @ jp, jpt @ ja)
+        if not self.points or not len(self.passive):
+            return basis
+        ends = np.stack([p for pair in self.loop_points(site_xpos, xpos, xmat) for p in pair], axis=1)  # (n, 2·loops, 3)
+        d = ends[:, :, None, :] - xanchor[:, None]  # (n, ends, joints, 3)
+        a = np.broadcast_to(xaxis[:, None], d.shape)
+        lever = np.where(self.is_hinge[:, None], a[..., [1, 2, 0]] * d[..., [2, 0, 1]] - a[..., [2, 0, 1]] * d[..., [1, 2, 0]], a)
+        lever *= self.end_signs[None, :, :, None]  # +1 / −1 on the joints above each end, 0 elsewhere
+        jac = (lever[:, 0::2] + lever[:, 1::2]).transpose(0, 1, 3, 2).reshape(n, -1, self.nv)  # (n, 3·loops, nv)
+        jp, ja = jac[:, :, self.passive], jac[:, :, self.act]
+        jpt = jp.transpose(0, 2, 1)
+        basis[:, self.passive] = -np.linalg.solve(jpt @ jp, jpt @ ja)
         return basis
 
 
@@ -177,15 +177,45 @@ def _buffer(name: str, shape: tuple[int, ...]) -> np.ndarray:
     return pooled[:size].reshape(shape)
 
 
+BLOCK_CYCLES = 250  # cycles logged between two hand-offs to ``write``: memory no longer grows with the episode
+
+
+def chunk_memory(episodes: int, cycles: int, mech: Mechanism) -> int:
+    """Bytes a chunk of ``episodes`` × ``cycles`` holds: its inputs drawn up front (timing,
+    references, drops, noise: ~33 bytes per actuator and cycle) plus three blocks' worth of logs
+    (raw, channels, scratch)."""
+    from hybridmech.schema import CHANNELS, frame_shape
+
+    sizes = {"joints": mech.model.njnt, "actuators": len(mech.actuated_dofs), "loops": len(mech.loops)}
+    frame = sum(int(np.prod(frame_shape(c, **sizes), dtype=np.int64)) * (1 if c.name == "dropped" else 8) for c in CHANNELS)
+    inputs = 17 + 32 * sizes["actuators"]
+    return episodes * (cycles * inputs + 3 * min(cycles, BLOCK_CYCLES) * frame)
+
+
 def simulate_chunk(configs: list[Mechanism], tasks: list[EpisodeTask], scenario: Scenario, *, write=None, progress=None) -> list[dict]:
     """Run ``tasks`` (episodes) of ``configs`` together, as one batch.
 
-    For every episode that did not diverge, ``write(position, channels)`` receives each schema
-    channel as a (K, ...) array (valid only during the call; the default keeps copies in the
-    result). Returns one dict per task: ``status`` ("ok" | "diverged"), ``reason``, ``stats``
-    (per channel: count, mean, m2, min, max over frames) and, by default, ``channels``.
-    ``progress(steps)`` is called now and then with the simulation steps done since the last.
+    The logs go out in blocks of ``BLOCK_CYCLES``: ``write(position, start, channels)`` receives,
+    for each episode still valid, every schema channel as a (B, ...) array of frames
+    [start, start + B) (valid only during the call). Without ``write`` the result keeps whole
+    copies under ``channels``. An episode that diverges or breaks a check stops receiving
+    blocks; its earlier blocks are left to the caller to discard. Returns one dict per task:
+    ``status`` ("ok" | "diverged"), ``reason`` and, for "ok", ``stats`` (per channel of
+    STATS_CHANNELS: count, mean, m2, min, max over frames). ``progress(steps)`` is called now and
+    then with the simulation steps done since the last.
     """
+    if write is None:
+        kept: list[list[dict]] = [[] for _ in tasks]
+
+        def write(pos, start, channels):
+            kept[pos].append({name: value.copy() for name, value in channels.items()})
+
+        results = simulate_chunk(configs, tasks, scenario, write=write, progress=progress)
+        for pos, r in enumerate(results):
+            if r["status"] == "ok":
+                r["channels"] = {name: np.concatenate([b[name] for b in kept[pos]]) for name in kept[pos][0]}
+        return results
+
     fb, ctl, K = scenario.fieldbus, scenario.controller, scenario.cycles
     mechs = [configs[t.config] for t in tasks]
     lead = mechs[0]
@@ -249,13 +279,15 @@ def simulate_chunk(configs: list[Mechanism], tasks: list[EpisodeTask], scenario:
     gear = np.array([m.model.actuator_gear[acts, 0] for m in mechs])
     res = encoder_resolution(lead, scenario)[act]
 
-    # --- logs, episode-major (each episode's frames contiguous), from a reused pool ----------
+    # --- one block of logs, episode-major (each episode's frames contiguous), reused ---------
+    B = min(K, BLOCK_CYCLES)
     shapes = {"time": (), "q_exact": (nv,), "qd_exact": (nv,), "ctrl_cmd": (na,), "ctrl_applied": (na,), "ee_xmat": (9,)}
     shapes |= {
         name: derived[name].shape[1:]
         for name in ("qacc", "qfrc_bias", "qfrc_passive", "qfrc_constraint", "qfrc_actuator", "M", "site_xpos", "xanchor")
     }
-    log = {name: _buffer(name, (n, K) + shape) for name, shape in shapes.items()}
+    log = {name: _buffer(name, (n, B) + shape) for name, shape in shapes.items()}
+    post = _BlockPost(mechs, scenario, kin, ee, n, noise, drop, dt)
 
     for i, m in enumerate(mechs):
         qpos[i] = m.home
@@ -266,14 +298,17 @@ def simulate_chunk(configs: list[Mechanism], tasks: list[EpisodeTask], scenario:
     reasons = [""] * n
     W, L, P = fb.velocity_window_cycles, fb.latency_cycles, ctl.feedforward_period_cycles
     # hot loop: locals only, one numpy call per line, nothing allocated that can be reused
-    # frame-major views: log_x[k] is cycle k of every episode
+    # frame-major views: log_x[j] is cycle b0 + j of every episode
     log_time, log_q, log_qd, log_cmd, log_applied = (log[name].swapaxes(0, 1) for name in ("time", "q_exact", "qd_exact", "ctrl_cmd", "ctrl_applied"))
     logged = [
         (log[name].swapaxes(0, 1), derived[name])
         for name in ("qacc", "qfrc_bias", "qfrc_passive", "qfrc_constraint", "qfrc_actuator", "M", "site_xpos", "xanchor")
     ]
     log_xmat, site_xmat = log["ee_xmat"].swapaxes(0, 1), derived["site_xmat"]
-    q_hist = _buffer("q_hist", (K, n, na))  # measured actuated positions, for the velocity window
+    # rings of the last cycles: measured positions and times for the drive's velocity window,
+    # commands for the bus latency
+    q_ring, t_ring = _buffer("q_ring", (W + 1, n, na)), _buffer("t_ring", (W + 1, n))
+    cmd_ring = _buffer("cmd_ring", (L + 1, n, na))
     quantized = bool(np.all(res > 0))  # encoder_resolution_deg = 0: exact readings
     inv_res = 1.0 / np.where(res > 0, res, 1.0)  # quantize() computes the same
     ff_bias = np.zeros((n, na))
@@ -286,27 +321,48 @@ def simulate_chunk(configs: list[Mechanism], tasks: list[EpisodeTask], scenario:
     ids = None  # None: all simulations
     report_every = 250
     tau = np.empty((n, na))
+    low = -limit
 
-    def sample_derived(k):
+    def sample_derived(j):
         for dst, src in logged:
-            dst[k] = src
-        log_xmat[k] = site_xmat[:, ee]
+            dst[j] = src
+        log_xmat[j] = site_xmat[:, ee]
+
+    def hand_off(b0, b):
+        """Post-process frames [b0, b0 + b) of the live episodes and pass them to ``write``."""
+        nonlocal ids
+        rows = np.flatnonzero(alive)
+        if not len(rows):
+            return
+        channels = post.block(log, b0, b, rows)
+        rejected = post.rejections(channels, b0)
+        for e, i in enumerate(rows):
+            if e in rejected:
+                alive[i], reasons[i] = False, rejected[e]
+            else:
+                write(i, b0, {name: value[e] for name, value in channels.items()})
+        post.accumulate(channels, rows)
+        if rejected:
+            ids = np.flatnonzero(alive)
 
     errstate = np.errstate(all="ignore")  # a diverging episode must not spam warnings: it is caught below
     errstate.__enter__()
+    b0 = 0
     for k in range(K):
-        log_time[k] = time
-        log_q[k] = qpos
-        log_qd[k] = qvel
+        j = k - b0
+        log_time[j] = time
+        log_q[j] = qpos
+        log_qd[j] = qvel
+        t_ring[k % (W + 1)] = time
         # the drive's measurement
-        q_meas = q_hist[k]
+        q_meas = q_ring[k % (W + 1)]
         if quantized:
             np.multiply(np.rint(qpos[:, act] * inv_res), res, out=q_meas)
         else:
             q_meas[:] = quantize(qpos[:, act], res)
         if k:
-            past = max(k - W, 0)
-            v_meas = (q_meas - q_hist[past]) / (log_time[k] - log_time[past])[:, None]
+            past = max(k - W, 0) % (W + 1)
+            v_meas = (q_meas - q_ring[past]) / (time - t_ring[past])[:, None]
         else:
             v_meas = np.zeros((n, na))
         # model terms of the feed-forward, from the latest sample
@@ -322,54 +378,57 @@ def simulate_chunk(configs: list[Mechanism], tasks: list[EpisodeTask], scenario:
             tau[:] = ff_bias
         tau += kp * (ref[k] - q_meas)
         tau += kd * (dref[k] - v_meas)
-        np.clip(tau, -limit, limit, out=tau)
-        np.multiply(tau, inv_gear, out=log_cmd[k])
+        np.maximum(tau, low, out=tau)  # clip, without np.clip's wrapper (4x the clipping itself)
+        np.minimum(tau, limit, out=tau)
+        cmd = cmd_ring[k % (L + 1)]
+        np.multiply(tau, inv_gear, out=cmd)
+        log_cmd[j] = cmd
         if applied is None:  # before the first command arrives the drive holds the home pose
             applied = np.clip(ff_bias, -limit, limit) * inv_gear
-        fresh = log_cmd[k - L] if k >= L else applied
-        applied = np.where(drop[k][:, None], applied, fresh) if any_drop[k] else fresh
-        log_applied[k] = applied
+        fresh = cmd_ring[(k - L) % (L + 1)] if k >= L else applied
+        applied = np.where(drop[k][:, None], applied, fresh) if any_drop[k] else fresh.copy()
+        log_applied[j] = applied
         ctrl[:, acts] = applied
         timestep[:] = substep[k]
         try:
             batch.step(ids)
             if fb.substeps > 1:
-                sample_derived(k)
+                sample_derived(j)
                 batch.step(ids, nstep=fb.substeps - 1)
         except mjbatch.SimulationError as err:
             for i in err.ids:
-                alive[i], reasons[i] = False, f"MuJoCo error at t={log_time[k, i]:.3f} s: {batch.error(i)}"
+                alive[i], reasons[i] = False, f"MuJoCo error at t={log_time[j, i]:.3f} s: {batch.error(i)}"
             ids = np.flatnonzero(alive)
         if fb.substeps == 1:
-            sample_derived(k)
+            sample_derived(j)
         if k % 50 == 49:
             bad = alive & ~(np.isfinite(qpos).all(1) & np.isfinite(qvel).all(1) & (np.abs(qvel).max(1) < scenario.checks.max_speed))
             for i in np.flatnonzero(bad):
-                alive[i], reasons[i] = False, f"state diverged at t={log_time[k, i]:.3f} s (non-finite or faster than {scenario.checks.max_speed:g})"
+                alive[i], reasons[i] = False, f"state diverged at t={log_time[j, i]:.3f} s (non-finite or faster than {scenario.checks.max_speed:g})"
             if bad.any():
                 ids = np.flatnonzero(alive)
-                if not len(ids):
-                    break
+        if j == B - 1 or k == K - 1:
+            hand_off(b0, j + 1)
+            b0 = k + 1
+        if not alive.any():
+            break
         if progress and k % report_every == report_every - 1:
             progress(report_every * int(alive.sum()) * fb.substeps)
     errstate.__exit__(None, None, None)
     if progress:
         progress((K % report_every) * int(alive.sum()) * fb.substeps)
 
-    results = []
-    for i in range(n):
-        channels = _episode(i, log, noise, drop, dt, mechs[i], scenario, kin, ee) if alive[i] else None
-        reason = reasons[i] if channels is None else _rejection(channels, scenario)
-        if channels is None or reason:
-            results.append({"status": "diverged", "reason": reason or reasons[i]})
-            continue
-        result = {"status": "ok", "reason": "", "stats": {name: partial_stats(channels[name]) for name in STATS_CHANNELS}}
-        if write is None:
-            result["channels"] = {name: value.copy() for name, value in channels.items()}
-        else:
-            write(i, channels)
-        results.append(result)
-    return results
+    stats = post.totals()
+    return [
+        {
+            "status": "ok",
+            "reason": "",
+            "stats": {name: {key: value if key == "count" else value[i] for key, value in s.items()} for name, s in stats.items()},
+        }
+        if alive[i]
+        else {"status": "diverged", "reason": reasons[i]}
+        for i in range(n)
+    ]
 
 
 # channels whose exact statistics the file carries (the large M and joint_pos are left out)
@@ -390,25 +449,28 @@ STATS_CHANNELS = (
 
 
 def partial_stats(x: np.ndarray) -> dict:
-    """Per-component count, mean, sum of squared deviations, min, max over frames (axis 0).
+    """Per-episode, per-component count, mean, sum of squared deviations, min, max over the
+    frames of x (E, B, ...), axis 1.
 
-    Sums are taken about the first frame, which keeps the one-pass variance accurate when the
-    mean is far from zero; four passes over the data in all.
+    Sums are taken about each episode's first frame, which keeps the one-pass variance accurate
+    when the mean is far from zero.
     """
-    shape, n = x.shape[1:], len(x)
-    rows = np.ascontiguousarray(x.reshape(n, -1).T)  # (components, frames): reductions along rows are ~4x faster
-    first = rows[:, :1].copy()
+    E, B = x.shape[:2]
+    shape = x.shape[2:]
+    rows = np.ascontiguousarray(x.reshape(E, B, -1).transpose(0, 2, 1))  # (E, components, frames): reductions along rows are ~4x faster
+    first = rows[:, :, :1].copy()
     rows -= first
-    total = rows.sum(axis=1)
-    squares = np.einsum("ij,ij->i", rows, rows)
-    low, high = rows.min(axis=1) + first[:, 0], rows.max(axis=1) + first[:, 0]
-    mean = first[:, 0] + total / n
-    m2 = np.maximum(squares - total**2 / n, 0.0)
-    return {"count": n, "mean": mean.reshape(shape), "m2": m2.reshape(shape), "min": low.reshape(shape), "max": high.reshape(shape)}
+    total = rows.sum(axis=2)
+    squares = np.einsum("ecb,ecb->ec", rows, rows)
+    low, high = rows.min(axis=2) + first[:, :, 0], rows.max(axis=2) + first[:, :, 0]
+    mean = first[:, :, 0] + total / B
+    m2 = np.maximum(squares - total**2 / B, 0.0)
+    return {"count": B, **{key: value.reshape((E,) + shape) for key, value in (("mean", mean), ("m2", m2), ("min", low), ("max", high))}}
 
 
 def merge_stats(parts: list[dict]) -> dict:
-    """Chan et al.'s pairwise merge of partial statistics, in list order (deterministic)."""
+    """Chan et al.'s pairwise merge of partial statistics, in list order (deterministic); the
+    arrays may carry leading per-episode axes."""
     total = None
     for p in parts:
         if total is None:
@@ -425,55 +487,117 @@ def merge_stats(parts: list[dict]) -> dict:
     return total
 
 
-def _rejection(channels: dict, scenario: Scenario) -> str:
-    for name, value in channels.items():  # a sum is finite only if every term is (or it overflowed)
-        if value.dtype.kind == "f" and not np.isfinite(value.sum()):
-            return f"non-finite values in {name}"
-    gap = channels["loop_gap"]
-    if gap.size and gap.max() > scenario.checks.max_loop_gap:
-        k = int(np.argmax(gap.max(axis=1)))
-        return f"loop gap {gap.max() * 1e6:.1f} µm at t={channels['time'][k]:.3f} s exceeds {scenario.checks.max_loop_gap * 1e6:g} µm"
-    return ""
+class _BlockPost:
+    """Turns a block of raw logs into the schema channels, checks them and keeps running
+    per-episode statistics — for all episodes of the block at once."""
 
+    def __init__(self, mechs: list[Mechanism], scenario: Scenario, kin: _Kinematics, ee: int, n: int, noise, drop, dt):
+        self.mechs, self.scenario, self.kin, self.ee = mechs, scenario, kin, ee
+        self.noise, self.drop, self.dt = noise, drop, dt
+        lead = mechs[0]
+        self.act = lead.actuated_dofs
+        self.resolution = encoder_resolution(lead, scenario)
+        self.site_form = all(site >= 0 for ends in kin.points for site, _, _ in ends)
+        self.W = W = scenario.fieldbus.velocity_window_cycles
+        # the last W frames of measured q and of time, right-aligned: the velocity window reaches back into them
+        self.carry_q, self.carry_t = np.zeros((n, W, lead.model.nv)), np.zeros((n, W))
+        self.stats: dict[str, dict] = {}
 
-def _episode(
-    i: int, log: dict, noise: np.ndarray, drop: np.ndarray, dt: np.ndarray, mech: Mechanism, scenario: Scenario, kin: _Kinematics, ee: int
-) -> dict:
-    """Every schema channel of episode ``i``, (K, ...) each; views into the logs where possible."""
-    fb = scenario.fieldbus
-    act = mech.actuated_dofs
-    time, q_exact, tau_exact = log["time"][i], log["q_exact"][i], log["qfrc_actuator"][i]
-    q = quantize(q_exact, encoder_resolution(mech, scenario))
-    tau = np.zeros_like(tau_exact)
-    tau[:, act] = quantize(tau_exact[:, act] + noise[:, i], fb.torque_resolution)
-    site_xpos = log["site_xpos"][i]
-    if all(site >= 0 for ends in kin.points for site, _, _ in ends):  # site-form: from the log
-        gaps = [np.linalg.norm(a - b, axis=-1) for a, b in kin.loop_points(site_xpos, None, None)]
-        gap = np.stack(gaps, axis=-1) if gaps else np.zeros((len(time), 0))
-    else:  # body-form connects: recompute from the exact poses
-        gap = _body_form_gaps(mech, q_exact)
-    return {
-        "time": time,
-        "dt": dt[:, i],
-        "q": q,
-        "qd": window_velocity(q, time, fb.velocity_window_cycles),
-        "tau": tau,
-        "q_exact": q_exact,
-        "qd_exact": log["qd_exact"][i],
-        "qdd_exact": log["qacc"][i],
-        "tau_exact": tau_exact,
-        "ctrl_cmd": log["ctrl_cmd"][i],
-        "ctrl_applied": log["ctrl_applied"][i],
-        "qfrc_bias": log["qfrc_bias"][i],
-        "qfrc_passive": log["qfrc_passive"][i],
-        "qfrc_constraint": log["qfrc_constraint"][i],
-        "M": kin.dense_inertia(log["M"][i]),
-        "ee_pos": np.ascontiguousarray(site_xpos[:, ee]),
-        "ee_quat": mat_to_quat(log["ee_xmat"][i]),
-        "joint_pos": log["xanchor"][i],
-        "loop_gap": gap,
-        "dropped": drop[:, i].astype(np.uint8),
-    }
+    def block(self, log: dict, b0: int, b: int, rows: np.ndarray) -> dict[str, np.ndarray]:
+        """Every schema channel of frames [b0, b0 + b) of episodes ``rows``, (len(rows), b, ...) each."""
+        fb = self.scenario.fieldbus
+        sel = slice(None) if len(rows) == len(self.carry_q) else rows  # a view when all are alive
+        raw = {name: value[sel, :b] for name, value in log.items()}
+        time, q_exact, tau_exact = raw["time"], raw["q_exact"], raw["qfrc_actuator"]
+        r = len(rows)
+        q = quantize(q_exact, self.resolution)
+        tau = np.zeros_like(tau_exact)
+        tau[..., self.act] = quantize(tau_exact[..., self.act] + self.noise[b0 : b0 + b, rows].swapaxes(0, 1), fb.torque_resolution)
+        site_xpos = raw["site_xpos"]
+        if self.site_form:  # site-form: from the log
+            flat = site_xpos.reshape((r * b,) + site_xpos.shape[2:])
+            gaps = [np.linalg.norm(pa - pb, axis=-1) for pa, pb in self.kin.loop_points(flat, None, None)]
+            gap = np.stack(gaps, axis=-1).reshape(r, b, -1) if gaps else np.zeros((r, b, 0))
+        else:  # body-form connects: recompute from the exact poses
+            gap = np.stack([_body_form_gaps(self.mechs[i], q_exact[e]) for e, i in enumerate(rows)])
+        nM = raw["M"].shape[-1]
+        self.sparse_inertia = raw["M"]
+        return {
+            "time": time,
+            "dt": np.ascontiguousarray(self.dt[b0 : b0 + b, rows].T),
+            "q": q,
+            "qd": self._velocity(q, time, b0, rows),
+            "tau": tau,
+            "q_exact": q_exact,
+            "qd_exact": raw["qd_exact"],
+            "qdd_exact": raw["qacc"],
+            "tau_exact": tau_exact,
+            "ctrl_cmd": raw["ctrl_cmd"],
+            "ctrl_applied": raw["ctrl_applied"],
+            "qfrc_bias": raw["qfrc_bias"],
+            "qfrc_passive": raw["qfrc_passive"],
+            "qfrc_constraint": raw["qfrc_constraint"],
+            "M": self.kin.dense_inertia(raw["M"].reshape(r * b, nM)).reshape(r, b, self.kin.nv, self.kin.nv),
+            "ee_pos": np.ascontiguousarray(site_xpos[:, :, self.ee]),
+            "ee_quat": mat_to_quat(raw["ee_xmat"].reshape(r * b, 9)).reshape(r, b, 4),
+            "joint_pos": raw["xanchor"],
+            "loop_gap": gap,
+            "dropped": np.ascontiguousarray(self.drop[b0 : b0 + b, rows].T, dtype=np.uint8),
+        }
+
+    def _velocity(self, q, time, b0, rows):
+        """The drive's window velocity (``window_velocity``), continued across blocks."""
+        W, b = self.W, q.shape[1]
+        c = min(W, b0)  # frames of the window that lie in earlier blocks
+        ext_q = np.concatenate([self.carry_q[rows, W - c :], q], axis=1) if c else q
+        ext_t = np.concatenate([self.carry_t[rows, W - c :], time], axis=1) if c else time
+        k = np.arange(b0, b0 + b)
+        cur, past = k - (b0 - c), np.maximum(k - W, 0) - (b0 - c)
+        dt = ext_t[:, cur] - ext_t[:, past]
+        qd = np.where(dt[..., None] > 0, (ext_q[:, cur] - ext_q[:, past]) / np.where(dt > 0, dt, 1.0)[..., None], 0.0)
+        keep = min(W, c + b)
+        if keep:
+            self.carry_q[rows, W - keep :] = ext_q[:, -keep:]
+            self.carry_t[rows, W - keep :] = ext_t[:, -keep:]
+        return qd
+
+    def rejections(self, channels: dict, b0: int) -> dict[int, str]:
+        """Why episodes (by position in the block) fail the scenario's checks; {} when none do."""
+        out: dict[int, str] = {}
+        for name, value in channels.items():  # a sum is finite only if every term is (or it overflowed)
+            if name in ("q", "qd", "tau"):  # elementwise from q_exact and tau_exact: finite when they are
+                continue
+            if name == "M":  # the dense M holds the same numbers as MuJoCo's sparse rows, and zeros
+                value = self.sparse_inertia
+            if value.dtype.kind == "f" and value.size:
+                for e in np.flatnonzero(~np.isfinite(value.reshape(len(value), -1).sum(axis=1))):
+                    out.setdefault(int(e), f"non-finite values in {name}")
+        gap, limit = channels["loop_gap"], self.scenario.checks.max_loop_gap
+        if gap.size:
+            worst = gap.max(axis=2)  # (episodes, frames)
+            for e in np.flatnonzero(worst.max(axis=1) > limit):
+                k = int(np.argmax(worst[e]))
+                out.setdefault(int(e), f"loop gap {worst[e, k] * 1e6:.1f} µm at t={channels['time'][e, k]:.3f} s exceeds {limit * 1e6:g} µm")
+        return out
+
+    def accumulate(self, channels: dict, rows: np.ndarray) -> None:
+        for name in STATS_CHANNELS:
+            part = partial_stats(channels[name])
+            if name not in self.stats:
+                shape = part["mean"].shape[1:]
+                self.stats[name] = {"count": 0, **{key: np.zeros((len(self.carry_q),) + shape) for key in ("mean", "m2", "min", "max")}}
+            total = self.stats[name]
+            if total["count"] == 0:
+                for key in ("mean", "m2", "min", "max"):
+                    total[key][rows] = part[key]
+            else:
+                merged = merge_stats([{"count": total["count"], **{key: total[key][rows] for key in ("mean", "m2", "min", "max")}}, part])
+                for key in ("mean", "m2", "min", "max"):
+                    total[key][rows] = merged[key]
+            total["count"] += part["count"]
+
+    def totals(self) -> dict[str, dict]:
+        return self.stats
 
 
 def _body_form_gaps(mech: Mechanism, q_exact: np.ndarray) -> np.ndarray:

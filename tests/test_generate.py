@@ -122,6 +122,33 @@ def test_batch_fast_path_is_bit_identical_to_a_naive_mj_step_loop(dof6):
                 assert np.array_equal(data.qfrc_constraint, ep["qfrc_constraint"][k]), (row, k)
 
 
+def test_streamed_blocks_join_into_the_episodes_a_whole_run_would_log(dof6):
+    """Logs leave the simulator in blocks of BLOCK_CYCLES: the file holds whole episodes all the
+    same — the drive's velocity window reaches across block edges, the statistics are exact over
+    all frames, and the in-memory path (no writer) returns the very bytes of the file."""
+    from hybridmech.generate import configurations
+    from hybridmech.simulate import BLOCK_CYCLES, STATS_CHANNELS, simulate_chunk, tasks_for, window_velocity
+
+    sc = small()
+    assert sc.cycles > 4 * BLOCK_CYCLES  # several blocks, and a last one of another length would do too
+    with open_dataset(dof6) as ds:
+        for row in range(len(ds.episodes.index)):
+            ep = ds.episode(row, ["q", "qd", "time"])
+            assert np.array_equal(ep["qd"], window_velocity(ep["q"], ep["time"], sc.fieldbus.velocity_window_cycles)), row
+        with h5py.File(dof6) as f:
+            for name in STATS_CHANNELS:
+                x = ds.channel(name)[:]
+                np.testing.assert_allclose(f["stats"][name]["mean"][()], x.mean(axis=0), rtol=1e-12, atol=1e-15)
+                np.testing.assert_allclose(f["stats"][name]["std"][()], x.std(axis=0), rtol=1e-9, atol=1e-15)
+                assert np.array_equal(f["stats"][name]["min"][()], x.min(axis=0)) and np.array_equal(f["stats"][name]["max"][()], x.max(axis=0)), name
+        results = simulate_chunk(configurations(6, None, sc), tasks_for(sc)[: sc.chunk_episodes], sc)
+        for row, result in enumerate(results):
+            assert result["status"] == "ok"
+            stored = ds.episode(row)
+            for name, value in result["channels"].items():
+                assert np.array_equal(value, stored[name]), (row, name)
+
+
 def test_same_seed_same_arrays_whatever_the_workers(tmp_path, dof6):
     two = tmp_path / "two.h5"
     generate(dof=6, model=None, scenario=small(), out=two, workers=2)
