@@ -17,6 +17,12 @@ The feed-forward τ_ff = Nᵀ(M N θ̈_ref + c − passive) projects the dynamic
 null-space basis N (``control.py``); M, c, N are refreshed every ``feedforward_period_cycles``
 from the latest sampled state (the exact one rather than its 0.01°-quantized reading: the
 model terms differ by less than 2e-4 relative), and Nᵀ M N θ̈_ref is applied every cycle.
+
+The logs leave in blocks of ``BLOCK_CYCLES``: every BLOCK_CYCLES cycles the block's raw fields
+become schema channels for all episodes at once (``_BlockPost``), are checked, folded into
+running per-episode statistics and handed to ``write``, and the block's buffers are reused. A
+chunk's memory thus depends on its episodes, not on their length, and stays in pages already
+touched (first-touch page faults cost more here than the step whose data they hold).
 """
 
 from __future__ import annotations

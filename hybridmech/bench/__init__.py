@@ -72,9 +72,16 @@ def settings(suite: str, quick: bool) -> dict:
 
 def _suites() -> dict:
     """Every suite, in the order ``all`` runs them (ablation first: disturbance and physics reuse its runs)."""
-    from hybridmech.bench import ablation, disturbance, gen, latency, physics
+    from hybridmech.bench import ablation, disturbance, gen, latency, loader, physics
 
-    return {"gen": gen.run, "ablation": ablation.run, "disturbance": disturbance.run, "physics": physics.run, "latency": latency.run}
+    return {
+        "gen": gen.run,
+        "loader": loader.run,
+        "ablation": ablation.run,
+        "disturbance": disturbance.run,
+        "physics": physics.run,
+        "latency": latency.run,
+    }
 
 
 def run(suite: str, *, quick: bool, out: Path) -> Result:

@@ -102,11 +102,13 @@ def peak_memory_mb(data: str, model_name: str = "lstm", recipe: str = "cpu-small
         window_stride=1,
     )
     done = 0
-    for batch in loader(s, 0):
-        _step(model, optimizer, batch, config)
-        done += 1
-        if done == steps:
-            break
+    while done < steps:  # as many epochs as it takes: every dataset size runs the same number of steps
+        for batch in loader(s, 0):
+            _step(model, optimizer, batch, config)
+            done += 1
+            if done == steps:
+                break
+        s.epoch += 1
     return {
         "data": data,
         "model": model_name,

@@ -234,7 +234,11 @@ class Normalizer:
         return cls(mean.tolist(), std.tolist(), dq_scale.tolist(), cmd_mean.tolist(), cmd_std.tolist())
 
     def arrays(self) -> dict[str, np.ndarray]:
-        return {k: np.asarray(v, np.float32) for k, v in asdict(self).items()}
+        """The statistics as float32 arrays, made once: the loader asks for them per episode and
+        batch, and converting the nested lists each time cost more than a small model's step."""
+        if "_arrays" not in self.__dict__:
+            self.__dict__["_arrays"] = {k: np.asarray(v, np.float32) for k, v in asdict(self).items()}
+        return self.__dict__["_arrays"]
 
 
 # ---------------------------------------------------------------------------------------------

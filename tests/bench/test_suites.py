@@ -80,8 +80,30 @@ def test_tiny_ablation_end_to_end(tmp_path):
 def test_all_runs_every_suite_and_every_suite_has_both_forms():
     from hybridmech.bench import _suites, settings
 
-    assert list(_suites()) == ["gen", "ablation", "disturbance", "physics", "latency"]
+    assert list(_suites()) == ["gen", "loader", "ablation", "disturbance", "physics", "latency"]
     for name in _suites():
         assert settings(name, quick=True) and settings(name, quick=False)
     ablation = settings("ablation", quick=True)
     assert len(ablation["seeds"]) >= 3 and len(settings("ablation", quick=False)["seeds"]) == 5
+
+
+def test_tiny_loader_suite_measures_both_paths_and_memory_per_size(tmp_path):
+    from hybridmech.bench import loader
+
+    settings = {
+        "episodes": 6,
+        "duration_s": 1.5,
+        "sizes": [1, 2],
+        "models": ["linear"],
+        "steps": 4,
+        "rounds": 1,
+        "memory_model": "linear",
+        "memory_steps": 5,
+    }
+    result = loader.run(settings, out=tmp_path, quick=True)
+    r = result.data["overhead"]["linear"]
+    assert r["step_s_loader"] > 0 and r["step_s_in_memory"] > 0 and r["ratio"] == r["step_s_loader"] / r["step_s_in_memory"]
+    memory = result.data["memory"]
+    assert set(memory) == {"1", "2"} and memory["2"]["train_windows"] > memory["1"]["train_windows"]
+    assert all(m["steps"] == 5 and m["peak_rss_mb"] > 50 for m in memory.values())  # a real process with torch in it
+    assert "linear" in result.summary and "2× larger" in result.summary

@@ -59,3 +59,58 @@ def test_two_gloo_processes_match_one_process_on_the_first_20_steps(small):
     np.testing.assert_allclose(b[:20], a[:20], rtol=1e-5)
     assert ddp.stdout.count("best validation EE RMSE") == 1, "only rank 0 reports"
     assert (root / "ddp" / "last.pt").exists() and (root / "ddp" / "metrics.jsonl").exists()
+
+
+def _torchrun(port: int, *args) -> list[str]:
+    return [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2", "--master_port", str(port), "-m", "hybridmech", *map(str, args)]
+
+
+@pytest.mark.slow
+def test_a_killed_ddp_run_resumes_to_the_uninterrupted_weights(small):
+    """kill -9 of torchrun and both ranks mid-epoch, then the same command with --resume: the
+    weights and the validation history equal those of a DDP run that was never interrupted."""
+    import os
+    import signal
+    import time
+
+    import torch
+
+    root, data, recipe = small
+    resumable = root / "resumable.toml"
+    resumable.write_text(RECIPE.replace("epochs = 1", "epochs = 2\ncheckpoint_every_s = 0.0\nthreads = 1"))
+    args = ["train", data, "--model", "lstm", "--recipe", resumable, "--seed", "0"]
+    whole = subprocess.run(_torchrun(29521, *args, "--out", root / "ddp-whole"), capture_output=True, text=True, timeout=600)
+    assert whole.returncode == 0, whole.stderr
+    steps = len((root / "ddp-whole" / "steps.jsonl").read_text().splitlines())
+
+    out = root / "ddp-killed"
+    proc = subprocess.Popen(_torchrun(29522, *args, "--out", out), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+    try:
+        deadline = time.time() + 300
+        while time.time() < deadline and proc.poll() is None:
+            try:
+                step = torch.load(out / "last.pt", weights_only=True)["progress"]["step"]
+            except Exception:  # not written yet, or being replaced
+                step = 0
+            if step >= steps // 3:  # in the first epoch, after a few checkpoints
+                os.killpg(proc.pid, signal.SIGKILL)
+                break
+            time.sleep(0.01)
+        proc.wait(timeout=60)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait()
+    assert proc.returncode == -signal.SIGKILL, "the run finished before it could be killed"
+    time.sleep(1.0)  # the ranks die with their group; let the kernel reap them
+
+    resumed = subprocess.run(_torchrun(29523, "train", data, "--out", out, "--resume"), capture_output=True, text=True, timeout=600)
+    assert resumed.returncode == 0, resumed.stderr
+    a = torch.load(root / "ddp-whole" / "last.pt", weights_only=True)["state_dict"]
+    b = torch.load(out / "last.pt", weights_only=True)["state_dict"]
+    assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a), "resumed DDP weights differ from the uninterrupted run's"
+    history = [
+        [(h["epoch"], h["step"], h["val_ee_rmse_mm"]) for h in map(json.loads, (run / "metrics.jsonl").read_text().splitlines())]
+        for run in (root / "ddp-whole", out)
+    ]
+    assert history[0] == history[1]

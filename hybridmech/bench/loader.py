@@ -1,0 +1,84 @@
+"""Data loading (SPEC §9): a training step fed by the lazy h5py loader against the same step on
+batches already in memory, and peak memory of training on datasets of growing size.
+
+Overhead: ``learn.loader_bench.measure_overhead`` — the same model, optimizer and batch size;
+``steps`` steps from a fresh loader epoch (reading the file) alternate with the same number of
+steps on batches collected beforehand, for ``rounds`` rounds; the best round of each counts, so a
+burst of machine load hits neither. Memory: peak resident set of ``memory_steps`` training steps,
+each dataset size in a fresh process, so one measurement cannot inherit another's pages.
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+from hybridmech.bench import Result
+from hybridmech.bench.common import dataset
+
+TARGET = 1.1  # SPEC §9: a step with the loader ≤ 1.1 × the step on in-memory tensors
+
+
+def peak_memory(data: Path, model: str, steps: int) -> dict:
+    proc = subprocess.run(
+        [sys.executable, "-m", "hybridmech.learn.loader_bench", str(data), "--memory", "--model", model, "--steps", str(steps)],
+        capture_output=True,
+        text=True,
+        check=True,
+    )
+    return json.loads(proc.stdout.strip().splitlines()[-1])
+
+
+def run(settings: dict, *, out: Path, quick: bool) -> Result:
+    import torch
+
+    from hybridmech.learn.loader_bench import measure_overhead
+
+    torch.set_num_threads(settings.get("threads", 1))  # the loader's cost is relative: one thread keeps the step steady
+    base = settings["episodes"]
+    paths = {times: dataset(f"loader-{times}x", episodes=base * times, duration_s=settings["duration_s"], seed=0) for times in settings["sizes"]}
+    smallest = paths[min(paths)]
+    overhead = {m: measure_overhead(str(smallest), m, steps=settings["steps"], rounds=settings["rounds"]) for m in settings["models"]}
+    memory = {times: peak_memory(path, settings["memory_model"], settings["memory_steps"]) for times, path in paths.items()}
+    overhead_rows = [
+        {
+            "model": m,
+            "batch": r["batch_size"],
+            "step with loader [ms]": f"{r['step_s_loader'] * 1e3:.1f}",
+            "step on in-memory batches [ms]": f"{r['step_s_in_memory'] * 1e3:.1f}",
+            "ratio": f"{r['ratio']:.3f}",
+            "target": f"≤ {TARGET}",
+        }
+        for m, r in overhead.items()
+    ]
+    memory_rows = [
+        {
+            "dataset": f"{times}× default ({base * times} episodes × {settings['duration_s']:g} s)",
+            "file [MB]": f"{paths[times].stat().st_size / 1e6:.0f}",
+            "training windows": f"{m['train_windows']:,}",
+            f"peak RSS, {m['steps']} steps of {m['model']} [MB]": f"{m['peak_rss_mb']:.0f}",
+        }
+        for times, m in memory.items()
+    ]
+    met = [m for m, r in overhead.items() if r["ratio"] <= TARGET]
+    missed = [f"{m} (its in-memory step takes {r['step_s_in_memory'] * 1e3:.1f} ms)" for m, r in overhead.items() if r["ratio"] > TARGET]
+    verdict = f"met by {', '.join(met) or 'none'}" + (f"; not by {', '.join(missed)}" if missed else "")
+    sizes = sorted(memory)
+    growth = memory[sizes[-1]]["peak_rss_mb"] / memory[sizes[0]]["peak_rss_mb"]
+    ratios = ", ".join(f"{m} {r['ratio']:.3f}×" for m, r in overhead.items())
+    summary = (
+        f"Training step with the loader vs on in-memory batches: {ratios} "
+        f"(target ≤ {TARGET}×: {verdict}). Peak memory on a dataset {sizes[-1] // sizes[0]}× larger: "
+        f"{growth:.2f}× ({memory[sizes[0]]['peak_rss_mb']:.0f} → {memory[sizes[-1]]['peak_rss_mb']:.0f} MB)."
+    )
+    return Result(
+        "loader",
+        summary,
+        {
+            "training step: lazy loader vs in-memory batches (same process, alternating rounds, best round)": overhead_rows,
+            "peak memory of training vs dataset size (fresh process each)": memory_rows,
+        },
+        {"overhead": overhead, "memory": {str(k): v for k, v in memory.items()}},
+    )
