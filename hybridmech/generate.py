@@ -20,7 +20,6 @@ import os
 import shlex
 import shutil
 import sys
-import threading
 import time
 import zlib
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
@@ -32,6 +31,7 @@ import numpy as np
 
 from hybridmech import __version__, dataset
 from hybridmech.errors import UserError
+from hybridmech.lifetime import exit_with_parent
 from hybridmech.mechanism import Mechanism, build
 from hybridmech.scenario import Scenario
 from hybridmech.schema import CHANNELS, frame_shape
@@ -129,36 +129,8 @@ def _worker_init(dof, model, scenario_json, partial, layout, counter):
 
 
 def _local_worker_init(parent: int, *args):
-    _exit_with_parent(parent)
+    exit_with_parent(parent)
     _worker_init(*args)
-
-
-def _exit_with_parent(parent: int) -> None:
-    """A pool worker outlives a SIGKILLed parent (it blocks on a queue nobody closes); watch the
-    parent and leave with it, so a killed run leaves no processes behind."""
-
-    def watch():
-        while _alive(parent):
-            time.sleep(0.5)
-        os._exit(1)
-
-    threading.Thread(target=watch, name="parent-watch", daemon=True).start()
-
-
-def _alive(pid: int) -> bool:
-    if os.path.isdir("/proc/self"):  # Linux: a zombie (killed, not yet reaped) is dead too
-        try:
-            with open(f"/proc/{pid}/stat") as f:
-                return f.read().rpartition(")")[2].split()[0] != "Z"
-        except FileNotFoundError:
-            return False
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:
-        pass
-    return True
 
 
 def _progress(counter):

@@ -29,6 +29,7 @@ from hybridmech.errors import UserError
 from hybridmech.learn import checkpoint, evaluate, physics
 from hybridmech.learn.models import build_model, check_name, count_parameters
 from hybridmech.learn.windows import Normalizer, WindowSpec, WindowStream, build_layout, loader
+from hybridmech.lifetime import exit_with_parent
 
 
 @dataclass
@@ -357,6 +358,7 @@ def _distributed() -> tuple[int, int]:
     if world <= 1:
         return 0, 1
     if not torch.distributed.is_initialized():
+        exit_with_parent()  # a SIGKILLed torchrun does not take its ranks along: they would train on and write checkpoints
         torch.distributed.init_process_group("nccl" if torch.cuda.is_available() else "gloo")
     return torch.distributed.get_rank(), world
 

@@ -102,7 +102,10 @@ def test_a_killed_ddp_run_resumes_to_the_uninterrupted_weights(small):
             os.killpg(proc.pid, signal.SIGKILL)
             proc.wait()
     assert proc.returncode == -signal.SIGKILL, "the run finished before it could be killed"
-    time.sleep(1.0)  # the ranks die with their group; let the kernel reap them
+    time.sleep(1.5)  # the ranks notice their agent is gone (they poll every 0.5 s) and leave
+    killed_at = torch.load(out / "last.pt", weights_only=True)["progress"]["step"]
+    print(f"DDP run killed with last.pt at step {killed_at} of {steps}")
+    assert 0 < killed_at < steps
 
     resumed = subprocess.run(_torchrun(29523, "train", data, "--out", out, "--resume"), capture_output=True, text=True, timeout=600)
     assert resumed.returncode == 0, resumed.stderr
