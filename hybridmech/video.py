@@ -101,6 +101,8 @@ def replay(
     width, height = _even(width), _even(height)  # H.264 in yuv420p needs even sizes
     config = int(ds.episodes.config[row])
     names = ["time", "q_exact", "ee_pos"] + (["q", "qd", "tau"] if predictor is not None else [])
+    if _commanded(predictor):
+        names.append("ctrl_cmd")
     ep = ds.episode(row, names)
     picks = sample_frames(ep["time"], fps, seconds)
     model = ds.config_model(config)
@@ -191,13 +193,22 @@ class _Forecast:
         self.need_s = (self.past + self.future) * float(ds.attrs["cycle_s"])
         self.joints = ep["q"].shape[1]
         self.checked = False
+        self.cmd_sums = None
+        if _commanded(predictor):  # joint-space commands (0 on passive joints), summed for block means
+            cmd = np.zeros((len(ep["time"]), self.joints))
+            cmd[:, [list(ds.joint_names).index(name) for name in json.loads(ds.attrs["actuator_joints"])]] = ep["ctrl_cmd"]
+            self.cmd_sums = np.concatenate([np.zeros((1, self.joints)), np.cumsum(cmd, axis=0)])
 
     def at(self, k: int, line: float, radius: float):
         """Overlay geoms, text lines and mean error (mm) at logged frame ``k``."""
         if k < self.past or k + self.future >= len(self.ep["time"]):
             return [], [("prediction: needs more past/future frames here", (90, 90, 90))], None
         window = slice(k - self.past, k + 1, self.step)
-        q_pred = self._predict(self.ep["q"][window], self.ep["qd"][window], self.ep["tau"][window])
+        future_cmd = None
+        if self.cmd_sums is not None:  # what the drives were told over each future input interval, as in training
+            edges = k + self.step * np.arange(int(self.p.horizon) + 1)
+            future_cmd = (self.cmd_sums[edges[1:]] - self.cmd_sums[edges[:-1]]) / self.step
+        q_pred = self._predict(self.ep["q"][window], self.ep["qd"][window], self.ep["tau"][window], future_cmd)
         ee_pred = np.asarray(self.p.fk(q_pred), float).reshape(-1, 3)
         truth_idx = np.arange(k + self.step, k + self.future + 1, self.step)
         err = np.linalg.norm(ee_pred - self.ep["ee_pos"][truth_idx], axis=1) * 1e3
@@ -216,11 +227,12 @@ class _Forecast:
         ]
         return items, lines, float(err.mean())
 
-    def _predict(self, q, qd, tau) -> np.ndarray:
+    def _predict(self, q, qd, tau, future_cmd=None) -> np.ndarray:
+        args = (q, qd, tau) if future_cmd is None else (q, qd, tau, future_cmd)
         if self.checked:
-            return np.asarray(self.p.predict(q, qd, tau), float)
+            return np.asarray(self.p.predict(*args), float)
         try:  # the first call tells whether the run fits this dataset at all
-            out = np.asarray(self.p.predict(q, qd, tau), float)
+            out = np.asarray(self.p.predict(*args), float)
         except (ValueError, RuntimeError) as exc:
             raise UserError(
                 f"the run's predictor cannot take this dataset's {self.joints}-joint windows ({str(exc).splitlines()[0][:120]}); use the dataset it was trained on"
@@ -229,6 +241,11 @@ class _Forecast:
             raise UserError(f"the run predicts {out.shape} joint angles but the dataset has {self.joints} joints; use the dataset it was trained on")
         self.checked = True
         return out
+
+
+def _commanded(predictor) -> bool:
+    """Whether ``predictor`` also takes the future commands (a run trained with --track commanded)."""
+    return getattr(getattr(predictor, "spec", None), "track", "forecast") == "commanded"
 
 
 def _open_writer(out: Path, fps: float):
