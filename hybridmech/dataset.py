@@ -60,6 +60,12 @@ def _dtype(channel: str) -> np.dtype:
     return np.dtype("u1") if channel == "dropped" else np.dtype("<f8")
 
 
+def frame_bytes(mechanism) -> int:
+    """Bytes of one logged frame of ``mechanism``, every channel."""
+    sizes = {"joints": mechanism.model.njnt, "actuators": len(mechanism.actuated_dofs), "loops": len(mechanism.loops)}
+    return sum(int(np.prod(frame_shape(c, **sizes), dtype=np.int64)) * _dtype(c.name).itemsize for c in CHANNELS)
+
+
 def _allocated(group: h5py.Group, name: str, shape: tuple[int, ...], dtype) -> h5py.Dataset:
     """A contiguous dataset whose storage exists now (so its byte offset is fixed)."""
     dcpl = h5py.h5p.create(h5py.h5p.DATASET_CREATE)

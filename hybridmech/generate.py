@@ -34,7 +34,7 @@ from hybridmech.errors import UserError
 from hybridmech.lifetime import exit_with_parent
 from hybridmech.mechanism import Mechanism, build
 from hybridmech.scenario import Scenario
-from hybridmech.schema import CHANNELS, frame_shape
+from hybridmech.schema import CHANNELS
 from hybridmech.simulate import STATS_CHANNELS, EpisodeTask, chunk_memory, merge_stats, simulate_chunk, tasks_for
 
 
@@ -348,8 +348,7 @@ def _check_size(out: Path, scenario: Scenario, mech: Mechanism, workers: int | N
     """Refuse, before anything is simulated or written, a run whose data cannot fit on the disk
     (fresh runs) or whose chunk cannot fit in memory (an extra zero typed into a scenario
     should be a message, not a swapping machine or a run that dies hours later)."""
-    sizes = {"joints": mech.model.njnt, "actuators": len(mech.actuated_dofs), "loops": len(mech.loops)}
-    frame = sum(int(np.prod(frame_shape(c, **sizes), dtype=np.int64)) * (1 if c.name == "dropped" else 8) for c in CHANNELS)
+    frame = dataset.frame_bytes(mech)
     K = scenario.cycles
     if fresh:
         need, free = scenario.episodes * K * frame, shutil.disk_usage(out.parent).free

@@ -190,12 +190,10 @@ def chunk_memory(episodes: int, cycles: int, mech: Mechanism) -> int:
     """Bytes a chunk of ``episodes`` × ``cycles`` holds: its inputs drawn up front (timing,
     references, drops, noise: ~33 bytes per actuator and cycle) plus three blocks' worth of logs
     (raw, channels, scratch)."""
-    from hybridmech.schema import CHANNELS, frame_shape
+    from hybridmech.dataset import frame_bytes
 
-    sizes = {"joints": mech.model.njnt, "actuators": len(mech.actuated_dofs), "loops": len(mech.loops)}
-    frame = sum(int(np.prod(frame_shape(c, **sizes), dtype=np.int64)) * (1 if c.name == "dropped" else 8) for c in CHANNELS)
-    inputs = 17 + 32 * sizes["actuators"]
-    return episodes * (cycles * inputs + 3 * min(cycles, BLOCK_CYCLES) * frame)
+    inputs = 17 + 32 * len(mech.actuated_dofs)
+    return episodes * (cycles * inputs + 3 * min(cycles, BLOCK_CYCLES) * frame_bytes(mech))
 
 
 def simulate_chunk(configs: list[Mechanism], tasks: list[EpisodeTask], scenario: Scenario, *, write=None, progress=None) -> list[dict]:
@@ -293,7 +291,7 @@ def simulate_chunk(configs: list[Mechanism], tasks: list[EpisodeTask], scenario:
         for name in ("qacc", "qfrc_bias", "qfrc_passive", "qfrc_constraint", "qfrc_actuator", "M", "site_xpos", "xanchor")
     }
     log = {name: _buffer(name, (n, B) + shape) for name, shape in shapes.items()}
-    post = _BlockPost(mechs, scenario, kin, ee, n, noise, drop, dt)
+    post = _BlockPost(mechs, scenario, kin, ee, noise, drop, dt)
 
     for i, m in enumerate(mechs):
         qpos[i] = m.home
@@ -341,7 +339,7 @@ def simulate_chunk(configs: list[Mechanism], tasks: list[EpisodeTask], scenario:
         if not len(rows):
             return
         channels = post.block(log, b0, b, rows)
-        rejected = post.rejections(channels, b0)
+        rejected = post.rejections(channels)
         for e, i in enumerate(rows):
             if e in rejected:
                 alive[i], reasons[i] = False, rejected[e]
@@ -424,7 +422,7 @@ def simulate_chunk(configs: list[Mechanism], tasks: list[EpisodeTask], scenario:
     if progress:
         progress((K % report_every) * int(alive.sum()) * fb.substeps)
 
-    stats = post.totals()
+    stats = post.stats
     return [
         {
             "status": "ok",
@@ -497,7 +495,7 @@ class _BlockPost:
     """Turns a block of raw logs into the schema channels, checks them and keeps running
     per-episode statistics — for all episodes of the block at once."""
 
-    def __init__(self, mechs: list[Mechanism], scenario: Scenario, kin: _Kinematics, ee: int, n: int, noise, drop, dt):
+    def __init__(self, mechs: list[Mechanism], scenario: Scenario, kin: _Kinematics, ee: int, noise, drop, dt):
         self.mechs, self.scenario, self.kin, self.ee = mechs, scenario, kin, ee
         self.noise, self.drop, self.dt = noise, drop, dt
         lead = mechs[0]
@@ -506,13 +504,13 @@ class _BlockPost:
         self.site_form = all(site >= 0 for ends in kin.points for site, _, _ in ends)
         self.W = W = scenario.fieldbus.velocity_window_cycles
         # the last W frames of measured q and of time, right-aligned: the velocity window reaches back into them
-        self.carry_q, self.carry_t = np.zeros((n, W, lead.model.nv)), np.zeros((n, W))
+        self.carry_q, self.carry_t = np.zeros((len(mechs), W, lead.model.nv)), np.zeros((len(mechs), W))
         self.stats: dict[str, dict] = {}
 
     def block(self, log: dict, b0: int, b: int, rows: np.ndarray) -> dict[str, np.ndarray]:
         """Every schema channel of frames [b0, b0 + b) of episodes ``rows``, (len(rows), b, ...) each."""
         fb = self.scenario.fieldbus
-        sel = slice(None) if len(rows) == len(self.carry_q) else rows  # a view when all are alive
+        sel = slice(None) if len(rows) == len(self.mechs) else rows  # a view when all are alive
         raw = {name: value[sel, :b] for name, value in log.items()}
         time, q_exact, tau_exact = raw["time"], raw["q_exact"], raw["qfrc_actuator"]
         r = len(rows)
@@ -567,7 +565,7 @@ class _BlockPost:
             self.carry_t[rows, W - keep :] = ext_t[:, -keep:]
         return qd
 
-    def rejections(self, channels: dict, b0: int) -> dict[int, str]:
+    def rejections(self, channels: dict) -> dict[int, str]:
         """Why episodes (by position in the block) fail the scenario's checks; {} when none do."""
         out: dict[int, str] = {}
         for name, value in channels.items():  # a sum is finite only if every term is (or it overflowed)
@@ -591,7 +589,7 @@ class _BlockPost:
             part = partial_stats(channels[name])
             if name not in self.stats:
                 shape = part["mean"].shape[1:]
-                self.stats[name] = {"count": 0, **{key: np.zeros((len(self.carry_q),) + shape) for key in ("mean", "m2", "min", "max")}}
+                self.stats[name] = {"count": 0, **{key: np.zeros((len(self.mechs),) + shape) for key in ("mean", "m2", "min", "max")}}
             total = self.stats[name]
             if total["count"] == 0:
                 for key in ("mean", "m2", "min", "max"):
@@ -601,9 +599,6 @@ class _BlockPost:
                 for key in ("mean", "m2", "min", "max"):
                     total[key][rows] = merged[key]
             total["count"] += part["count"]
-
-    def totals(self) -> dict[str, dict]:
-        return self.stats
 
 
 def _body_form_gaps(mech: Mechanism, q_exact: np.ndarray) -> np.ndarray:

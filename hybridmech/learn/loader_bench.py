@@ -33,28 +33,37 @@ def _step(model, optimizer, batch, config):
     optimizer.step()
 
 
-def measure_overhead(data: str, model_name: str = "full", recipe: str = "cpu-small", steps: int = 30, workers: int = 0, rounds: int = 3) -> dict:
-    """Seconds per training step with the loader vs with the same batches pre-loaded in memory."""
+def _setup(data: str, model_name: str, recipe: str):
+    """The recipe's config, the data layout, a fresh model and its optimizer."""
     config = load_recipe(recipe, model_name)
     layout = build_layout([data], config.spec)
     model = build_model(model_name, **model_arguments(config, layout))
-    optimizer = torch.optim.AdamW(model.parameters(), lr=1e-4)
-    fields = ("physics",) if model.uses_physics_loss else ()
+    return config, layout, model, torch.optim.AdamW(model.parameters(), lr=1e-4)
+
+
+def _train_stream(layout, config, model, *, window_stride: int, epoch: int = 0) -> WindowStream:
+    """The training windows as ``hybridmech train`` reads them, at ``epoch``."""
+    s = WindowStream(
+        layout,
+        config.spec,
+        "train",
+        batch_size=config.batch_size,
+        shuffle=True,
+        seed=0,
+        group_episodes=config.group_episodes,
+        fields=("physics",) if model.uses_physics_loss else (),
+        window_stride=window_stride,
+    )
+    s.epoch = epoch
+    return s
+
+
+def measure_overhead(data: str, model_name: str = "full", recipe: str = "cpu-small", steps: int = 30, workers: int = 0, rounds: int = 3) -> dict:
+    """Seconds per training step with the loader vs with the same batches pre-loaded in memory."""
+    config, layout, model, optimizer = _setup(data, model_name, recipe)
 
     def stream(epoch):
-        s = WindowStream(
-            layout,
-            config.spec,
-            "train",
-            batch_size=config.batch_size,
-            shuffle=True,
-            seed=0,
-            group_episodes=config.group_episodes,
-            fields=fields,
-            window_stride=config.window_stride,
-        )
-        s.epoch = epoch
-        return s
+        return _train_stream(layout, config, model, window_stride=config.window_stride, epoch=epoch)
 
     memory = []
     for batch in loader(stream(0), 0):
@@ -87,20 +96,8 @@ def measure_overhead(data: str, model_name: str = "full", recipe: str = "cpu-sma
 
 def peak_memory_mb(data: str, model_name: str = "lstm", recipe: str = "cpu-small", steps: int = 200) -> dict:
     """Peak resident memory of ``steps`` training steps (run it in a fresh process per dataset)."""
-    config = load_recipe(recipe, model_name)
-    layout = build_layout([data], config.spec)
-    model = build_model(model_name, **model_arguments(config, layout))
-    optimizer = torch.optim.AdamW(model.parameters(), lr=1e-4)
-    s = WindowStream(
-        layout,
-        config.spec,
-        "train",
-        batch_size=config.batch_size,
-        shuffle=True,
-        group_episodes=config.group_episodes,
-        fields=("physics",) if model.uses_physics_loss else (),
-        window_stride=1,
-    )
+    config, layout, model, optimizer = _setup(data, model_name, recipe)
+    s = _train_stream(layout, config, model, window_stride=1)
     done = 0
     while done < steps:  # as many epochs as it takes: every dataset size runs the same number of steps
         for batch in loader(s, 0):
