@@ -461,12 +461,13 @@ def partial_stats(x: np.ndarray) -> dict:
     """
     E, B = x.shape[:2]
     shape = x.shape[2:]
-    rows = np.ascontiguousarray(x.reshape(E, B, -1).transpose(0, 2, 1))  # (E, components, frames): reductions along rows are ~4x faster
+    # (E, components, frames), a copy (shifted in place below): reductions along rows are ~4x faster
+    rows = x.reshape(E, B, -1).transpose(0, 2, 1).copy()
+    low, high = rows.min(axis=2), rows.max(axis=2)  # of the values themselves: (x − first) + first need not be x
     first = rows[:, :, :1].copy()
     rows -= first
     total = rows.sum(axis=2)
     squares = np.einsum("ecb,ecb->ec", rows, rows)
-    low, high = rows.min(axis=2) + first[:, :, 0], rows.max(axis=2) + first[:, :, 0]
     mean = first[:, :, 0] + total / B
     m2 = np.maximum(squares - total**2 / B, 0.0)
     return {"count": B, **{key: value.reshape((E,) + shape) for key, value in (("mean", mean), ("m2", m2), ("min", low), ("max", high))}}
