@@ -29,7 +29,7 @@ from pathlib import Path
 
 import numpy as np
 
-from hybridmech import __version__, dataset
+from hybridmech import __version__, dataset, fieldbus
 from hybridmech.errors import UserError
 from hybridmech.lifetime import exit_with_parent
 from hybridmech.mechanism import Mechanism, build
@@ -328,6 +328,7 @@ def generate(
     workers must see ``out``'s folder). ``on_progress(done_episodes, total_episodes, sim_steps)``
     is called as work finishes (about five times a second locally)."""
     out = Path(out)
+    fieldbus.library()  # built once here, before the workers load it
     try:
         return _generate(dof, model, scenario, out, workers, backend, address, command, on_progress)
     except OSError as exc:

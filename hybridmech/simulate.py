@@ -184,6 +184,19 @@ def _buffer(name: str, shape: tuple[int, ...]) -> np.ndarray:
 
 
 BLOCK_CYCLES = 250  # cycles logged between two hand-offs to ``write``: memory no longer grows with the episode
+CHECK_CYCLES = 50  # cycles between two checks of the state for divergence
+
+
+def feedforward_torque(bias: np.ndarray, reduced: np.ndarray | None, ddref: np.ndarray) -> np.ndarray:
+    """(S, n, na) feed-forward torque of S cycles: bias (n, na) plus, for inverse dynamics, the
+    reduced inertia NᵀMN (n, na, na) times each cycle's reference acceleration ddref (S, n, na),
+    summed in joint order (elementwise, so any loop over the same terms gets the same bits)."""
+    out = np.empty(ddref.shape)
+    out[:] = bias
+    if reduced is not None:
+        for b in range(ddref.shape[2]):
+            out += reduced[:, :, b] * ddref[:, :, b, None]
+    return out
 
 
 def chunk_memory(episodes: int, cycles: int, mech: Mechanism) -> int:
@@ -196,8 +209,117 @@ def chunk_memory(episodes: int, cycles: int, mech: Mechanism) -> int:
     return episodes * (cycles * inputs + 3 * min(cycles, BLOCK_CYCLES) * frame_bytes(mech))
 
 
-def simulate_chunk(configs: list[Mechanism], tasks: list[EpisodeTask], scenario: Scenario, *, write=None, progress=None) -> list[dict]:
-    """Run ``tasks`` (episodes) of ``configs`` together, as one batch.
+class _NumpyCycles:
+    """The fieldbus cycle in numpy on ``mujoco.batch``, for all episodes at once — the reference
+    that ``fieldbus.c`` is held to, and the loop where no C compiler is at hand.
+
+    Takes the inputs, state and logs of ``fieldbus.CompiledCycles``; ``sample`` holds the
+    feed-forward's fields of the latest sample.
+    """
+
+    def __init__(self, configs, tasks, home, *, act, actuator, ee, window, latency, substeps, max_speed, arrays, logs):
+        model = configs[tasks[0].config].model
+        self.batch = batch = mjbatch.Batch(model, nsim=len(tasks), nthread=1)
+        config_of = [t.config for t in tasks]
+        for name in _model_fields_differing([configs[c].model for c in sorted(set(config_of))]):
+            per_sim = batch.expand(name)
+            for i, c in enumerate(config_of):
+                # bvh_aabb expands only its leading (body) rows; the mesh rows after them are shared
+                per_sim[i] = getattr(configs[c].model, name)[: per_sim.shape[1]]
+        self.timestep = batch.expand("opt.timestep")
+        self.time, self.qpos, self.qvel, self.ctrl = (batch.bind(name) for name in ("time", "qpos", "qvel", "ctrl"))
+        # derived fields bound before a call: a field bound after it reads zero until the next
+        self.sample = {name: batch.bind(name) for name in ("site_xpos", "xpos", "xmat", "xaxis", "xanchor", "qfrc_bias", "qfrc_passive", "M")}
+        self.act, self.actuator, self.ee, self.substeps, self.max_speed = act, actuator, ee, substeps, max_speed
+        self.W, self.L = window, latency
+        self.a, self.logs = arrays, logs
+        self.quantized = bool(np.all(arrays["res"] > 0))  # encoder_resolution_deg = 0: exact readings
+        # frame-major views of the logs: log[j] is frame j of every episode, and where it comes from
+        self.logged = [
+            (logs[name].swapaxes(0, 1), batch.bind(name))
+            for name in ("qacc", "qfrc_bias", "qfrc_passive", "qfrc_constraint", "qfrc_actuator", "M", "site_xpos", "xanchor")
+        ]
+        self.site_xmat, self.log_xmat = batch.bind("site_xmat"), logs["ee_xmat"].swapaxes(0, 1)
+        self.qpos[:] = home
+        self.qvel[:] = 0.0
+        batch.forward()
+
+    def run(self, k0, k1, b0, tff, check, alive):
+        """As ``fieldbus.CompiledCycles.run``."""
+        a, W, L, act = self.a, self.W, self.L, self.act
+        time, qpos, qvel, ctrl, timestep, batch = self.time, self.qpos, self.qvel, self.ctrl, self.timestep, self.batch
+        log_time, log_q, log_qd, log_cmd, log_applied = (
+            self.logs[name].swapaxes(0, 1) for name in ("time", "q_exact", "qd_exact", "ctrl_cmd", "ctrl_applied")
+        )
+        res, inv_res, kp, kd, limit, inv_gear, applied = (a[name] for name in ("res", "inv_res", "kp", "kd", "limit", "inv_gear", "applied"))
+        q_ring, t_ring, cmd_ring, drop = a["q_ring"], a["t_ring"], a["cmd_ring"], a["drop"].view(bool)
+        low = -limit
+        ids = None if alive.all() else np.flatnonzero(alive)
+        failed: dict[int, tuple[int, str | None]] = {}
+        tau = np.empty(applied.shape)
+        # hot loop: locals only, one numpy call per line, nothing allocated that can be reused
+        for k in range(k0, k1):
+            j = k - b0
+            log_time[j] = time
+            log_q[j] = qpos
+            log_qd[j] = qvel
+            t_ring[k % (W + 1)] = time
+            # the drive's measurement
+            q_meas = q_ring[k % (W + 1)]
+            if self.quantized:
+                np.multiply(np.rint(qpos[:, act] * inv_res), res, out=q_meas)
+            else:
+                q_meas[:] = quantize(qpos[:, act], res)
+            if k:
+                past = max(k - W, 0) % (W + 1)
+                v_meas = (q_meas - q_ring[past]) / (time - t_ring[past])[:, None]
+            else:
+                v_meas = np.zeros_like(q_meas)
+            tau[:] = tff[k - k0]
+            tau += kp * (a["ref"][k] - q_meas)
+            tau += kd * (a["dref"][k] - v_meas)
+            np.maximum(tau, low, out=tau)  # clip, without np.clip's wrapper (4x the clipping itself)
+            np.minimum(tau, limit, out=tau)
+            cmd = cmd_ring[k % (L + 1)]
+            np.multiply(tau, inv_gear, out=cmd)
+            log_cmd[j] = cmd
+            # the bus: the command of cycle k - L arrives, unless this frame is dropped
+            fresh = cmd_ring[(k - L) % (L + 1)] if k >= L else applied
+            if drop[k].any():
+                applied[:] = np.where(drop[k][:, None], applied, fresh)
+            else:
+                applied[:] = fresh
+            log_applied[j] = applied
+            ctrl[:, self.actuator] = applied
+            timestep[:] = a["substep"][k]
+            try:
+                batch.step(ids)
+                if self.substeps > 1:
+                    self._log_derived(j)
+                    batch.step(ids, nstep=self.substeps - 1)
+            except mjbatch.SimulationError as err:
+                for i in err.ids:
+                    failed[int(i)] = (k, batch.error(i))
+                alive = alive.copy()
+                alive[err.ids] = False
+                ids = np.flatnonzero(alive)
+            if self.substeps == 1:
+                self._log_derived(j)
+        if check:
+            bad = alive & ~(np.isfinite(qpos).all(1) & np.isfinite(qvel).all(1) & (np.abs(qvel).max(1) < self.max_speed))
+            failed |= {int(i): (k1 - 1, None) for i in np.flatnonzero(bad)}
+        return failed
+
+    def _log_derived(self, j):
+        for dst, src in self.logged:
+            dst[j] = src
+        self.log_xmat[j] = self.site_xmat[:, self.ee]
+
+
+def simulate_chunk(
+    configs: list[Mechanism], tasks: list[EpisodeTask], scenario: Scenario, *, write=None, progress=None, compiled: bool | None = None
+) -> list[dict]:
+    """Run ``tasks`` (episodes) of ``configs`` together, as one chunk.
 
     The logs go out in blocks of ``BLOCK_CYCLES``: ``write(position, start, channels)`` receives,
     for each episode still valid, every schema channel as a (B, ...) array of frames
@@ -207,6 +329,10 @@ def simulate_chunk(configs: list[Mechanism], tasks: list[EpisodeTask], scenario:
     ``status`` ("ok" | "diverged"), ``reason`` and, for "ok", ``stats`` (per channel of
     STATS_CHANNELS: count, mean, m2, min, max over frames). ``progress(steps)`` is called now and
     then with the simulation steps done since the last.
+
+    ``compiled`` picks the cycle's implementation: the C loop of ``fieldbus.py`` (True), the
+    numpy loop on ``mujoco.batch`` (False), or the C loop where it can be built (None). Both log
+    the same bits.
     """
     if write is None:
         kept: list[list[dict]] = [[] for _ in tasks]
@@ -214,11 +340,18 @@ def simulate_chunk(configs: list[Mechanism], tasks: list[EpisodeTask], scenario:
         def write(pos, start, channels):
             kept[pos].append({name: value.copy() for name, value in channels.items()})
 
-        results = simulate_chunk(configs, tasks, scenario, write=write, progress=progress)
+        results = simulate_chunk(configs, tasks, scenario, write=write, progress=progress, compiled=compiled)
         for pos, r in enumerate(results):
             if r["status"] == "ok":
                 r["channels"] = {name: np.concatenate([b[name] for b in kept[pos]]) for name in kept[pos][0]}
         return results
+
+    from hybridmech import fieldbus
+
+    if compiled is None:
+        compiled = fieldbus.library() is not None
+    elif compiled and fieldbus.library() is None:
+        raise RuntimeError(f"the compiled fieldbus loop is unavailable: {fieldbus.unavailable()}")
 
     fb, ctl, K = scenario.fieldbus, scenario.controller, scenario.cycles
     mechs = [configs[t.config] for t in tasks]
@@ -229,34 +362,6 @@ def simulate_chunk(configs: list[Mechanism], tasks: list[EpisodeTask], scenario:
     na = len(act)
     ee = model.site(EE_SITE).id
     kin = _Kinematics(lead)
-
-    batch = mjbatch.Batch(model, nsim=n, nthread=1)
-    config_of = [t.config for t in tasks]
-    distinct = sorted(set(config_of))
-    for name in _model_fields_differing([configs[c].model for c in distinct]):
-        per_sim = batch.expand(name)
-        for i, c in enumerate(config_of):
-            # bvh_aabb expands only its leading (body) rows; the mesh rows after them are shared
-            per_sim[i] = getattr(configs[c].model, name)[: per_sim.shape[1]]
-    timestep = batch.expand("opt.timestep")
-    time, qpos, qvel, ctrl = batch.bind("time"), batch.bind("qpos"), batch.bind("qvel"), batch.bind("ctrl")
-    derived = {
-        name: batch.bind(name)
-        for name in (
-            "qacc",
-            "qfrc_bias",
-            "qfrc_passive",
-            "qfrc_constraint",
-            "qfrc_actuator",
-            "M",
-            "site_xpos",
-            "site_xmat",
-            "xpos",
-            "xmat",
-            "xaxis",
-            "xanchor",
-        )
-    }
 
     # --- everything random, drawn up front from each episode's own stream --------------------
     dt = _buffer("dt", (K, n))
@@ -276,65 +381,50 @@ def simulate_chunk(configs: list[Mechanism], tasks: list[EpisodeTask], scenario:
         noise[:, i] = rng.normal(0.0, fb.torque_noise_std, (K, na)) if fb.torque_noise_std > 0 else 0.0
 
     gains = ControllerConfig(ctl.bandwidth_hz, ctl.damping_ratio)
-    per_config = {c: pd_gains(configs[c], gains) for c in distinct}
-    kp = np.array([per_config[t.config][0] for t in tasks])  # (n, na)
-    kd = np.array([per_config[t.config][1] for t in tasks])
-    limit = np.array([m.torque_limit for m in mechs])
-    gear = np.array([m.model.actuator_gear[acts, 0] for m in mechs])
+    per_config = {c: pd_gains(configs[c], gains) for c in sorted({t.config for t in tasks})}
     res = encoder_resolution(lead, scenario)[act]
+    W, L, P = fb.velocity_window_cycles, fb.latency_cycles, ctl.feedforward_period_cycles
+    limit = np.array([m.torque_limit for m in mechs])  # (n, na)
+    inv_gear = 1.0 / np.array([m.model.actuator_gear[acts, 0] for m in mechs])
+    state = {  # the cycle's inputs and state, by fieldbus.c's names
+        "res": res,
+        "inv_res": 1.0 / np.where(res > 0, res, 1.0),  # quantize() computes the same
+        "kp": np.array([per_config[t.config][0] for t in tasks]),  # (n, na)
+        "kd": np.array([per_config[t.config][1] for t in tasks]),
+        "limit": limit,
+        "inv_gear": inv_gear,
+        "substep": dt / fb.substeps,  # (K, n)
+        "ref": ref,
+        "dref": dref,
+        "drop": drop.view(np.uint8),
+        # rings of the last cycles: measured positions and times for the drive's velocity
+        # window, commands for the bus latency
+        "q_ring": _buffer("q_ring", (W + 1, n, na)),
+        "t_ring": _buffer("t_ring", (W + 1, n)),
+        "cmd_ring": _buffer("cmd_ring", (L + 1, n, na)),
+        "applied": np.zeros((n, na)),  # what each drive holds
+    }
 
     # --- one block of logs, episode-major (each episode's frames contiguous), reused ---------
     B = min(K, BLOCK_CYCLES)
-    shapes = {"time": (), "q_exact": (nv,), "qd_exact": (nv,), "ctrl_cmd": (na,), "ctrl_applied": (na,), "ee_xmat": (9,)}
-    shapes |= {
-        name: derived[name].shape[1:]
-        for name in ("qacc", "qfrc_bias", "qfrc_passive", "qfrc_constraint", "qfrc_actuator", "M", "site_xpos", "xanchor")
-    }
+    shapes = {"time": (), "q_exact": (nv,), "qd_exact": (nv,), "ctrl_cmd": (na,), "ctrl_applied": (na,), "qacc": (nv,)}
+    shapes |= {name: (nv,) for name in ("qfrc_bias", "qfrc_passive", "qfrc_constraint", "qfrc_actuator")}
+    shapes |= {"M": (model.nM,), "site_xpos": (model.nsite, 3), "xanchor": (model.njnt, 3), "ee_xmat": (9,)}
     log = {name: _buffer(name, (n, B) + shape) for name, shape in shapes.items()}
     post = _BlockPost(mechs, scenario, kin, ee, noise, drop, dt)
 
-    for i, m in enumerate(mechs):
-        qpos[i] = m.home
-    qvel[:] = 0.0
-    batch.forward()
+    home = np.array([m.home for m in mechs])
+    options = dict(act=act, actuator=acts, ee=ee, window=W, latency=L, substeps=fb.substeps, max_speed=scenario.checks.max_speed)
+    if compiled:
+        loop = fieldbus.CompiledCycles([m.model for m in mechs], home, **options, arrays=state, logs=log)
+    else:
+        loop = _NumpyCycles(configs, tasks, home, **options, arrays=state, logs=log)
 
     alive = np.ones(n, bool)
     reasons = [""] * n
-    W, L, P = fb.velocity_window_cycles, fb.latency_cycles, ctl.feedforward_period_cycles
-    # hot loop: locals only, one numpy call per line, nothing allocated that can be reused
-    # frame-major views: log_x[j] is cycle b0 + j of every episode
-    log_time, log_q, log_qd, log_cmd, log_applied = (log[name].swapaxes(0, 1) for name in ("time", "q_exact", "qd_exact", "ctrl_cmd", "ctrl_applied"))
-    logged = [
-        (log[name].swapaxes(0, 1), derived[name])
-        for name in ("qacc", "qfrc_bias", "qfrc_passive", "qfrc_constraint", "qfrc_actuator", "M", "site_xpos", "xanchor")
-    ]
-    log_xmat, site_xmat = log["ee_xmat"].swapaxes(0, 1), derived["site_xmat"]
-    # rings of the last cycles: measured positions and times for the drive's velocity window,
-    # commands for the bus latency
-    q_ring, t_ring = _buffer("q_ring", (W + 1, n, na)), _buffer("t_ring", (W + 1, n))
-    cmd_ring = _buffer("cmd_ring", (L + 1, n, na))
-    quantized = bool(np.all(res > 0))  # encoder_resolution_deg = 0: exact readings
-    inv_res = 1.0 / np.where(res > 0, res, 1.0)  # quantize() computes the same
-    ff_bias = np.zeros((n, na))
-    reduced = np.zeros((n, na, na))
-    inverse_dynamics = ctl.feedforward == "inverse_dynamics"
-    inv_gear = 1.0 / gear
-    any_drop = drop.any(axis=1)
-    substep = dt / fb.substeps
-    applied = None
-    ids = None  # None: all simulations
-    report_every = 250
-    tau = np.empty((n, na))
-    low = -limit
-
-    def sample_derived(j):
-        for dst, src in logged:
-            dst[j] = src
-        log_xmat[j] = site_xmat[:, ee]
 
     def hand_off(b0, b):
         """Post-process frames [b0, b0 + b) of the live episodes and pass them to ``write``."""
-        nonlocal ids
         rows = np.flatnonzero(alive)
         if not len(rows):
             return
@@ -346,81 +436,42 @@ def simulate_chunk(configs: list[Mechanism], tasks: list[EpisodeTask], scenario:
             else:
                 write(i, b0, {name: value[e] for name, value in channels.items()})
         post.accumulate(channels, rows)
-        if rejected:
-            ids = np.flatnonzero(alive)
 
+    feedforward = ctl.feedforward != "none"
+    inverse_dynamics = ctl.feedforward == "inverse_dynamics"
+    ff_bias, reduced = np.zeros((n, na)), np.zeros((n, na, na))
     errstate = np.errstate(all="ignore")  # a diverging episode must not spam warnings: it is caught below
     errstate.__enter__()
-    b0 = 0
-    for k in range(K):
-        j = k - b0
-        log_time[j] = time
-        log_q[j] = qpos
-        log_qd[j] = qvel
-        t_ring[k % (W + 1)] = time
-        # the drive's measurement
-        q_meas = q_ring[k % (W + 1)]
-        if quantized:
-            np.multiply(np.rint(qpos[:, act] * inv_res), res, out=q_meas)
-        else:
-            q_meas[:] = quantize(qpos[:, act], res)
-        if k:
-            past = max(k - W, 0) % (W + 1)
-            v_meas = (q_meas - q_ring[past]) / (time - t_ring[past])[:, None]
-        else:
-            v_meas = np.zeros((n, na))
-        # model terms of the feed-forward, from the latest sample
-        if k % P == 0 and ctl.feedforward != "none":
-            basis = kin.basis(derived["site_xpos"], derived["xpos"], derived["xmat"], derived["xaxis"], derived["xanchor"])
-            ff_bias = np.einsum("nva,nv->na", basis, derived["qfrc_bias"] - derived["qfrc_passive"])
+    b0 = k0 = 0
+    while k0 < K:
+        # model terms of the feed-forward, from the latest sample (every P cycles)
+        if feedforward and k0 % P == 0:
+            sample = loop.sample
+            basis = kin.basis(sample["site_xpos"], sample["xpos"], sample["xmat"], sample["xaxis"], sample["xanchor"])
+            ff_bias = np.einsum("nva,nv->na", basis, sample["qfrc_bias"] - sample["qfrc_passive"])
             if inverse_dynamics:
-                reduced = basis.transpose(0, 2, 1) @ kin.dense_inertia(derived["M"]) @ basis
-        if inverse_dynamics:
-            np.einsum("nab,nb->na", reduced, ddref[k], out=tau)
-            tau += ff_bias
-        else:
-            tau[:] = ff_bias
-        tau += kp * (ref[k] - q_meas)
-        tau += kd * (dref[k] - v_meas)
-        np.maximum(tau, low, out=tau)  # clip, without np.clip's wrapper (4x the clipping itself)
-        np.minimum(tau, limit, out=tau)
-        cmd = cmd_ring[k % (L + 1)]
-        np.multiply(tau, inv_gear, out=cmd)
-        log_cmd[j] = cmd
-        if applied is None:  # before the first command arrives the drive holds the home pose
-            applied = np.clip(ff_bias, -limit, limit) * inv_gear
-        fresh = cmd_ring[(k - L) % (L + 1)] if k >= L else applied
-        applied = np.where(drop[k][:, None], applied, fresh) if any_drop[k] else fresh.copy()
-        log_applied[j] = applied
-        ctrl[:, acts] = applied
-        timestep[:] = substep[k]
-        try:
-            batch.step(ids)
-            if fb.substeps > 1:
-                sample_derived(j)
-                batch.step(ids, nstep=fb.substeps - 1)
-        except mjbatch.SimulationError as err:
-            for i in err.ids:
-                alive[i], reasons[i] = False, f"MuJoCo error at t={log_time[j, i]:.3f} s: {batch.error(i)}"
-            ids = np.flatnonzero(alive)
-        if fb.substeps == 1:
-            sample_derived(j)
-        if k % 50 == 49:
-            bad = alive & ~(np.isfinite(qpos).all(1) & np.isfinite(qvel).all(1) & (np.abs(qvel).max(1) < scenario.checks.max_speed))
-            for i in np.flatnonzero(bad):
-                alive[i], reasons[i] = False, f"state diverged at t={log_time[j, i]:.3f} s (non-finite or faster than {scenario.checks.max_speed:g})"
-            if bad.any():
-                ids = np.flatnonzero(alive)
-        if j == B - 1 or k == K - 1:
-            hand_off(b0, j + 1)
-            b0 = k + 1
+                reduced = basis.transpose(0, 2, 1) @ kin.dense_inertia(sample["M"]) @ basis
+        if k0 == 0:  # before the first command arrives the drive holds the home pose
+            state["applied"][:] = np.clip(ff_bias, -limit, limit) * inv_gear
+        # a span of cycles ends where Python has work: a feed-forward refresh, a check, a full block
+        k1 = min(K, b0 + B, (k0 // CHECK_CYCLES + 1) * CHECK_CYCLES, (k0 // P + 1) * P if feedforward else K)
+        tff = feedforward_torque(ff_bias, reduced if inverse_dynamics else None, ddref[k0:k1])
+        for i, (k, error) in loop.run(k0, k1, b0, tff, k1 % CHECK_CYCLES == 0, alive).items():
+            t = log["time"][i, k - b0]
+            if error is None:
+                reasons[i] = f"state diverged at t={t:.3f} s (non-finite or faster than {scenario.checks.max_speed:g})"
+            else:
+                reasons[i] = f"MuJoCo error at t={t:.3f} s: {error}"
+            alive[i] = False
+        if k1 - b0 == B or k1 == K:
+            if progress:
+                progress((k1 - b0) * int(alive.sum()) * fb.substeps)
+            hand_off(b0, k1 - b0)
+            b0 = k1
         if not alive.any():
             break
-        if progress and k % report_every == report_every - 1:
-            progress(report_every * int(alive.sum()) * fb.substeps)
+        k0 = k1
     errstate.__exit__(None, None, None)
-    if progress:
-        progress((K % report_every) * int(alive.sum()) * fb.substeps)
 
     stats = post.stats
     return [

@@ -26,9 +26,12 @@ from hybridmech.simulate import tasks_for
 
 # category -> (file suffix, function name) whose cumulative time it is; builtins by their name
 CATEGORIES = {
-    "MuJoCo (Batch.step)": ("", "<built-in method mujoco._batch.step>"),
+    "the fieldbus cycles, compiled (MuJoCo included)": ("fieldbus.py", "run"),
+    "the fieldbus cycles, numpy (HYBRIDMECH_LOOP=numpy)": ("simulate.py", "run"),
+    "  of which MuJoCo (Batch.step)": ("", "<built-in method mujoco._batch.step>"),
+    "  of which logging the derived fields": ("simulate.py", "_log_derived"),
     "feed-forward model terms": ("simulate.py", "basis"),
-    "logging the derived fields": ("simulate.py", "sample_derived"),
+    "feed-forward torque": ("simulate.py", "feedforward_torque"),
     "reference motions": ("motion.py", "reference"),
     "channels from the logs": ("simulate.py", "block"),
     "checks": ("simulate.py", "rejections"),
@@ -72,11 +75,11 @@ def main() -> None:
     bare = (time.perf_counter() - bare_start) / 20_000
 
     parts = {label: cumulative(*where) for label, where in CATEGORIES.items()}
-    parts["the rest: fieldbus + controller loop, up-front draws"] = total - sum(parts.values())
+    parts["the rest: up-front draws, spans, hand-offs"] = total - sum(v for k, v in parts.items() if not k.startswith(" "))
     print(f"dof{args.dof}: one chunk of {len(tasks)} episodes × {args.duration:g} s in one process: {total / steps * 1e6:.2f} µs/step")
     print(f"bare mj_step in a Python loop: {bare * 1e6:.2f} µs/step")
     for label, seconds in parts.items():
-        print(f"  {label:55s} {seconds / steps * 1e6:6.2f}")
+        print(f"  {label:60s} {seconds / steps * 1e6:6.2f}")
 
 
 if __name__ == "__main__":

@@ -37,6 +37,7 @@ def gen(
     address: Annotated[str | None, typer.Option("--address", help="Ray cluster address HOST:PORT (default: a local Ray instance).")] = None,
 ):
     """Simulate episodes under the 1 kHz fieldbus loop and write one HDF5 dataset (resumable)."""
+    from hybridmech import fieldbus
     from hybridmech import scenario as scenarios
     from hybridmech.generate import generate
 
@@ -50,6 +51,10 @@ def gen(
     if out is None:
         out = Path("data") / (f"dof{dof}.h5" if model is None else f"{Path(model).stem}.h5")
         out.parent.mkdir(exist_ok=True)
+    if fieldbus.library() is None and not fieldbus.unavailable().startswith("HYBRIDMECH_LOOP"):
+        err_console.print(
+            f"note: no compiled fieldbus loop ({fieldbus.unavailable()}): generating with the numpy loop, the same data more slowly; install a C compiler (cc) for it"
+        )
     total_steps = sc.episodes * sc.cycles * sc.fieldbus.substeps
     started = time.perf_counter()
     with Progress(

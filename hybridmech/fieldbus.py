@@ -1,0 +1,193 @@
+"""The fieldbus cycle compiled: ``fieldbus.c``, built on first use against the installed MuJoCo.
+
+The simulator's numpy loop (``simulate.py``) costs ~3 µs of Python per simulated step beside
+MuJoCo's own ~3.5 µs; this C loop runs the same cycle — measurement, controller, bus, ``mj_step``,
+logging — for one episode after the other, bit for bit the same (``tests/test_fieldbus.py``).
+
+It is compiled once per MuJoCo version and source with the system's C compiler (``cc``, or
+``$CC``) into ``$XDG_CACHE_HOME/hybridmech`` (``~/.cache/hybridmech``) and linked against the
+``libmujoco`` that the ``mujoco`` package ships, so its struct layouts are always the running
+MuJoCo's. Without a compiler the generator keeps the numpy loop; ``HYBRIDMECH_LOOP=numpy``
+asks for it.
+"""
+
+from __future__ import annotations
+
+import copy
+import ctypes
+import functools
+import hashlib
+import os
+import shlex
+import subprocess
+import tempfile
+from pathlib import Path
+
+import mujoco
+import numpy as np
+
+SOURCE = Path(__file__).with_name("fieldbus.c")
+FLAGS = ["-O2", "-fPIC", "-shared", "-ffp-contract=off", "-fno-fast-math"]
+ERROR_SIZE = 200  # as in fieldbus.c
+
+_p = ctypes.c_void_p
+_double = ctypes.POINTER(ctypes.c_double)
+
+
+class Chunk(ctypes.Structure):
+    """fieldbus.c's Chunk, field for field."""
+
+    _fields_ = [
+        *((name, ctypes.c_int) for name in ("n", "na", "nv", "nM", "nsite", "nbody", "njnt", "ee", "window", "latency", "substeps", "block")),
+        ("max_speed", ctypes.c_double),
+        ("models", ctypes.POINTER(_p)),
+        ("datas", ctypes.POINTER(_p)),
+        ("act", ctypes.POINTER(ctypes.c_int)),
+        ("actuator", ctypes.POINTER(ctypes.c_int)),
+        *(
+            (name, _p)
+            for name in (
+                "res", "inv_res", "kp", "kd", "limit", "inv_gear", "substep", "ref", "dref", "drop",
+                "q_ring", "t_ring", "cmd_ring", "applied", "cycle",
+                "time", "q", "qd", "cmd", "applied_log", "qacc", "bias", "passive", "constraint", "actuation",
+                "M", "site_xpos", "xanchor", "ee_xmat",
+                "s_site_xpos", "s_xpos", "s_xmat", "s_xaxis", "s_xanchor", "s_bias", "s_passive", "s_M",
+            )
+        ),
+    ]  # fmt: skip
+
+
+def _mujoco_library() -> Path:
+    here = Path(mujoco.__file__).parent
+    found = sorted(here.glob("libmujoco.so*")) or sorted(here.glob("libmujoco*.dylib"))
+    if not found:
+        raise OSError(f"no libmujoco shared library in {here}")
+    return found[0]
+
+
+def _cache_dir() -> Path:
+    return Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "hybridmech"
+
+
+@functools.cache
+def library() -> ctypes.CDLL | None:
+    """The compiled loop, built if this MuJoCo and source have not been built before; None when it
+    cannot be (no compiler, or ``HYBRIDMECH_LOOP=numpy``): see ``unavailable()``."""
+    return _load()[0]
+
+
+def unavailable() -> str:
+    """Why ``library()`` is None ("" when it is not)."""
+    return _load()[1]
+
+
+@functools.cache
+def _load() -> tuple[ctypes.CDLL | None, str]:
+    if os.environ.get("HYBRIDMECH_LOOP", "").lower() == "numpy":
+        return None, "HYBRIDMECH_LOOP=numpy"
+    try:
+        lib = _mujoco_library()
+        compiler = shlex.split(os.environ.get("CC") or "cc")
+        key = hashlib.sha256(SOURCE.read_bytes() + f"{mujoco.__version__} {lib} {compiler} {FLAGS}".encode()).hexdigest()[:16]
+        built = _cache_dir() / f"fieldbus-{key}.so"
+        if not built.exists():
+            built.parent.mkdir(parents=True, exist_ok=True)
+            include = Path(mujoco.__file__).parent / "include"
+            with tempfile.TemporaryDirectory(dir=built.parent) as tmp:  # then renamed: concurrent builds never see half a file
+                partial = Path(tmp) / built.name
+                command = [
+                    *compiler,
+                    *FLAGS,
+                    f"-I{include}",
+                    str(SOURCE),
+                    "-o",
+                    str(partial),
+                    f"-L{lib.parent}",
+                    f"-l:{lib.name}",
+                    f"-Wl,-rpath,{lib.parent}",
+                    "-lm",
+                ]
+                done = subprocess.run(command, capture_output=True, text=True)
+                if done.returncode:
+                    return None, f"{compiler[0]} failed: {(done.stderr.strip().splitlines() or ['?'])[0]}"
+                os.replace(partial, built)
+        cdll = ctypes.CDLL(str(built))
+    except (OSError, subprocess.SubprocessError) as exc:  # no compiler, no cache folder, no libmujoco
+        return None, str(exc)
+    cdll.hm_run.restype = None
+    cdll.hm_run.argtypes = [ctypes.POINTER(Chunk), ctypes.c_int, ctypes.c_int, ctypes.c_int, _p, ctypes.c_int, _p, _p, _p]
+    return cdll, ""
+
+
+# the fields the feed-forward reads from the latest sample, as Batch.bind gives them: (n, ...)
+SAMPLED = ("site_xpos", "xpos", "xmat", "xaxis", "xanchor", "qfrc_bias", "qfrc_passive", "M")
+_SAMPLE_SLOTS = dict(zip(SAMPLED, ("s_site_xpos", "s_xpos", "s_xmat", "s_xaxis", "s_xanchor", "s_bias", "s_passive", "s_M"), strict=True))
+_LOG_SLOTS = {
+    "time": "time", "q_exact": "q", "qd_exact": "qd", "ctrl_cmd": "cmd", "ctrl_applied": "applied_log", "qacc": "qacc",
+    "qfrc_bias": "bias", "qfrc_passive": "passive", "qfrc_constraint": "constraint", "qfrc_actuator": "actuation",
+    "M": "M", "site_xpos": "site_xpos", "xanchor": "xanchor", "ee_xmat": "ee_xmat",
+}  # fmt: skip
+
+
+class CompiledCycles:
+    """One chunk's episodes, each on its own mjData, stepped by ``fieldbus.c``.
+
+    ``arrays`` holds the loop's inputs and state by Chunk field name (all float64, C-contiguous,
+    kept alive here), ``logs`` the block logs by schema name, (n, B, ...) each.
+    """
+
+    def __init__(self, models: list[mujoco.MjModel], home: np.ndarray, *, act, actuator, ee: int, window: int, latency: int, substeps: int,
+                 max_speed: float, arrays: dict[str, np.ndarray], logs: dict[str, np.ndarray]):  # fmt: skip
+        self.lib = library()
+        n, m = len(models), models[0]
+        # a model per configuration, private: the loop sets its timestep before every step
+        private = {id(model): model for model in models}
+        private = {key: copy.copy(model) for key, model in private.items()}
+        self.models = [private[id(model)] for model in models]
+        self.datas = [mujoco.MjData(model) for model in self.models]
+        for model, data, q in zip(self.models, self.datas, home, strict=True):
+            data.qpos[:] = q
+            mujoco.mj_forward(model, data)
+        self.sample = {name: np.stack([getattr(d, name) for d in self.datas]) for name in SAMPLED}
+        self._keep = [self.models, self.datas]
+        self.status = np.zeros(n, np.uint8)
+        self.cycle = np.zeros(n, np.int32)
+        self.errors = np.zeros((n, ERROR_SIZE), np.uint8)
+
+        def pointer(a: np.ndarray):
+            assert a.flags.c_contiguous, "fieldbus.c reads C-contiguous arrays"
+            self._keep.append(a)
+            return a.ctypes.data
+
+        ints = [np.ascontiguousarray(x, np.int32) for x in (act, actuator)]
+        addresses = [(_p * n)(*(x._address for x in self.models)), (_p * n)(*(x._address for x in self.datas))]
+        self._keep += ints + addresses
+        c = Chunk(
+            n=n, na=len(act), nv=m.nv, nM=m.nM, nsite=m.nsite, nbody=m.nbody, njnt=m.njnt, ee=ee,
+            window=window, latency=latency, substeps=substeps, block=next(iter(logs.values())).shape[1], max_speed=max_speed,
+            models=addresses[0], datas=addresses[1],
+            act=ints[0].ctypes.data_as(ctypes.POINTER(ctypes.c_int)), actuator=ints[1].ctypes.data_as(ctypes.POINTER(ctypes.c_int)),
+        )  # fmt: skip
+        for name, a in arrays.items():
+            setattr(c, name, pointer(a))
+        c.cycle = pointer(self.cycle)
+        for name, a in logs.items():
+            setattr(c, _LOG_SLOTS[name], pointer(a))
+        for name, a in self.sample.items():
+            setattr(c, _SAMPLE_SLOTS[name], pointer(a))
+        self.chunk = ctypes.byref(c)
+
+    def run(self, k0: int, k1: int, b0: int, tff: np.ndarray, check: bool, alive: np.ndarray) -> dict[int, tuple[int, str | None]]:
+        """Cycles [k0, k1) of the live episodes (``alive``), with the feed-forward torque ``tff``
+        (k1 - k0, n, na); the episodes that failed: {episode: (cycle, MuJoCo's error or None if
+        the state diverged)}, the state being checked after cycle k1 - 1 when ``check``."""
+        tff = np.ascontiguousarray(tff)
+        alive_bytes = np.ascontiguousarray(alive, np.uint8)
+        self.status[:] = 0
+        self.lib.hm_run(
+            self.chunk, k0, k1, b0, tff.ctypes.data, int(check), alive_bytes.ctypes.data, self.status.ctypes.data, self.errors.ctypes.data
+        )
+        return {
+            int(i): (int(self.cycle[i]), bytes(self.errors[i]).split(b"\0", 1)[0].decode(errors="replace") if self.status[i] == 2 else None)
+            for i in np.flatnonzero(self.status)
+        }

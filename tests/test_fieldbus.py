@@ -1,0 +1,105 @@
+"""The compiled fieldbus loop (fieldbus.c) against the numpy loop on mujoco.batch, bit for bit.
+
+As MuJoCo's rollout is tested against a plain mj_step loop: same scenario, same episodes, every
+channel of every frame identical, and the same episodes fail for the same reasons.
+"""
+
+import dataclasses
+import os
+import subprocess
+import sys
+
+import mujoco
+import numpy as np
+import pytest
+
+from hybridmech import fieldbus
+from hybridmech.generate import configurations
+from hybridmech.scenario import load
+from hybridmech.simulate import simulate_chunk, tasks_for
+
+pytestmark = pytest.mark.skipif(fieldbus.library() is None, reason=f"no compiled loop: {fieldbus.unavailable()}")
+
+
+def scenario(episodes=5, duration_s=1.5, fieldbus=None, controller=None):
+    sc = load().replace(episodes=episodes, duration_s=duration_s, chunk_episodes=episodes)
+    sc = sc.replace(motion=dataclasses.replace(sc.motion, ramp_s=0.5))
+    if fieldbus:
+        sc = sc.replace(fieldbus=dataclasses.replace(sc.fieldbus, **fieldbus))
+    if controller:
+        sc = sc.replace(controller=dataclasses.replace(sc.controller, **controller))
+    return sc
+
+
+def both_loops(configs, sc):
+    tasks = tasks_for(sc)
+    return [simulate_chunk(configs, tasks, sc, compiled=compiled) for compiled in (False, True)]
+
+
+def assert_same(reference, compiled):
+    assert [r["status"] for r in compiled] == [r["status"] for r in reference]
+    assert [r["reason"] for r in compiled] == [r["reason"] for r in reference]
+    for e, (a, b) in enumerate(zip(reference, compiled, strict=True)):
+        if a["status"] != "ok":
+            continue
+        assert a["channels"].keys() == b["channels"].keys()
+        for name, value in a["channels"].items():
+            assert np.array_equal(value, b["channels"][name]), (e, name)
+        for name, stats in a["stats"].items():
+            for key, value in stats.items():
+                assert np.array_equal(value, b["stats"][name][key]), (e, name, key)
+
+
+CASES = {
+    "default": (6, {}, {}),
+    "dof10": (10, {}, {}),
+    # substeps log the first substep's forces; no encoder grid; no latency; gravity only
+    "substeps, exact encoder, no latency": (7, {"substeps": 3, "encoder_resolution_deg": 0.0, "latency_cycles": 0}, {"feedforward": "gravity"}),
+    "long latency, many drops, no feed-forward": (8, {"latency_cycles": 4, "drop_probability": 0.2, "jitter_std_s": 0.0}, {"feedforward": "none"}),
+    "feed-forward every 7 cycles": (9, {}, {"feedforward_period_cycles": 7}),
+}
+
+
+@pytest.mark.parametrize("case", list(CASES))
+def test_compiled_loop_logs_the_numpy_loops_bits(case):
+    dof, bus, controller = CASES[case]
+    sc = scenario(fieldbus=bus, controller=controller)
+    reference, compiled = both_loops(configurations(dof, None, sc), sc)
+    assert all(r["status"] == "ok" for r in reference)
+    assert_same(reference, compiled)
+
+
+def test_diverging_episodes_fail_alike():
+    # stiff undamped gains behind two cycles of latency: some episodes go unstable, not all
+    sc = scenario(episodes=6, duration_s=2.0, fieldbus={"latency_cycles": 2}, controller={"bandwidth_hz": 30.0, "damping_ratio": 0.0})
+    reference, compiled = both_loops(configurations(6, None, sc), sc)
+    assert 0 < sum(r["status"] == "diverged" for r in reference) < 6
+    assert_same(reference, compiled)
+
+
+def test_mujoco_errors_fail_the_episode_alike():
+    """An engine error fails its episode with MuJoCo's message instead of ending the process:
+    here the arena is too small for the constraint solver once diverging joints reach their
+    limits."""
+    sc = scenario(episodes=6, duration_s=2.0, fieldbus={"latency_cycles": 2}, controller={"bandwidth_hz": 30.0, "damping_ratio": 0.0})
+    cramped = []
+    for config in configurations(6, None, sc):
+        spec = mujoco.MjSpec.from_string(config.xml)
+        spec.memory = 2560  # bytes: enough to compile and to step within the limits
+        cramped.append(dataclasses.replace(config, model=spec.compile()))
+    reference, compiled = both_loops(cramped, sc)
+    assert any(r["reason"].startswith("MuJoCo error") and "mj_stackAlloc" in r["reason"] for r in reference), reference
+    assert_same(reference, compiled)
+
+
+def test_without_a_compiler_gen_runs_the_numpy_loop(tmp_path):
+    env = {**os.environ, "CC": "/bin/false", "XDG_CACHE_HOME": str(tmp_path / "cache")}
+    probe = "from hybridmech import fieldbus; print(fieldbus.library() is None, fieldbus.unavailable())"
+    done = subprocess.run([sys.executable, "-c", probe], env=env, capture_output=True, text=True, check=True)
+    assert done.stdout.startswith("True /bin/false failed"), done.stdout
+    out = tmp_path / "numpy.h5"
+    gen = [sys.executable, "-m", "hybridmech", "gen", "--dof", "6", "--episodes", "2", "--out", str(out)]
+    done = subprocess.run(gen, env=env, capture_output=True, text=True)
+    assert done.returncode == 0, done.stderr
+    assert "numpy loop" in done.stderr and "Traceback" not in done.stderr
+    assert subprocess.run([sys.executable, "-m", "hybridmech", "verify", str(out)], capture_output=True).returncode == 0
