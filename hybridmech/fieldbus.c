@@ -20,8 +20,10 @@ typedef struct {
   int window, latency, substeps;              // drive velocity window, bus latency (cycles)
   int block;                                  // B
   double max_speed;                           // a faster joint has diverged
+  int nstate;                                 // size of a state row (mjSTATE_INTEGRATION)
   mjModel** models;                           // (n) each episode's model (its own timestep)
-  mjData** datas;                             // (n)
+  mjData** datas;                             // (n) the mjData each runs on: one per model
+  double* states;                             // (n, nstate) each episode's state between runs
   const int* act;                             // (na) actuated dofs
   const int* actuator;                        // (na) the actuator driving each
   const double* res;                          // (na) encoder grid; 0: exact readings
@@ -77,6 +79,9 @@ static int run_episode(const Chunk* c, int i, int k0, int k1, int b0, const doub
   int n = c->n, na = c->na, nv = c->nv, W = c->window, L = c->latency;
   mjModel* m = c->models[i];
   mjData* d = c->datas[i];
+  double* state = c->states + (size_t)i * c->nstate;
+  // as mujoco.batch does: episodes share a hot mjData and keep only their state rows apart
+  mj_setState(m, d, state, mjSTATE_INTEGRATION);
   const double* kp = c->kp + (size_t)i * na;
   const double* kd = c->kd + (size_t)i * na;
   const double* limit = c->limit + (size_t)i * na;
@@ -129,6 +134,7 @@ static int run_episode(const Chunk* c, int i, int k0, int k1, int b0, const doub
     for (int s = 1; s < c->substeps; s++) mj_step(m, d);
   }
   keep_sample(c, d, i);
+  mj_getState(m, d, state, mjSTATE_INTEGRATION);
   if (!check) return 0;
   double fastest = 0.0;
   for (int v = 0; v < nv; v++) {
@@ -148,8 +154,7 @@ static void catch_error(const char* message) {
   longjmp(on_error, 1);
 }
 
-// Cycles [k0, k1) of every live episode (alive[i] != 0), one episode after the other (its
-// mjData stays in cache). status[i]: 0 running, 1 its state diverged (checked after the last
+// Cycles [k0, k1) of every live episode (alive[i] != 0), one episode after the other. status[i]: 0 running, 1 its state diverged (checked after the last
 // cycle when check != 0), 2 MuJoCo raised an error, whose message is in errors[i].
 void hm_run(const Chunk* c, int k0, int k1, int b0, const double* tff, int check,
             const unsigned char* alive, unsigned char* status, char (*errors)[ERROR_SIZE]) {

@@ -40,8 +40,10 @@ class Chunk(ctypes.Structure):
     _fields_ = [
         *((name, ctypes.c_int) for name in ("n", "na", "nv", "nM", "nsite", "nbody", "njnt", "ee", "window", "latency", "substeps", "block")),
         ("max_speed", ctypes.c_double),
+        ("nstate", ctypes.c_int),
         ("models", ctypes.POINTER(_p)),
         ("datas", ctypes.POINTER(_p)),
+        ("states", _p),
         ("act", ctypes.POINTER(ctypes.c_int)),
         ("actuator", ctypes.POINTER(ctypes.c_int)),
         *(
@@ -130,7 +132,7 @@ _LOG_SLOTS = {
 
 
 class CompiledCycles:
-    """One chunk's episodes, each on its own mjData, stepped by ``fieldbus.c``.
+    """One chunk's episodes, stepped by ``fieldbus.c``.
 
     ``arrays`` holds the loop's inputs and state by Chunk field name (all float64, C-contiguous,
     kept alive here), ``logs`` the block logs by schema name, (n, B, ...) each.
@@ -140,15 +142,26 @@ class CompiledCycles:
                  max_speed: float, arrays: dict[str, np.ndarray], logs: dict[str, np.ndarray]):  # fmt: skip
         self.lib = library()
         n, m = len(models), models[0]
-        # a model per configuration, private: the loop sets its timestep before every step
-        private = {id(model): model for model in models}
-        private = {key: copy.copy(model) for key, model in private.items()}
-        self.models = [private[id(model)] for model in models]
-        self.datas = [mujoco.MjData(model) for model in self.models]
-        for model, data, q in zip(self.models, self.datas, home, strict=True):
-            data.qpos[:] = q
+        # a model and an mjData per configuration, private: the loop sets the model's timestep
+        # before every step, and keeps each episode's state in a row of its own (as
+        # mujoco.batch does: one mjData stays in cache)
+        private: dict[int, tuple[mujoco.MjModel, mujoco.MjData]] = {}
+        for model in models:
+            if id(model) not in private:
+                own = copy.copy(model)
+                private[id(model)] = own, mujoco.MjData(own)
+        self.models = [private[id(model)][0] for model in models]
+        self.datas = [private[id(model)][1] for model in models]
+        spec = mujoco.mjtState.mjSTATE_INTEGRATION
+        self.states = np.zeros((n, mujoco.mj_stateSize(m, spec)))
+        self.sample = {name: np.zeros((n,) + getattr(self.datas[0], name).shape) for name in SAMPLED}
+        for i, (model, data) in enumerate(zip(self.models, self.datas, strict=True)):
+            mujoco.mj_resetData(model, data)
+            data.qpos[:] = home[i]
             mujoco.mj_forward(model, data)
-        self.sample = {name: np.stack([getattr(d, name) for d in self.datas]) for name in SAMPLED}
+            mujoco.mj_getState(model, data, self.states[i], spec)
+            for name in SAMPLED:
+                self.sample[name][i] = getattr(data, name)
         self._keep = [self.models, self.datas]
         self.status = np.zeros(n, np.uint8)
         self.cycle = np.zeros(n, np.int32)
@@ -165,7 +178,7 @@ class CompiledCycles:
         c = Chunk(
             n=n, na=len(act), nv=m.nv, nM=m.nM, nsite=m.nsite, nbody=m.nbody, njnt=m.njnt, ee=ee,
             window=window, latency=latency, substeps=substeps, block=next(iter(logs.values())).shape[1], max_speed=max_speed,
-            models=addresses[0], datas=addresses[1],
+            nstate=self.states.shape[1], models=addresses[0], datas=addresses[1], states=pointer(self.states),
             act=ints[0].ctypes.data_as(ctypes.POINTER(ctypes.c_int)), actuator=ints[1].ctypes.data_as(ctypes.POINTER(ctypes.c_int)),
         )  # fmt: skip
         for name, a in arrays.items():

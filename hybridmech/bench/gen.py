@@ -3,7 +3,8 @@
 Bare is a single-process Python loop of ``mj_step`` on the same compiled model, replaying the
 commands of a generated episode open loop, so both paths integrate the same kind of motion.
 End-to-end is the whole ``generate`` call on all cores: process start, reference motions, the
-vectorized fieldbus loop, every channel, HDF5 writing and the final statistics.
+fieldbus loop (compiled where it can be built: the result records which), every channel, HDF5
+writing and the final statistics.
 """
 
 from __future__ import annotations
@@ -16,6 +17,7 @@ from pathlib import Path
 import mujoco
 import numpy as np
 
+from hybridmech import fieldbus
 from hybridmech.bench import Result
 from hybridmech.dataset import open_dataset
 from hybridmech.generate import generate
@@ -44,7 +46,8 @@ def bare_steps_per_second(path: Path, *, seconds: float = 3.0) -> float:
 
 def run(settings: dict, *, out: Path, quick: bool) -> Result:
     cores = os.cpu_count() or 1
-    rows, data = [], {}
+    loop = "compiled (fieldbus.c)" if fieldbus.library() is not None else f"numpy ({fieldbus.unavailable()})"
+    rows, data = [], {"fieldbus_loop": loop}
     with tempfile.TemporaryDirectory() as tmp:
         for dof in settings["dofs"]:
             scenario = load().replace(episodes=settings["episodes"], duration_s=settings["duration_s"], chunk_episodes=settings["chunk_episodes"])
@@ -80,7 +83,7 @@ def run(settings: dict, *, out: Path, quick: bool) -> Result:
             wall = time.perf_counter() - started
             data["default_gen_dof6_seconds"] = wall
     verdict = "; ".join(f"{r['mechanism']}: {r['ratio']}× bare (target {0.8 * cores:.1f}×)" for r in rows)
-    summary = f"Generation throughput on {cores} cores: {verdict}."
+    summary = f"Generation throughput on {cores} cores, {loop} fieldbus loop: {verdict}."
     if "default_gen_dof6_seconds" in data:
         summary += f" `hybridmech gen --dof 6` (default scenario, 64 episodes × 8 s) took {data['default_gen_dof6_seconds']:.1f} s (target ≤ 60 s)."
     return Result("gen", summary, {"generator throughput vs bare mj_step (same model, same run)": rows}, data)
