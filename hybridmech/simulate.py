@@ -1,8 +1,9 @@
-"""The 1 kHz fieldbus loop, vectorized over a chunk of episodes on ``mujoco.batch``.
+"""The 1 kHz fieldbus loop over a chunk of episodes.
 
-Every episode of a chunk is one simulation of one ``Batch``; configurations differ only in model
-fields, which are expanded per simulation (bit-identical to running each configuration's own
-model). Per cycle k, for all simulations at once:
+The cycle runs compiled (``fieldbus.c``, one episode after the other) or, as its reference and
+where no C compiler is at hand, in numpy over all episodes at once on ``mujoco.batch``
+(``_NumpyCycles``: every episode one simulation of one ``Batch``; configurations differ only in
+model fields, expanded per simulation). Both log the same bits. Per cycle k:
 
 1. sample the exact state (time, q, q̇) — the start of the cycle;
 2. the drive measures: q quantized to the encoder grid, q̇ as the difference of quantized
@@ -17,6 +18,8 @@ The feed-forward τ_ff = Nᵀ(M N θ̈_ref + c − passive) projects the dynamic
 null-space basis N (``control.py``); M, c, N are refreshed every ``feedforward_period_cycles``
 from the latest sampled state (the exact one rather than its 0.01°-quantized reading: the
 model terms differ by less than 2e-4 relative), and Nᵀ M N θ̈_ref is applied every cycle.
+The cycles run in spans that end where Python has work: a refresh of these terms (numpy, for
+either loop), a divergence check every ``CHECK_CYCLES``, a full block.
 
 The logs leave in blocks of ``BLOCK_CYCLES``: every BLOCK_CYCLES cycles the block's raw fields
 become schema channels for all episodes at once (``_BlockPost``), are checked, folded into

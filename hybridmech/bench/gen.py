@@ -24,19 +24,24 @@ from hybridmech.generate import generate
 from hybridmech.scenario import load
 
 
-def bare_steps_per_second(path: Path, *, seconds: float = 3.0) -> float:
+def replay_inputs(path: Path) -> tuple[mujoco.MjModel, np.ndarray, np.ndarray, np.ndarray]:
+    """The first configuration's model, and episode 0's initial q, q̇ and applied controls (K, nu)."""
     with open_dataset(path) as ds:
         model = ds.config_model(0, source="mjb")
         ep = ds.episode(0, ["q_exact", "qd_exact", "ctrl_applied"])
         from hybridmech.verify import _actuators
 
         acts = _actuators(model, ds)
-    data = mujoco.MjData(model)
     ctrl = np.zeros((len(ep["ctrl_applied"]), model.nu))
     ctrl[:, acts] = ep["ctrl_applied"]
+    return model, ep["q_exact"][0], ep["qd_exact"][0], ctrl
+
+
+def bare_steps_per_second(model: mujoco.MjModel, q0: np.ndarray, qd0: np.ndarray, ctrl: np.ndarray, *, seconds: float = 3.0) -> float:
+    data = mujoco.MjData(model)
     steps, started = 0, time.perf_counter()
     while time.perf_counter() - started < seconds:
-        data.qpos[:], data.qvel[:] = ep["q_exact"][0], ep["qd_exact"][0]
+        data.qpos[:], data.qvel[:] = q0, qd0
         for u in ctrl:
             data.ctrl[:] = u
             mujoco.mj_step(model, data)
@@ -54,7 +59,9 @@ def run(settings: dict, *, out: Path, quick: bool) -> Result:
             path = Path(tmp) / f"dof{dof}.h5"
             summary = generate(dof=dof, model=None, scenario=scenario, out=path, workers=cores, command="bench gen")
             gen_rate = summary.sim_steps / summary.seconds
-            bare = bare_steps_per_second(path)
+            inputs = replay_inputs(path)
+            path.unlink()  # before timing bare: the kernel drops a deleted file's dirty pages instead of writing them back meanwhile
+            bare = bare_steps_per_second(*inputs)
             ratio = gen_rate / bare
             data[f"dof{dof}"] = {
                 "gen_steps_per_s": gen_rate,
@@ -75,7 +82,6 @@ def run(settings: dict, *, out: Path, quick: bool) -> Result:
                     "file [MB]": f"{summary.bytes / 1e6:.0f}",
                 }
             )
-            path.unlink()
         if settings.get("default_run"):
             path = Path(tmp) / "default.h5"
             started = time.perf_counter()
