@@ -71,7 +71,6 @@ def _cache_dir() -> Path:
     return Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "hybridmech"
 
 
-@functools.cache
 def library() -> ctypes.CDLL | None:
     """The compiled loop, built if this MuJoCo and source have not been built before; None when it
     cannot be (no compiler, or ``HYBRIDMECH_LOOP=numpy``): see ``unavailable()``."""
@@ -109,7 +108,10 @@ def _load() -> tuple[ctypes.CDLL | None, str]:
                     f"-Wl,-rpath,{lib.parent}",
                     "-lm",
                 ]
-                done = subprocess.run(command, capture_output=True, text=True)
+                try:
+                    done = subprocess.run(command, capture_output=True, text=True)
+                except FileNotFoundError:
+                    return None, f"no C compiler: {compiler[0]} not found"
                 if done.returncode:
                     return None, f"{compiler[0]} failed: {(done.stderr.strip().splitlines() or ['?'])[0]}"
                 os.replace(partial, built)

@@ -19,6 +19,7 @@ import multiprocessing
 import os
 import shlex
 import shutil
+import signal
 import sys
 import time
 import zlib
@@ -130,7 +131,14 @@ def _worker_init(dof, model, scenario_json, partial, layout, counter):
 
 def _local_worker_init(parent: int, *args):
     exit_with_parent(parent)
+    # Ctrl-C reaches the whole process group: the parent reports it; a worker leaves quietly
+    # (SystemExit, not a KeyboardInterrupt traceback on the terminal when it was waiting for work)
+    signal.signal(signal.SIGINT, _leave_quietly)
     _worker_init(*args)
+
+
+def _leave_quietly(signum, frame):
+    raise SystemExit(130)
 
 
 def _progress(counter):
