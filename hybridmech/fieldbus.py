@@ -1,7 +1,7 @@
 """The fieldbus cycle compiled: ``fieldbus.c``, built on first use against the installed MuJoCo.
 
-The simulator's numpy loop (``simulate.py``) costs ~3 µs of Python per simulated step beside
-MuJoCo's own ~3.5 µs; this C loop runs the same cycle — measurement, controller, bus, ``mj_step``,
+In the simulator's numpy loop (``simulate.py``) the cycle costs ~1 µs of Python per simulated
+step beside MuJoCo's own ~4 µs (dof6); this C loop runs the same cycle — measurement, controller, bus, ``mj_step``,
 logging — for one episode after the other, bit for bit the same (``tests/test_fieldbus.py``).
 
 It is compiled once per MuJoCo version and source with the system's C compiler (``cc``, or
@@ -31,7 +31,6 @@ FLAGS = ["-O2", "-fPIC", "-shared", "-ffp-contract=off", "-fno-fast-math"]
 ERROR_SIZE = 200  # as in fieldbus.c
 
 _p = ctypes.c_void_p
-_double = ctypes.POINTER(ctypes.c_double)
 
 
 class Chunk(ctypes.Structure):

@@ -36,6 +36,7 @@ import mujoco
 import numpy as np
 from mujoco import batch as mjbatch
 
+from hybridmech import fieldbus
 from hybridmech.control import ControllerConfig, pd_gains
 from hybridmech.mechanism import EE_SITE, Mechanism
 from hybridmech.motion import reference
@@ -232,10 +233,11 @@ class _NumpyCycles:
         self.timestep = batch.expand("opt.timestep")
         self.time, self.qpos, self.qvel, self.ctrl = (batch.bind(name) for name in ("time", "qpos", "qvel", "ctrl"))
         # derived fields bound before a call: a field bound after it reads zero until the next
-        self.sample = {name: batch.bind(name) for name in ("site_xpos", "xpos", "xmat", "xaxis", "xanchor", "qfrc_bias", "qfrc_passive", "M")}
+        self.sample = {name: batch.bind(name) for name in fieldbus.SAMPLED}
         self.act, self.actuator, self.ee, self.substeps, self.max_speed = act, actuator, ee, substeps, max_speed
         self.W, self.L = window, latency
         self.a, self.logs = arrays, logs
+        self.any_drop = arrays["drop"].view(bool).any(axis=1)  # (K,): a cycle with a dropped frame
         self.quantized = bool(np.all(arrays["res"] > 0))  # encoder_resolution_deg = 0: exact readings
         # frame-major views of the logs: log[j] is frame j of every episode, and where it comes from
         self.logged = [
@@ -255,7 +257,8 @@ class _NumpyCycles:
             self.logs[name].swapaxes(0, 1) for name in ("time", "q_exact", "qd_exact", "ctrl_cmd", "ctrl_applied")
         )
         res, inv_res, kp, kd, limit, inv_gear, applied = (a[name] for name in ("res", "inv_res", "kp", "kd", "limit", "inv_gear", "applied"))
-        q_ring, t_ring, cmd_ring, drop = a["q_ring"], a["t_ring"], a["cmd_ring"], a["drop"].view(bool)
+        q_ring, t_ring, cmd_ring, drop, any_drop = a["q_ring"], a["t_ring"], a["cmd_ring"], a["drop"].view(bool), self.any_drop
+        ref, dref, substep = a["ref"], a["dref"], a["substep"]
         low = -limit
         ids = None if alive.all() else np.flatnonzero(alive)
         failed: dict[int, tuple[int, str | None]] = {}
@@ -279,8 +282,8 @@ class _NumpyCycles:
             else:
                 v_meas = np.zeros_like(q_meas)
             tau[:] = tff[k - k0]
-            tau += kp * (a["ref"][k] - q_meas)
-            tau += kd * (a["dref"][k] - v_meas)
+            tau += kp * (ref[k] - q_meas)
+            tau += kd * (dref[k] - v_meas)
             np.maximum(tau, low, out=tau)  # clip, without np.clip's wrapper (4x the clipping itself)
             np.minimum(tau, limit, out=tau)
             cmd = cmd_ring[k % (L + 1)]
@@ -288,13 +291,13 @@ class _NumpyCycles:
             log_cmd[j] = cmd
             # the bus: the command of cycle k - L arrives, unless this frame is dropped
             fresh = cmd_ring[(k - L) % (L + 1)] if k >= L else applied
-            if drop[k].any():
+            if any_drop[k]:
                 applied[:] = np.where(drop[k][:, None], applied, fresh)
             else:
                 applied[:] = fresh
             log_applied[j] = applied
             ctrl[:, self.actuator] = applied
-            timestep[:] = a["substep"][k]
+            timestep[:] = substep[k]
             try:
                 batch.step(ids)
                 if self.substeps > 1:
@@ -348,8 +351,6 @@ def simulate_chunk(
             if r["status"] == "ok":
                 r["channels"] = {name: np.concatenate([b[name] for b in kept[pos]]) for name in kept[pos][0]}
         return results
-
-    from hybridmech import fieldbus
 
     if compiled is None:
         compiled = fieldbus.library() is not None
