@@ -193,20 +193,31 @@ class RawWriter:
 
     def episode(self, slot: int, channels: dict[str, np.ndarray]) -> dict[str, int]:
         """Write one episode's channels into row ``slot``; returns each channel's CRC-32."""
-        return self.frames(slot, 0, channels, {})
+        crcs = np.zeros((1, len(CHANNELS)), np.uint32)
+        self.block(np.zeros(1, int), np.array([slot]), 0, {name: value[None] for name, value in channels.items()}, crcs)
+        return {c.name: int(crc) for c, crc in zip(CHANNELS, crcs[0], strict=True)}
 
-    def frames(self, slot: int, start: int, channels: dict[str, np.ndarray], crcs: dict[str, int]) -> dict[str, int]:
-        """Write frames [start, start + B) of row ``slot``, B the channels' length; ``crcs``
-        (each channel's CRC-32 of the frames before ``start``) is carried on and returned."""
+    def block(self, rows: np.ndarray, slots: np.ndarray, start: int, channels: dict[str, np.ndarray], crcs: np.ndarray) -> None:
+        """Write frames [start, start + B) of episodes into file rows ``slots`` (r): every
+        channel, ``channels[name]`` (r, B, ...). Each channel's CRC-32 is carried on in ``crcs``
+        (n, len(CHANNELS)) uint32, row ``rows[e]`` for episode e (zlib.crc32(b"") is 0)."""
+        from hybridmech import fieldbus  # the C writer; it imports MuJoCo, which readers need not
+
         K = self.layout.frames_per_episode
-        for name, value in channels.items():
-            crc = crcs.get(name, 0)  # zlib.crc32(b"")
-            if self.layout.frame_bytes[name]:  # e.g. loop_gap of a mechanism without loops has none
-                value = np.ascontiguousarray(value, dtype=self.layout.dtypes[name])
-                crc = zlib.crc32(memoryview(value).cast("B"), crc)
-                self._pwrite(value, self.layout.offsets[f"data/{name}"] + (slot * K + start) * self.layout.frame_bytes[name])
-            crcs[name] = crc
-        return crcs
+        columns = []
+        for c in CHANNELS:
+            value = channels[c.name]
+            dtype = self.layout.dtypes[c.name]
+            if value.dtype != dtype or (len(value) and not value[0].flags.c_contiguous):  # each row's frames in one piece
+                value = np.ascontiguousarray(value, dtype=dtype)
+            columns.append((value, self.layout.offsets.get(f"data/{c.name}") or 0))
+        if fieldbus.write_block(self.fd, columns, rows, slots, K, start, crcs):
+            return
+        for e, (row, slot) in enumerate(zip(rows, slots, strict=True)):  # the same in Python
+            for c, (value, offset) in enumerate(columns):
+                if self.layout.frame_bytes[CHANNELS[c].name]:  # e.g. loop_gap of a mechanism without loops has none
+                    crcs[row, c] = zlib.crc32(memoryview(value[e]).cast("B"), int(crcs[row, c]))
+                    self._pwrite(value[e], offset + (slot * K + start) * self.layout.frame_bytes[CHANNELS[c].name])
 
     def array(self, key: str, value: np.ndarray) -> None:
         """The whole of a pre-allocated dataset (``episodes/status``, ``stats/q/mean``, …)."""

@@ -6,10 +6,12 @@
 // Arrays are C-contiguous doubles unless noted. n episodes, na actuated joints, K cycles,
 // B frames per log block; "frame-major" inputs are (K, n, ...), logs are (n, B, ...).
 
+#include <errno.h>
 #include <math.h>
 #include <setjmp.h>
 #include <stdio.h>
 #include <string.h>
+#include <unistd.h>
 
 #include <mujoco/mujoco.h>
 
@@ -170,4 +172,221 @@ void hm_run(const Chunk* c, int k0, int k1, int b0, const double* tff, int check
     status[i] = (unsigned char)run_episode(c, i, k0, k1, b0, tff, check);
   }
   mju_user_error = previous;
+}
+
+// ---------------------------------------------------------------------------------------------
+// A block's schema channels from its logs, their checks and running statistics: simulate.py's
+// _BlockPost for every live episode, the channels bit for bit (same operations, same order).
+
+typedef struct {
+  const double* src;               // (n, B, width): a log or a computed channel
+  int width;                       // values per frame
+  double *mean, *m2, *min, *max;   // (n, width) over the frames so far
+} Stat;
+
+typedef struct {
+  int n, block, nv, na, nM, nloop, ee, nsite, window;
+  const int* act;                  // (na) dofs with a torque sensor
+  const double *res, *inv_res;     // (nv) encoder grid of every joint (0: exact), its inverse (1 where 0)
+  double torque_res, inv_torque_res;
+  const int* m_index;              // (nv, nv) entry of MuJoCo's sparse M row; -1: structural zero
+  const int* loop_sites;           // (nloop, 2) the two sites each loop closure joins
+  const double* noise;             // (K, n, na) torque-sensor noise
+  const double* dt;                // (K, n) duration of each cycle
+  const unsigned char* drop;       // (K, n)
+  double max_gap;                  // a larger loop gap fails the episode
+  // logs of the block, (n, B, ...)
+  const double *time, *q_exact, *tau_exact, *M_sparse, *site_xpos, *ee_xmat;
+  // channels computed here, (n, B, ...)
+  double *q, *qd, *tau, *M, *ee_pos, *ee_quat, *loop_gap, *dt_out;
+  unsigned char* dropped;
+  double *carry_q, *carry_t;       // (n, W, nv), (n, W): the last W frames of q and time, right-aligned
+  int ncheck;                      // float channels checked for non-finite values, in schema order
+  const double* const* check;      // (ncheck) each (n, B, check_width[c])
+  const int* check_width;
+  int nstat;
+  const Stat* stats;
+} Post;
+
+static double quantized(double x, double res, double inv_res) {
+  return res > 0 ? rint(x * inv_res) * res : x;
+}
+
+static double np_max(double a, double b) { return (a >= b || isnan(a)) ? a : b; }  // np.maximum: NaN wins
+static double np_min(double a, double b) { return (a <= b || isnan(a)) ? a : b; }
+
+// simulate.mat_to_quat of one row-major rotation matrix
+static void mat_to_quat(const double* r, double* quat) {
+  double t[4] = {r[0] + r[4] + r[8], r[0] - r[4] - r[8], -r[0] + r[4] - r[8], -r[0] - r[4] + r[8]};
+  int pick = 0;  // np.argmax: the first maximum (a NaN counts as one)
+  for (int a = 1; a < 4 && !isnan(t[pick]); a++)
+    if (t[a] > t[pick] || isnan(t[a])) pick = a;
+  double s = sqrt(np_max(1.0 + t[pick], 1e-300)) * 2;
+  double w, x, y, z;
+  switch (pick) {
+    case 0: w = s / 4, x = (r[7] - r[5]) / s, y = (r[2] - r[6]) / s, z = (r[3] - r[1]) / s; break;
+    case 1: w = (r[7] - r[5]) / s, x = s / 4, y = (r[1] + r[3]) / s, z = (r[2] + r[6]) / s; break;
+    case 2: w = (r[2] - r[6]) / s, x = (r[1] + r[3]) / s, y = s / 4, z = (r[5] + r[7]) / s; break;
+    default: w = (r[3] - r[1]) / s, x = (r[2] + r[6]) / s, y = (r[5] + r[7]) / s, z = s / 4;
+  }
+  double norm = sqrt(w * w + x * x + y * y + z * z);
+  double sign = w / norm < 0 ? -1.0 : 1.0;
+  quat[0] = w / norm * sign, quat[1] = x / norm * sign, quat[2] = y / norm * sign, quat[3] = z / norm * sign;
+}
+
+static void post_channels(const Post* p, int i, int b0, int b) {
+  int nv = p->nv, na = p->na, n = p->n, W = p->window;
+  size_t row = (size_t)i * p->block;  // the episode's first frame in the block buffers
+  double* carry_q = p->carry_q + (size_t)i * W * nv;
+  double* carry_t = p->carry_t + (size_t)i * W;
+  for (int j = 0; j < b; j++) {
+    size_t f = row + j;
+    int k = b0 + j;
+    const double* qx = p->q_exact + f * nv;
+    double* q = p->q + f * nv;
+    for (int v = 0; v < nv; v++) q[v] = quantized(qx[v], p->res[v], p->inv_res[v]);
+    // the drive's window velocity, reaching back into the carry of earlier blocks
+    int past = k - W > 0 ? k - W : 0;
+    const double *q_past, *t_past;
+    if (past >= b0) {
+      q_past = p->q + (row + past - b0) * nv, t_past = p->time + row + past - b0;
+    } else {
+      q_past = carry_q + (size_t)(W - (b0 - past)) * nv, t_past = carry_t + W - (b0 - past);
+    }
+    double elapsed = p->time[f] - *t_past;
+    double* qd = p->qd + f * nv;
+    for (int v = 0; v < nv; v++) qd[v] = elapsed > 0 ? (q[v] - q_past[v]) / elapsed : 0.0;
+    // the torque sensor: noise, then resolution, on the actuated joints
+    double* tau = p->tau + f * nv;
+    const double* noise = p->noise + ((size_t)k * n + i) * na;
+    memset(tau, 0, sizeof(double) * nv);
+    for (int a = 0; a < na; a++) {
+      double x = p->tau_exact[f * nv + p->act[a]] + noise[a];
+      tau[p->act[a]] = quantized(x, p->torque_res, p->inv_torque_res);
+    }
+    const double* sparse = p->M_sparse + f * p->nM;
+    for (int e = 0; e < nv * nv; e++) p->M[f * nv * nv + e] = p->m_index[e] < 0 ? 0.0 : sparse[p->m_index[e]];
+    const double* sites = p->site_xpos + f * 3 * p->nsite;
+    copy(p->ee_pos + f * 3, sites + 3 * p->ee, 3);
+    mat_to_quat(p->ee_xmat + f * 9, p->ee_quat + f * 4);
+    for (int l = 0; l < p->nloop; l++) {
+      const double* pa = sites + 3 * p->loop_sites[2 * l];
+      const double* pb = sites + 3 * p->loop_sites[2 * l + 1];
+      double dx = pa[0] - pb[0], dy = pa[1] - pb[1], dz = pa[2] - pb[2];
+      p->loop_gap[f * p->nloop + l] = sqrt(dx * dx + dy * dy + dz * dz);
+    }
+    p->dt_out[f] = p->dt[(size_t)k * n + i];
+    p->dropped[f] = p->drop[(size_t)k * n + i];
+  }
+  // the carry: the last W frames of (carry, block), right-aligned; ascending order reads each
+  // source before it is overwritten
+  int c = b0 < W ? b0 : W, keep = c + b < W ? c + b : W;
+  for (int r = 0; r < keep; r++) {
+    int g = b0 + b - keep + r;  // frame number
+    const double* q = g >= b0 ? p->q + (row + g - b0) * nv : carry_q + (size_t)(W - (b0 - g)) * nv;
+    double t = g >= b0 ? p->time[row + g - b0] : carry_t[W - (b0 - g)];
+    memmove(carry_q + (size_t)(W - keep + r) * nv, q, sizeof(double) * nv);
+    carry_t[W - keep + r] = t;
+  }
+}
+
+// partial_stats of the block, merged into the running statistics as merge_stats does
+static void post_stats(const Post* p, int i, int b0, int b) {
+  for (int s = 0; s < p->nstat; s++) {
+    const Stat* st = p->stats + s;
+    int w = st->width;
+    const double* x = st->src + (size_t)i * p->block * w;
+    for (int c = 0; c < w; c++) {
+      double first = x[c], low = first, high = first, total = 0.0, squares = 0.0;
+      for (int j = 0; j < b; j++) {
+        double v = x[(size_t)j * w + c];
+        low = np_min(low, v), high = np_max(high, v);
+        double d = v - first;
+        total += d;
+        squares += d * d;
+      }
+      double mean = first + total / b, m2 = np_max(squares - total * total / b, 0.0);
+      size_t o = (size_t)i * w + c;
+      if (b0 == 0) {
+        st->mean[o] = mean, st->m2[o] = m2, st->min[o] = low, st->max[o] = high;
+      } else {
+        long long n_a = b0, n_b = b, total_n = n_a + n_b;
+        double delta = mean - st->mean[o];
+        st->mean[o] = st->mean[o] + delta * ((double)n_b / (double)total_n);
+        st->m2[o] = st->m2[o] + m2 + delta * delta * ((double)(n_a * n_b) / (double)total_n);
+        st->min[o] = np_min(st->min[o], low), st->max[o] = np_max(st->max[o], high);
+      }
+    }
+  }
+}
+
+// 0 if episode i's block passes; c + 1 if check channel c holds a non-finite value; -1 if a loop
+// gap exceeds max_gap (the worst and its time in *gap, *when)
+static int post_checks(const Post* p, int i, int b, double* gap, double* when) {
+  for (int c = 0; c < p->ncheck; c++) {
+    int w = p->check_width[c];
+    const double* x = p->check[c] + (size_t)i * p->block * w;
+    for (size_t e = 0; e < (size_t)b * w; e++)
+      if (!isfinite(x[e])) return c + 1;
+  }
+  if (!p->nloop) return 0;
+  int worst = 0;
+  const double* g = p->loop_gap + (size_t)i * p->block * p->nloop;
+  double most = -INFINITY;
+  for (int j = 0; j < b; j++)
+    for (int l = 0; l < p->nloop; l++)
+      if (g[j * p->nloop + l] > most) most = g[j * p->nloop + l], worst = j;
+  if (!(most > p->max_gap)) return 0;
+  *gap = most, *when = p->time[(size_t)i * p->block + worst];
+  return -1;
+}
+
+// Frames [b0, b0 + b) of every live episode: channels, statistics, then checks (verdict[i]
+// as post_checks; gap and when (n) for the loop-gap message).
+void hm_post(const Post* p, int b0, int b, const unsigned char* alive, int* verdict, double* gap, double* when) {
+  for (int i = 0; i < p->n; i++) {
+    if (!alive[i]) continue;
+    post_channels(p, i, b0, b);
+    post_stats(p, i, b0, b);
+    verdict[i] = post_checks(p, i, b, gap + i, when + i);
+  }
+}
+
+// ---------------------------------------------------------------------------------------------
+// Checksummed scatter write of a block: dataset.RawWriter.block.
+
+typedef unsigned long (*Crc32)(unsigned long crc, const unsigned char* buf, unsigned int len);
+
+typedef struct {
+  const unsigned char* base;       // frame 0 of row 0
+  long long episode_stride;        // bytes from one row to the next
+  long long frame_bytes;           // bytes of one frame
+  long long offset;                // file offset of the channel's first frame
+} Column;
+
+// Frames [start, start + b) of nrows episodes (the columns' rows) into file rows slot: each
+// column's bytes of each episode are CRC-32'd onto its entry of crcs (n, ncol), row pos[r],
+// then pwritten. Returns 0, or the errno of the write that failed.
+int hm_write(int fd, Crc32 crc32, int ncol, const Column* cols, int nrows, const long long* pos, const long long* slot,
+             long long frames_per_episode, long long start, long long b, unsigned int* crcs) {
+  for (int r = 0; r < nrows; r++) {
+    for (int c = 0; c < ncol; c++) {
+      const Column* col = cols + c;
+      if (!col->frame_bytes) continue;
+      const unsigned char* src = col->base + r * col->episode_stride;
+      size_t size = (size_t)(b * col->frame_bytes);
+      unsigned int* crc = crcs + (size_t)pos[r] * ncol + c;
+      *crc = (unsigned int)crc32(*crc, src, (unsigned int)size);
+      off_t at = (off_t)(col->offset + (slot[r] * frames_per_episode + start) * col->frame_bytes);
+      while (size) {
+        ssize_t done = pwrite(fd, src, size, at);
+        if (done < 0) {
+          if (errno == EINTR) continue;
+          return errno;
+        }
+        src += done, size -= (size_t)done, at += done;
+      }
+    }
+  }
+  return 0;
 }

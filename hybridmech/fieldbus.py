@@ -58,6 +58,45 @@ class Chunk(ctypes.Structure):
     ]  # fmt: skip
 
 
+class Stat(ctypes.Structure):
+    _fields_ = [("src", _p), ("width", ctypes.c_int), *((name, _p) for name in ("mean", "m2", "min", "max"))]
+
+
+class Post(ctypes.Structure):
+    """fieldbus.c's Post, field for field."""
+
+    _fields_ = [
+        *((name, ctypes.c_int) for name in ("n", "block", "nv", "na", "nM", "nloop", "ee", "nsite", "window")),
+        ("act", _p),
+        ("res", _p),
+        ("inv_res", _p),
+        ("torque_res", ctypes.c_double),
+        ("inv_torque_res", ctypes.c_double),
+        ("m_index", _p),
+        ("loop_sites", _p),
+        ("noise", _p),
+        ("dt", _p),
+        ("drop", _p),
+        ("max_gap", ctypes.c_double),
+        *(
+            (name, _p)
+            for name in (
+                "time", "q_exact", "tau_exact", "M_sparse", "site_xpos", "ee_xmat",
+                "q", "qd", "tau", "M", "ee_pos", "ee_quat", "loop_gap", "dt_out", "dropped", "carry_q", "carry_t",
+            )
+        ),
+        ("ncheck", ctypes.c_int),
+        ("check", ctypes.POINTER(_p)),
+        ("check_width", ctypes.POINTER(ctypes.c_int)),
+        ("nstat", ctypes.c_int),
+        ("stats", ctypes.POINTER(Stat)),
+    ]  # fmt: skip
+
+
+class Column(ctypes.Structure):
+    _fields_ = [("base", _p), *((name, ctypes.c_longlong) for name in ("episode_stride", "frame_bytes", "offset"))]
+
+
 def _mujoco_library() -> Path:
     here = Path(mujoco.__file__).parent
     found = sorted(here.glob("libmujoco.so*")) or sorted(here.glob("libmujoco*.dylib"))
@@ -119,6 +158,11 @@ def _load() -> tuple[ctypes.CDLL | None, str]:
         return None, str(exc)
     cdll.hm_run.restype = None
     cdll.hm_run.argtypes = [ctypes.POINTER(Chunk), ctypes.c_int, ctypes.c_int, ctypes.c_int, _p, ctypes.c_int, _p, _p, _p]
+    cdll.hm_post.restype = None
+    cdll.hm_post.argtypes = [ctypes.POINTER(Post), ctypes.c_int, ctypes.c_int, _p, _p, _p, _p]
+    cdll.hm_write.restype = ctypes.c_int
+    ll = ctypes.c_longlong
+    cdll.hm_write.argtypes = [ctypes.c_int, _p, ctypes.c_int, ctypes.POINTER(Column), ctypes.c_int, _p, _p, ll, ll, ll, _p]
     return cdll, ""
 
 
@@ -205,3 +249,81 @@ class CompiledCycles:
             int(i): (int(self.cycle[i]), bytes(self.errors[i]).split(b"\0", 1)[0].decode(errors="replace") if self.status[i] == 2 else None)
             for i in np.flatnonzero(self.status)
         }
+
+
+class CompiledPost:
+    """A chunk's block post-processing by ``fieldbus.c`` (``hm_post``): ``simulate._BlockPost``'s
+    channels, checks and running statistics for every live episode in one call.
+
+    ``sizes`` and ``arrays`` fill Post's fields by name (arrays C-contiguous, kept alive here);
+    ``checks`` are the (n, B, ...) float channels checked for non-finite values, in schema
+    order; ``stats`` pairs each channel's (n, B, ...) source with its running (mean, m2, min,
+    max) arrays, (n, ...) each.
+    """
+
+    def __init__(self, sizes: dict[str, int | float], arrays: dict[str, np.ndarray], checks: list[np.ndarray], stats: list[tuple[np.ndarray, tuple]]):
+        self.lib = library()
+        self._keep: list = []
+
+        def pointer(a: np.ndarray):
+            assert a.flags.c_contiguous, "fieldbus.c reads C-contiguous arrays"
+            self._keep.append(a)
+            return a.ctypes.data
+
+        p = Post(**sizes)
+        for name, a in arrays.items():
+            setattr(p, name, pointer(a))
+        n = sizes["n"]
+        check_ptrs = (_p * max(len(checks), 1))(*(pointer(a) for a in checks))
+        widths = (ctypes.c_int * max(len(checks), 1))(*(int(np.prod(a.shape[2:], dtype=int)) for a in checks))
+        table = (Stat * max(len(stats), 1))(
+            *(Stat(pointer(src), int(np.prod(src.shape[2:], dtype=int)), *(pointer(x) for x in out)) for src, out in stats)
+        )
+        p.ncheck, p.check, p.check_width, p.nstat, p.stats = len(checks), check_ptrs, widths, len(stats), table
+        self._keep += [check_ptrs, widths, table, p]
+        self.post = ctypes.byref(p)
+        self.verdict, self.gap, self.when = np.zeros(n, np.int32), np.zeros(n), np.zeros(n)
+
+    def process(self, b0: int, b: int, alive: np.ndarray) -> dict[int, tuple[int, float, float]]:
+        """Frames [b0, b0 + b) of the live episodes; those that fail a check: {episode: (verdict,
+        worst loop gap, its time)}, verdict c + 1 for a non-finite value in ``checks[c]``, -1
+        for a loop gap beyond the limit."""
+        alive_bytes = np.ascontiguousarray(alive, np.uint8)
+        self.verdict[:] = 0
+        self.lib.hm_post(self.post, b0, b, alive_bytes.ctypes.data, self.verdict.ctypes.data, self.gap.ctypes.data, self.when.ctypes.data)
+        return {int(i): (int(self.verdict[i]), float(self.gap[i]), float(self.when[i])) for i in np.flatnonzero(self.verdict)}
+
+
+@functools.cache
+def _crc32() -> int | None:
+    """Address of zlib's crc32 (the function Python's zlib.crc32 calls), None without a zlib."""
+    import ctypes.util
+
+    name = ctypes.util.find_library("z")
+    try:
+        return ctypes.cast(ctypes.CDLL(name).crc32, _p).value if name else None
+    except OSError:
+        return None
+
+
+def write_block(
+    fd: int, columns: list[tuple[np.ndarray, int]], rows: np.ndarray, slots: np.ndarray, frames_per_episode: int, start: int, crcs: np.ndarray
+) -> bool:
+    """``dataset.RawWriter.block`` in C: False when it cannot run here (then nothing was written).
+
+    ``columns``: each (r, b, ...) array (each row's frames contiguous, of the file's dtype) with
+    its file offset; ``rows`` (r) the entries of ``crcs`` (n, columns) they carry on."""
+    lib, crc32 = library(), _crc32()
+    if lib is None or crc32 is None:
+        return False
+    assert crcs.dtype == np.uint32 and crcs.flags.c_contiguous and crcs.shape[1] == len(columns)
+    cols = (Column * len(columns))()
+    for col, (a, offset) in zip(cols, columns, strict=True):
+        assert not len(a) or a[0].flags.c_contiguous, "each row's frames in one piece"
+        col.base, col.episode_stride, col.frame_bytes, col.offset = a.ctypes.data, a.strides[0], a[0, :1].nbytes, offset
+    b = columns[0][0].shape[1]
+    pos, slot = np.ascontiguousarray(rows, np.int64), np.ascontiguousarray(slots, np.int64)
+    err = lib.hm_write(fd, crc32, len(columns), cols, len(pos), pos.ctypes.data, slot.ctypes.data, frames_per_episode, start, b, crcs.ctypes.data)
+    if err:
+        raise OSError(err, os.strerror(err))
+    return True

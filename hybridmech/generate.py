@@ -153,10 +153,11 @@ def _progress(counter):
 def _run_chunk(number: int, tasks: list[EpisodeTask]) -> tuple[int, list[dict]]:
     w = _WORKER
     writer = dataset.RawWriter(w["partial"], w["layout"])
-    crcs: dict[int, dict[str, int]] = {}
+    crcs = np.zeros((len(tasks), len(CHANNELS)), np.uint32)  # each episode's channels' CRC-32 so far
+    slots = np.array([t.index for t in tasks])
 
-    def write(pos, start, channels):
-        writer.frames(tasks[pos].index, start, channels, crcs.setdefault(pos, {}))
+    def write(positions, start, channels):
+        writer.block(positions, slots[positions], start, channels, crcs)
 
     try:
         # No fsync here: bytes handed to the kernel survive the process being killed; only the
@@ -168,7 +169,7 @@ def _run_chunk(number: int, tasks: list[EpisodeTask]) -> tuple[int, list[dict]]:
     out = [_jsonable(r) for r in results]
     for pos, r in enumerate(out):
         if r["status"] == "ok":
-            r["crc32"] = [crcs[pos].get(c.name, 0) for c in CHANNELS]
+            r["crc32"] = crcs[pos].tolist()
     return number, out
 
 

@@ -41,6 +41,7 @@ from hybridmech.control import ControllerConfig, pd_gains
 from hybridmech.mechanism import EE_SITE, Mechanism
 from hybridmech.motion import reference
 from hybridmech.scenario import Scenario
+from hybridmech.schema import CHANNELS
 
 SLIDE_RESOLUTION = 1e-5  # m: encoder grid of slide joints
 
@@ -122,6 +123,7 @@ class _Kinematics:
             else:
                 ends = ((-1, a, m.eq_data[e, 0:3].copy()), (-1, b, m.eq_data[e, 3:6].copy()))
             self.points.append(ends)
+        self.site_form = all(site >= 0 for ends in self.points for site, _, _ in ends)  # every loop closes between two sites
         # the loop Jacobian of each end is ±(Σ over the joints above it): first end +, second −
         self.end_signs = np.array(
             [sign * ancestors[body] for ends in self.points for sign, (_, body, _) in zip((1.0, -1.0), ends, strict=True)]
@@ -327,10 +329,11 @@ def simulate_chunk(
 ) -> list[dict]:
     """Run ``tasks`` (episodes) of ``configs`` together, as one chunk.
 
-    The logs go out in blocks of ``BLOCK_CYCLES``: ``write(position, start, channels)`` receives,
-    for each episode still valid, every schema channel as a (B, ...) array of frames
-    [start, start + B) (valid only during the call). Without ``write`` the result keeps whole
-    copies under ``channels``. An episode that diverges or breaks a check stops receiving
+    The logs go out in blocks of ``BLOCK_CYCLES``: ``write(positions, start, channels)``
+    receives the episodes still valid (their positions in ``tasks``, (r,)) and every schema
+    channel of their frames [start, start + B), (r, B, ...) each, valid only during the call
+    (each episode's frames contiguous). Without ``write`` the result keeps whole copies under
+    ``channels``. An episode that diverges or breaks a check stops receiving
     blocks; its earlier blocks are left to the caller to discard. Returns one dict per task:
     ``status`` ("ok" | "diverged"), ``reason`` and, for "ok", ``stats`` (per channel of
     STATS_CHANNELS: count, mean, m2, min, max over frames). ``progress(steps)`` is called now and
@@ -343,8 +346,9 @@ def simulate_chunk(
     if write is None:
         kept: list[list[dict]] = [[] for _ in tasks]
 
-        def write(pos, start, channels):
-            kept[pos].append({name: value.copy() for name, value in channels.items()})
+        def write(positions, start, channels):
+            for e, pos in enumerate(positions):
+                kept[pos].append({name: value[e].copy() for name, value in channels.items()})
 
         results = simulate_chunk(configs, tasks, scenario, write=write, progress=progress, compiled=compiled)
         for pos, r in enumerate(results):
@@ -415,7 +419,7 @@ def simulate_chunk(
     shapes |= {name: (nv,) for name in ("qfrc_bias", "qfrc_passive", "qfrc_constraint", "qfrc_actuator")}
     shapes |= {"M": (model.nM,), "site_xpos": (model.nsite, 3), "xanchor": (model.njnt, 3), "ee_xmat": (9,)}
     log = {name: _buffer(name, (n, B) + shape) for name, shape in shapes.items()}
-    post = _BlockPost(mechs, scenario, kin, ee, noise, drop, dt)
+    post = (_CompiledBlockPost if compiled and kin.site_form else _BlockPost)(mechs, scenario, kin, ee, noise, drop, dt, log)
 
     home = np.array([m.home for m in mechs])
     options = dict(act=act, actuator=acts, ee=ee, window=W, latency=L, substeps=fb.substeps, max_speed=scenario.checks.max_speed)
@@ -432,14 +436,14 @@ def simulate_chunk(
         rows = np.flatnonzero(alive)
         if not len(rows):
             return
-        channels = post.block(log, b0, b, rows)
-        rejected = post.rejections(channels)
-        for e, i in enumerate(rows):
-            if e in rejected:
-                alive[i], reasons[i] = False, rejected[e]
-            else:
-                write(i, b0, {name: value[e] for name, value in channels.items()})
-        post.accumulate(channels, rows)
+        channels, rejected = post.process(b0, b, rows)
+        if rejected:
+            for e, reason in rejected.items():
+                alive[rows[e]], reasons[rows[e]] = False, reason
+            keep = np.array([e for e in range(len(rows)) if e not in rejected], int)
+            rows, channels = rows[keep], {name: value[keep] for name, value in channels.items()}
+        if len(rows):
+            write(rows, b0, channels)
 
     feedforward = ctl.feedforward != "none"
     inverse_dynamics = ctl.feedforward == "inverse_dynamics"
@@ -551,32 +555,39 @@ class _BlockPost:
     """Turns a block of raw logs into the schema channels, checks them and keeps running
     per-episode statistics — for all episodes of the block at once."""
 
-    def __init__(self, mechs: list[Mechanism], scenario: Scenario, kin: _Kinematics, ee: int, noise, drop, dt):
+    def __init__(self, mechs: list[Mechanism], scenario: Scenario, kin: _Kinematics, ee: int, noise, drop, dt, log: dict):
         self.mechs, self.scenario, self.kin, self.ee = mechs, scenario, kin, ee
-        self.noise, self.drop, self.dt = noise, drop, dt
+        self.noise, self.drop, self.dt, self.log = noise, drop, dt, log
         lead = mechs[0]
         self.act = lead.actuated_dofs
         self.resolution = encoder_resolution(lead, scenario)
-        self.site_form = all(site >= 0 for ends in kin.points for site, _, _ in ends)
         self.W = W = scenario.fieldbus.velocity_window_cycles
         # the last W frames of measured q and of time, right-aligned: the velocity window reaches back into them
         self.carry_q, self.carry_t = np.zeros((len(mechs), W, lead.model.nv)), np.zeros((len(mechs), W))
         self.stats: dict[str, dict] = {}
 
-    def block(self, log: dict, b0: int, b: int, rows: np.ndarray) -> dict[str, np.ndarray]:
+    def process(self, b0: int, b: int, rows: np.ndarray) -> tuple[dict[str, np.ndarray], dict[int, str]]:
+        """Frames [b0, b0 + b) of episodes ``rows``: every schema channel, (len(rows), b, ...)
+        each; why episodes (by position in ``rows``) fail the checks; the statistics updated."""
+        channels = self.block(b0, b, rows)
+        rejected = self.rejections(channels)
+        self.accumulate(channels, rows)
+        return channels, rejected
+
+    def block(self, b0: int, b: int, rows: np.ndarray) -> dict[str, np.ndarray]:
         """Every schema channel of frames [b0, b0 + b) of episodes ``rows``, (len(rows), b, ...) each."""
         fb = self.scenario.fieldbus
         sel = slice(None) if len(rows) == len(self.mechs) else rows  # a view when all are alive
-        raw = {name: value[sel, :b] for name, value in log.items()}
+        raw = {name: value[sel, :b] for name, value in self.log.items()}
         time, q_exact, tau_exact = raw["time"], raw["q_exact"], raw["qfrc_actuator"]
         r = len(rows)
         q = quantize(q_exact, self.resolution)
         tau = np.zeros_like(tau_exact)
         tau[..., self.act] = quantize(tau_exact[..., self.act] + self.noise[b0 : b0 + b, rows].swapaxes(0, 1), fb.torque_resolution)
         site_xpos = raw["site_xpos"]
-        if self.site_form:  # site-form: from the log
+        if self.kin.site_form:  # site-form: from the log
             flat = site_xpos.reshape((r * b,) + site_xpos.shape[2:])
-            gaps = [np.linalg.norm(pa - pb, axis=-1) for pa, pb in self.kin.loop_points(flat, None, None)]
+            gaps = [_norm3(pa - pb) for pa, pb in self.kin.loop_points(flat, None, None)]
             gap = np.stack(gaps, axis=-1).reshape(r, b, -1) if gaps else np.zeros((r, b, 0))
         else:  # body-form connects: recompute from the exact poses
             gap = np.stack([_body_form_gaps(self.mechs[i], q_exact[e]) for e, i in enumerate(rows)])
@@ -624,20 +635,20 @@ class _BlockPost:
     def rejections(self, channels: dict) -> dict[int, str]:
         """Why episodes (by position in the block) fail the scenario's checks; {} when none do."""
         out: dict[int, str] = {}
-        for name, value in channels.items():  # a sum is finite only if every term is (or it overflowed)
-            if name in ("q", "qd", "tau"):  # elementwise from q_exact and tau_exact: finite when they are
+        for name, value in channels.items():
+            if name not in CHECKED:
                 continue
             if name == "M":  # the dense M holds the same numbers as MuJoCo's sparse rows, and zeros
                 value = self.sparse_inertia
-            if value.dtype.kind == "f" and value.size:
-                for e in np.flatnonzero(~np.isfinite(value.reshape(len(value), -1).sum(axis=1))):
+            if value.size:
+                for e in np.flatnonzero(~np.isfinite(value.reshape(len(value), -1)).all(axis=1)):
                     out.setdefault(int(e), f"non-finite values in {name}")
         gap, limit = channels["loop_gap"], self.scenario.checks.max_loop_gap
         if gap.size:
             worst = gap.max(axis=2)  # (episodes, frames)
             for e in np.flatnonzero(worst.max(axis=1) > limit):
                 k = int(np.argmax(worst[e]))
-                out.setdefault(int(e), f"loop gap {worst[e, k] * 1e6:.1f} µm at t={channels['time'][e, k]:.3f} s exceeds {limit * 1e6:g} µm")
+                out.setdefault(int(e), _gap_reason(worst[e, k], channels["time"][e, k], limit))
         return out
 
     def accumulate(self, channels: dict, rows: np.ndarray) -> None:
@@ -703,5 +714,86 @@ def mat_to_quat(xmat: np.ndarray) -> np.ndarray:
         [(r[:, 1, 0] - r[:, 0, 1]) / s, (r[:, 0, 2] + r[:, 2, 0]) / s, (r[:, 1, 2] + r[:, 2, 1]) / s, s / 4],
     )
     quat = np.stack([w, x, y, z], axis=1)
-    quat /= np.linalg.norm(quat, axis=1, keepdims=True)
+    quat /= np.sqrt(w * w + x * x + y * y + z * z)[:, None]  # summed in this order, as fieldbus.c does
     return quat * np.where(quat[:, :1] < 0, -1.0, 1.0)
+
+
+def _norm3(d: np.ndarray) -> np.ndarray:
+    """Length of (..., 3) vectors, summed in the order fieldbus.c sums them."""
+    return np.sqrt(d[..., 0] * d[..., 0] + d[..., 1] * d[..., 1] + d[..., 2] * d[..., 2])
+
+
+def _gap_reason(gap: float, t: float, limit: float) -> str:
+    return f"loop gap {gap * 1e6:.1f} µm at t={t:.3f} s exceeds {limit * 1e6:g} µm"
+
+
+# the channels checked for non-finite values, in schema order: q, qd and tau are elementwise
+# from q_exact and tau_exact (finite when they are), dropped is not a float
+CHECKED = tuple(c.name for c in CHANNELS if c.name not in ("q", "qd", "tau", "dropped"))
+# the schema channels that are MuJoCo's fields as logged, by log name
+FROM_LOG = {
+    "time": "time", "q_exact": "q_exact", "qd_exact": "qd_exact", "qdd_exact": "qacc", "tau_exact": "qfrc_actuator",
+    "ctrl_cmd": "ctrl_cmd", "ctrl_applied": "ctrl_applied", "qfrc_bias": "qfrc_bias", "qfrc_passive": "qfrc_passive",
+    "qfrc_constraint": "qfrc_constraint", "joint_pos": "xanchor",
+}  # fmt: skip
+
+
+class _CompiledBlockPost:
+    """``_BlockPost`` in C (``fieldbus.CompiledPost``), for loops that close between sites: the
+    same channels bit for bit and the same checks; the statistics equal to rounding (the sums
+    over a block's frames run in another order than numpy's pairwise ones)."""
+
+    def __init__(self, mechs: list[Mechanism], scenario: Scenario, kin: _Kinematics, ee: int, noise, drop, dt, log: dict):
+        model, fb = mechs[0].model, scenario.fieldbus
+        n, B = log["time"].shape
+        nv, W = model.nv, fb.velocity_window_cycles
+        sites = np.array([[site for site, _, _ in ends] for ends in kin.points], np.int32).reshape(-1, 2)
+        res = encoder_resolution(mechs[0], scenario)
+        shapes = {"dt": (), "q": (nv,), "qd": (nv,), "tau": (nv,), "M": (nv, nv), "ee_pos": (3,), "ee_quat": (4,), "loop_gap": (len(sites),)}
+        computed = {name: _buffer(f"channel_{name}", (n, B) + shape) for name, shape in shapes.items()}
+        computed["dropped"] = np.empty((n, B), np.uint8)
+        self.sources = {c.name: log[FROM_LOG[c.name]] if c.name in FROM_LOG else computed[c.name] for c in CHANNELS}  # (n, B, ...) each
+        self.checked = [name for name in CHECKED if self.sources[name].size]
+        self.stats = {
+            name: {"count": 0, **{key: np.zeros((n,) + self.sources[name].shape[2:]) for key in ("mean", "m2", "min", "max")}}
+            for name in STATS_CHANNELS
+        }
+        sizes = dict(n=n, block=B, nv=nv, na=len(mechs[0].actuated_dofs), nM=model.nM, nloop=len(sites), ee=ee, nsite=model.nsite, window=W)
+        tres = fb.torque_resolution
+        sizes |= dict(torque_res=tres, inv_torque_res=1.0 / tres if tres > 0 else 1.0, max_gap=scenario.checks.max_loop_gap)
+        arrays = {
+            "act": np.ascontiguousarray(mechs[0].actuated_dofs, np.int32),
+            "res": res,
+            "inv_res": 1.0 / np.where(res > 0, res, 1.0),  # quantize() computes the same
+            "m_index": np.ascontiguousarray(kin.m_index, np.int32),
+            "loop_sites": sites,
+            "noise": noise,
+            "dt": dt,
+            "drop": drop.view(np.uint8),
+            **{name: log[name] for name in ("time", "q_exact", "site_xpos", "ee_xmat")},
+            "tau_exact": log["qfrc_actuator"],
+            "M_sparse": log["M"],
+            **{name if name != "dt" else "dt_out": a for name, a in computed.items()},
+            "carry_q": np.zeros((n, W, nv)),
+            "carry_t": np.zeros((n, W)),
+        }
+        checks = [log["M"] if name == "M" else self.sources[name] for name in self.checked]  # M: MuJoCo's sparse rows hold the same numbers
+        stats = [(self.sources[name], tuple(s[key] for key in ("mean", "m2", "min", "max"))) for name, s in self.stats.items()]
+        self.post = fieldbus.CompiledPost(sizes, arrays, checks, stats)
+        self.limit = scenario.checks.max_loop_gap
+
+    def process(self, b0: int, b: int, rows: np.ndarray) -> tuple[dict[str, np.ndarray], dict[int, str]]:
+        """As ``_BlockPost.process``."""
+        n = len(self.sources["time"])
+        alive = np.zeros(n, bool)
+        alive[rows] = True
+        failed = self.post.process(b0, b, alive)
+        for s in self.stats.values():
+            s["count"] += b
+        position = {int(i): e for e, i in enumerate(rows)}
+        rejected = {
+            position[i]: f"non-finite values in {self.checked[verdict - 1]}" if verdict > 0 else _gap_reason(gap, when, self.limit)
+            for i, (verdict, gap, when) in failed.items()
+        }
+        sel = slice(None) if len(rows) == n else rows  # a view when all are alive
+        return {name: src[sel, :b] for name, src in self.sources.items()}, rejected

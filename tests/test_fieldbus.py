@@ -1,7 +1,8 @@
 """The compiled fieldbus loop (fieldbus.c) against the numpy loop on mujoco.batch, bit for bit.
 
 As MuJoCo's rollout is tested against a plain mj_step loop: same scenario, same episodes, every
-channel of every frame identical, and the same episodes fail for the same reasons.
+channel of every frame identical, the same episodes fail for the same reasons, and the
+statistics agree to rounding (the C post sums frames in order, numpy pairwise).
 """
 
 import dataclasses
@@ -45,9 +46,17 @@ def assert_same(reference, compiled):
         assert a["channels"].keys() == b["channels"].keys()
         for name, value in a["channels"].items():
             assert np.array_equal(value, b["channels"][name]), (e, name)
+        # statistics: the C post sums a block's frames in order, numpy pairwise — equal to rounding
         for name, stats in a["stats"].items():
-            for key, value in stats.items():
-                assert np.array_equal(value, b["stats"][name][key]), (e, name, key)
+            other = b["stats"][name]
+            assert other["count"] == stats["count"], name
+            for key in ("min", "max"):
+                assert np.array_equal(stats[key], other[key]), (e, name, key)
+            scale = np.maximum(np.abs(stats["min"]), np.abs(stats["max"]))
+            np.testing.assert_allclose(other["mean"], stats["mean"], rtol=1e-12, atol=1e-13 * scale.max(initial=0), err_msg=f"{e} {name}")
+            np.testing.assert_allclose(
+                other["m2"], stats["m2"], rtol=1e-9, atol=1e-12 * stats["count"] * scale.max(initial=0) ** 2, err_msg=f"{e} {name}"
+            )
 
 
 CASES = {
@@ -74,6 +83,18 @@ def test_diverging_episodes_fail_alike():
     sc = scenario(episodes=6, duration_s=2.0, fieldbus={"latency_cycles": 2}, controller={"bandwidth_hz": 30.0, "damping_ratio": 0.0})
     reference, compiled = both_loops(configurations(6, None, sc), sc)
     assert 0 < sum(r["status"] == "diverged" for r in reference) < 6
+    assert_same(reference, compiled)
+
+
+def test_checks_reject_alike():
+    # a loop-gap limit between the episodes' largest gaps: some episodes are rejected, mid-run
+    sc = scenario(episodes=6)
+    configs = configurations(6, None, sc)
+    reference, _ = both_loops(configs, sc)
+    worst = sorted(float(r["stats"]["loop_gap"]["max"].max()) for r in reference)
+    sc = sc.replace(checks=dataclasses.replace(sc.checks, max_loop_gap=(worst[2] + worst[3]) / 2))
+    reference, compiled = both_loops(configs, sc)
+    assert sum(r["reason"].startswith("loop gap") for r in reference) == 3, [r["reason"] for r in reference]
     assert_same(reference, compiled)
 
 

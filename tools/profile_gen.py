@@ -33,11 +33,11 @@ CATEGORIES = {
     "feed-forward model terms": ("simulate.py", "basis"),
     "feed-forward torque": ("simulate.py", "feedforward_torque"),
     "reference motions": ("motion.py", "reference"),
-    "channels from the logs": ("simulate.py", "block"),
-    "checks": ("simulate.py", "rejections"),
-    "statistics": ("simulate.py", "accumulate"),
-    "CRC-32": ("", "<built-in method zlib.crc32>"),
-    "pwrite": ("", "<built-in method posix.pwrite>"),
+    "channels, checks, statistics": ("simulate.py", "process"),
+    "  of which in C (fieldbus.c)": ("fieldbus.py", "process"),
+    "CRC-32 and pwrite, in C (fieldbus.c)": ("fieldbus.py", "write_block"),
+    "CRC-32, in Python": ("", "<built-in method zlib.crc32>"),
+    "pwrite, in Python": ("", "<built-in method posix.pwrite>"),
 }
 
 
