@@ -37,6 +37,18 @@ typedef struct {
   double *q_ring, *t_ring, *cmd_ring;         // (W+1, n, na), (W+1, n), (L+1, n, na)
   double* applied;                            // (n, na) what each drive holds
   int* cycle;                                 // (n) the cycle each episode last began
+  int check_cycles;                           // the state is checked after every this many cycles
+  // the feed-forward: 0 none, 1 gravity (bias), 2 inverse dynamics; refreshed every period cycles
+  int feedforward, period;
+  int npassive, nend;                         // passive dofs; loop-closure ends (two per loop)
+  const int* passive_dofs;                    // (npassive)
+  const int *end_site, *end_body;             // (nend) the site of each end, or -1 and its body
+  const double* end_anchor;                   // (nend, 3) the point in the body's frame
+  const double* end_sign;                     // (nend, njnt) +1 / -1 on the joints above each end
+  const unsigned char* is_hinge;              // (njnt) else slide
+  const int* m_index;                         // (nv, nv) entry of MuJoCo's sparse M row; -1: zero
+  const double* ddref;                        // (K, n, na)
+  double *ff_bias, *reduced;                  // (n, na) N^T (c - passive), (n, na, na) N^T M N
   // logs, (n, B, ...)
   double *time, *q, *qd, *cmd, *applied_log, *qacc, *bias, *passive, *constraint, *actuation;
   double *M, *site_xpos, *xanchor, *ee_xmat;
@@ -74,10 +86,144 @@ static void keep_sample(const Chunk* c, const mjData* d, int i) {
   copy(c->s_M + (size_t)i * c->nM, d->M, c->nM);
 }
 
-// Episode i, cycles [k0, k1) of the block that starts at cycle b0; tff (k1 - k0, n, na) is
-// the feed-forward torque of each cycle. Returns 1 if the state diverged by the last cycle and
-// that cycle is a check (check != 0), else 0.
-static int run_episode(const Chunk* c, int i, int k0, int k1, int b0, const double* tff, int check) {
+// ---------------------------------------------------------------------------------------------
+// The feed-forward's model terms, as simulate._Kinematics computes them in numpy: every sum in
+// the same order (numpy's reference spells its sums out term by term for this).
+
+typedef struct {
+  const double *site_xpos, *xpos, *xmat, *xaxis, *xanchor, *bias, *passive, *M;
+} Fields;
+
+// A x = b for symmetric positive definite A (m, m) and nrhs columns b (m, nrhs), by Cholesky;
+// x overwrites b. simulate._cholesky_solve does the same operations.
+static void cholesky_solve(int m, int nrhs, const double* A, double* b) {
+  double L[m * m];
+  for (int j = 0; j < m; j++) {
+    double d = A[j * m + j];
+    for (int k = 0; k < j; k++) d = d - L[j * m + k] * L[j * m + k];
+    L[j * m + j] = sqrt(d);
+    for (int i = j + 1; i < m; i++) {
+      double s = A[i * m + j];
+      for (int k = 0; k < j; k++) s = s - L[i * m + k] * L[j * m + k];
+      L[i * m + j] = s / L[j * m + j];
+    }
+  }
+  for (int r = 0; r < nrhs; r++) {
+    for (int i = 0; i < m; i++) {  // L y = b
+      double s = b[i * nrhs + r];
+      for (int k = 0; k < i; k++) s = s - L[i * m + k] * b[k * nrhs + r];
+      b[i * nrhs + r] = s / L[i * m + i];
+    }
+    for (int i = m - 1; i >= 0; i--) {  // L^T x = y
+      double s = b[i * nrhs + r];
+      for (int k = i + 1; k < m; k++) s = s - L[k * m + i] * b[k * nrhs + r];
+      b[i * nrhs + r] = s / L[i * m + i];
+    }
+  }
+}
+
+// the loop null-space basis N (nv, na): identity on the actuated rows, -(Jp^T Jp)^-1 Jp^T Ja on
+// the passive ones, J the loop Jacobian: per end, the sum over the joints above it of
+// axis x (p - anchor) (hinge) or axis (slide), first end +, second -
+static void nullspace(const Chunk* c, const Fields* f, double* N) {
+  int nv = c->nv, na = c->na, np = c->npassive, R = 3 * (c->nend / 2);
+  memset(N, 0, sizeof(double) * nv * na);
+  for (int a = 0; a < na; a++) N[c->act[a] * na + a] = 1.0;
+  if (!R || !np) return;
+  double jac[R * nv];
+  for (int l = 0; l < c->nend / 2; l++) {
+    double lever[2][nv][3];
+    for (int s = 0; s < 2; s++) {
+      int e = 2 * l + s;
+      double p[3];
+      if (c->end_site[e] >= 0) {
+        copy(p, f->site_xpos + 3 * c->end_site[e], 3);
+      } else {  // xpos + xmat anchor
+        const double* x = f->xpos + 3 * c->end_body[e];
+        const double* r = f->xmat + 9 * c->end_body[e];
+        const double* a = c->end_anchor + 3 * e;
+        for (int k = 0; k < 3; k++) p[k] = x[k] + (r[3 * k] * a[0] + r[3 * k + 1] * a[1] + r[3 * k + 2] * a[2]);
+      }
+      for (int j = 0; j < c->njnt; j++) {
+        const double* ax = f->xaxis + 3 * j;
+        double d[3] = {p[0] - f->xanchor[3 * j], p[1] - f->xanchor[3 * j + 1], p[2] - f->xanchor[3 * j + 2]};
+        double v[3] = {ax[1] * d[2] - ax[2] * d[1], ax[2] * d[0] - ax[0] * d[2], ax[0] * d[1] - ax[1] * d[0]};
+        double sign = c->end_sign[e * c->njnt + j];
+        for (int k = 0; k < 3; k++) lever[s][j][k] = (c->is_hinge[j] ? v[k] : ax[k]) * sign;
+      }
+    }
+    for (int k = 0; k < 3; k++)
+      for (int j = 0; j < nv; j++) jac[(3 * l + k) * nv + j] = lever[0][j][k] + lever[1][j][k];
+  }
+  double A[np * np], B[np * na];
+  for (int p = 0; p < np; p++) {
+    for (int q = 0; q < np; q++) {
+      double s = 0.0;
+      for (int r = 0; r < R; r++) s += jac[r * nv + c->passive_dofs[p]] * jac[r * nv + c->passive_dofs[q]];
+      A[p * np + q] = s;
+    }
+    for (int a = 0; a < na; a++) {
+      double s = 0.0;
+      for (int r = 0; r < R; r++) s += jac[r * nv + c->passive_dofs[p]] * jac[r * nv + c->act[a]];
+      B[p * na + a] = s;
+    }
+  }
+  cholesky_solve(np, na, A, B);
+  for (int p = 0; p < np; p++)
+    for (int a = 0; a < na; a++) N[c->passive_dofs[p] * na + a] = -B[p * na + a];
+}
+
+// ff_bias = N^T (bias - passive) and, for inverse dynamics, reduced = N^T M N of episode i
+static void refresh_feedforward(const Chunk* c, int i, const Fields* f) {
+  int nv = c->nv, na = c->na;
+  double N[nv * na];
+  nullspace(c, f, N);
+  double* bias = c->ff_bias + (size_t)i * na;
+  for (int a = 0; a < na; a++) {
+    double s = 0.0;
+    for (int v = 0; v < nv; v++) s += N[v * na + a] * (f->bias[v] - f->passive[v]);
+    bias[a] = s;
+  }
+  if (c->feedforward != 2) return;
+  double MN[nv * na];
+  for (int v = 0; v < nv; v++)
+    for (int a = 0; a < na; a++) {
+      double s = 0.0;
+      for (int u = 0; u < nv; u++) s += (c->m_index[v * nv + u] < 0 ? 0.0 : f->M[c->m_index[v * nv + u]]) * N[u * na + a];
+      MN[v * na + a] = s;
+    }
+  double* reduced = c->reduced + (size_t)i * na * na;
+  for (int a = 0; a < na; a++)
+    for (int b = 0; b < na; b++) {
+      double s = 0.0;
+      for (int v = 0; v < nv; v++) s += N[v * na + a] * MN[v * na + b];
+      reduced[a * na + b] = s;
+    }
+}
+
+static Fields sampled(const Chunk* c, int i) {
+  return (Fields){c->s_site_xpos + (size_t)i * 3 * c->nsite, c->s_xpos + (size_t)i * 3 * c->nbody, c->s_xmat + (size_t)i * 9 * c->nbody,
+                  c->s_xaxis + (size_t)i * 3 * c->njnt, c->s_xanchor + (size_t)i * 3 * c->njnt, c->s_bias + (size_t)i * c->nv,
+                  c->s_passive + (size_t)i * c->nv, c->s_M + (size_t)i * c->nM};
+}
+
+static Fields current(const mjData* d) {
+  return (Fields){d->site_xpos, d->xpos, d->xmat, d->xaxis, d->xanchor, d->qfrc_bias, d->qfrc_passive, d->M};
+}
+
+static int diverged(const Chunk* c, const mjData* d) {
+  double fastest = 0.0;
+  for (int v = 0; v < c->nv; v++) {
+    if (!isfinite(d->qpos[v]) || !isfinite(d->qvel[v])) return 1;
+    double speed = fabs(d->qvel[v]);
+    fastest = speed > fastest ? speed : fastest;
+  }
+  return !(fastest < c->max_speed);
+}
+
+// Episode i, cycles [k0, k1) of the block that starts at cycle b0. Returns 1 if its state
+// diverged (checked after every check_cycles cycles; c->cycle[i] is the cycle), else 0.
+static int run_episode(const Chunk* c, int i, int k0, int k1, int b0) {
   int n = c->n, na = c->na, nv = c->nv, W = c->window, L = c->latency;
   mjModel* m = c->models[i];
   mjData* d = c->datas[i];
@@ -107,8 +253,28 @@ static int run_episode(const Chunk* c, int i, int k0, int k1, int b0, const doub
     // the controller: tau = tff + kp (ref - q_meas) + kd (dref - v_meas), clipped
     const double* ref = c->ref + ((size_t)k * n + i) * na;
     const double* dref = c->dref + ((size_t)k * n + i) * na;
-    const double* ff = tff + ((size_t)(k - k0) * n + i) * na;
     double* cmd = c->cmd_ring + ((size_t)(k % (L + 1)) * n + i) * na;
+    // the feed-forward's model terms, from the latest sample: MuJoCo's fields of the last step
+    // (at the start of a run they belong to another episode: the sample kept for this one)
+    if (c->feedforward && k % c->period == 0) {
+      Fields f = k == k0 ? sampled(c, i) : current(d);
+      refresh_feedforward(c, i, &f);
+      if (k == 0)  // before the first command arrives the drive holds the home pose
+        for (int a = 0; a < na; a++) {
+          double tau = c->ff_bias[(size_t)i * na + a];
+          tau = tau < -limit[a] ? -limit[a] : tau;
+          tau = tau > limit[a] ? limit[a] : tau;
+          applied[a] = tau * inv_gear[a];
+        }
+    }
+    double ff[na];
+    const double* ddref = c->ddref + ((size_t)k * n + i) * na;
+    const double* reduced = c->reduced + (size_t)i * na * na;
+    for (int a = 0; a < na; a++) {
+      ff[a] = c->ff_bias[(size_t)i * na + a];
+      if (c->feedforward == 2)
+        for (int b = 0; b < na; b++) ff[a] += reduced[a * na + b] * ddref[b];
+    }
     for (int a = 0; a < na; a++) {
       double x = d->qpos[c->act[a]];
       q_meas[a] = c->res[a] > 0 ? rint(x * c->inv_res[a]) * c->res[a] : x;
@@ -134,17 +300,11 @@ static int run_episode(const Chunk* c, int i, int k0, int k1, int b0, const doub
     mj_step(m, d);
     log_derived(c, d, i, j);
     for (int s = 1; s < c->substeps; s++) mj_step(m, d);
+    if ((k + 1) % c->check_cycles == 0 && diverged(c, d)) return 1;
   }
   keep_sample(c, d, i);
   mj_getState(m, d, state, mjSTATE_INTEGRATION);
-  if (!check) return 0;
-  double fastest = 0.0;
-  for (int v = 0; v < nv; v++) {
-    if (!isfinite(d->qpos[v]) || !isfinite(d->qvel[v])) return 1;
-    double speed = fabs(d->qvel[v]);
-    fastest = speed > fastest ? speed : fastest;
-  }
-  return !(fastest < c->max_speed);
+  return 0;
 }
 
 // mju_error inside mj_step returns here (MuJoCo's default handler would exit the process)
@@ -156,10 +316,11 @@ static void catch_error(const char* message) {
   longjmp(on_error, 1);
 }
 
-// Cycles [k0, k1) of every live episode (alive[i] != 0), one episode after the other. status[i]: 0 running, 1 its state diverged (checked after the last
-// cycle when check != 0), 2 MuJoCo raised an error, whose message is in errors[i].
-void hm_run(const Chunk* c, int k0, int k1, int b0, const double* tff, int check,
-            const unsigned char* alive, unsigned char* status, char (*errors)[ERROR_SIZE]) {
+// Cycles [k0, k1) of every live episode (alive[i] != 0), one episode after the other. status[i]:
+// 0 running, 1 its state diverged, 2 MuJoCo raised an error, whose message is in errors[i]; a
+// failed episode stops at cycle[i].
+void hm_run(const Chunk* c, int k0, int k1, int b0, const unsigned char* alive, unsigned char* status,
+            char (*errors)[ERROR_SIZE]) {
   void (*previous)(const char*) = mju_user_error;
   mju_user_error = catch_error;
   for (int i = 0; i < c->n; i++) {
@@ -169,7 +330,7 @@ void hm_run(const Chunk* c, int k0, int k1, int b0, const double* tff, int check
       memcpy(errors[i], error_text, ERROR_SIZE);
       continue;
     }
-    status[i] = (unsigned char)run_episode(c, i, k0, k1, b0, tff, check);
+    status[i] = (unsigned char)run_episode(c, i, k0, k1, b0);
   }
   mju_user_error = previous;
 }

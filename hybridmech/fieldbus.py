@@ -50,6 +50,13 @@ class Chunk(ctypes.Structure):
             for name in (
                 "res", "inv_res", "kp", "kd", "limit", "inv_gear", "substep", "ref", "dref", "drop",
                 "q_ring", "t_ring", "cmd_ring", "applied", "cycle",
+            )
+        ),
+        *((name, ctypes.c_int) for name in ("check_cycles", "feedforward", "period", "npassive", "nend")),
+        *(
+            (name, _p)
+            for name in (
+                "passive_dofs", "end_site", "end_body", "end_anchor", "end_sign", "is_hinge", "m_index", "ddref", "ff_bias", "reduced",
                 "time", "q", "qd", "cmd", "applied_log", "qacc", "bias", "passive", "constraint", "actuation",
                 "M", "site_xpos", "xanchor", "ee_xmat",
                 "s_site_xpos", "s_xpos", "s_xmat", "s_xaxis", "s_xanchor", "s_bias", "s_passive", "s_M",
@@ -157,7 +164,7 @@ def _load() -> tuple[ctypes.CDLL | None, str]:
     except (OSError, subprocess.SubprocessError) as exc:  # no compiler, no cache folder, no libmujoco
         return None, str(exc)
     cdll.hm_run.restype = None
-    cdll.hm_run.argtypes = [ctypes.POINTER(Chunk), ctypes.c_int, ctypes.c_int, ctypes.c_int, _p, ctypes.c_int, _p, _p, _p]
+    cdll.hm_run.argtypes = [ctypes.POINTER(Chunk), ctypes.c_int, ctypes.c_int, ctypes.c_int, _p, _p, _p]
     cdll.hm_post.restype = None
     cdll.hm_post.argtypes = [ctypes.POINTER(Post), ctypes.c_int, ctypes.c_int, _p, _p, _p, _p]
     cdll.hm_write.restype = ctypes.c_int
@@ -184,7 +191,8 @@ class CompiledCycles:
     """
 
     def __init__(self, models: list[mujoco.MjModel], home: np.ndarray, *, act, actuator, ee: int, window: int, latency: int, substeps: int,
-                 max_speed: float, arrays: dict[str, np.ndarray], logs: dict[str, np.ndarray]):  # fmt: skip
+                 max_speed: float, check_cycles: int, feedforward: int, period: int, arrays: dict[str, np.ndarray],
+                 logs: dict[str, np.ndarray]):  # fmt: skip
         self.lib = library()
         n, m = len(models), models[0]
         # a model and an mjData per configuration, private: the loop sets the model's timestep
@@ -223,6 +231,8 @@ class CompiledCycles:
         c = Chunk(
             n=n, na=len(act), nv=m.nv, nM=m.nM, nsite=m.nsite, nbody=m.nbody, njnt=m.njnt, ee=ee,
             window=window, latency=latency, substeps=substeps, block=next(iter(logs.values())).shape[1], max_speed=max_speed,
+            check_cycles=check_cycles, feedforward=feedforward, period=period, npassive=len(arrays["passive_dofs"]),
+            nend=len(arrays["end_site"]),
             nstate=self.states.shape[1], models=addresses[0], datas=addresses[1], states=pointer(self.states),
             act=ints[0].ctypes.data_as(ctypes.POINTER(ctypes.c_int)), actuator=ints[1].ctypes.data_as(ctypes.POINTER(ctypes.c_int)),
         )  # fmt: skip
@@ -235,16 +245,14 @@ class CompiledCycles:
             setattr(c, _SAMPLE_SLOTS[name], pointer(a))
         self.chunk = ctypes.byref(c)
 
-    def run(self, k0: int, k1: int, b0: int, tff: np.ndarray, check: bool, alive: np.ndarray) -> dict[int, tuple[int, str | None]]:
-        """Cycles [k0, k1) of the live episodes (``alive``), with the feed-forward torque ``tff``
-        (k1 - k0, n, na); the episodes that failed: {episode: (cycle, MuJoCo's error or None if
-        the state diverged)}, the state being checked after cycle k1 - 1 when ``check``."""
-        tff = np.ascontiguousarray(tff)
+    def run(self, k0: int, k1: int, b0: int, alive: np.ndarray) -> dict[int, tuple[int, str | None]]:
+        """Cycles [k0, k1) of the live episodes (``alive``) of the block that starts at b0; the
+        episodes that failed: {episode: (cycle, MuJoCo's error, or None where the state
+        diverged)}. The feed-forward's model terms are refreshed every ``period`` cycles and the
+        state is checked after every ``check_cycles``, as the numpy loop does."""
         alive_bytes = np.ascontiguousarray(alive, np.uint8)
         self.status[:] = 0
-        self.lib.hm_run(
-            self.chunk, k0, k1, b0, tff.ctypes.data, int(check), alive_bytes.ctypes.data, self.status.ctypes.data, self.errors.ctypes.data
-        )
+        self.lib.hm_run(self.chunk, k0, k1, b0, alive_bytes.ctypes.data, self.status.ctypes.data, self.errors.ctypes.data)
         return {
             int(i): (int(self.cycle[i]), bytes(self.errors[i]).split(b"\0", 1)[0].decode(errors="replace") if self.status[i] == 2 else None)
             for i in np.flatnonzero(self.status)

@@ -141,8 +141,9 @@ class _Kinematics:
             for site, body, anchor in ends:
                 if site >= 0:
                     pts.append(site_xpos[:, site])
-                else:
-                    pts.append(xpos[:, body] + np.einsum("nij,j->ni", xmat[:, body].reshape(-1, 3, 3), anchor))
+                else:  # xpos + xmat·anchor, summed in fieldbus.c's order
+                    r = xmat[:, body].reshape(-1, 3, 3)
+                    pts.append(xpos[:, body] + (r[:, :, 0] * anchor[0] + r[:, :, 1] * anchor[1] + r[:, :, 2] * anchor[2]))
             out.append(tuple(pts))
         return out
 
@@ -160,9 +161,65 @@ class _Kinematics:
         lever *= self.end_signs[None, :, :, None]  # +1 / −1 on the joints above each end, 0 elsewhere
         jac = (lever[:, 0::2] + lever[:, 1::2]).transpose(0, 1, 3, 2).reshape(n, -1, self.nv)  # (n, 3·loops, nv)
         jp, ja = jac[:, :, self.passive], jac[:, :, self.act]
-        jpt = jp.transpose(0, 2, 1)
-        basis[:, self.passive] = -np.linalg.solve(jpt @ jp, jpt @ ja)
+        basis[:, self.passive] = -_cholesky_solve(_gram(jp, jp), _gram(jp, ja))
         return basis
+
+    def feedforward_terms(self, sample: dict, inverse_dynamics: bool) -> tuple[np.ndarray, np.ndarray | None]:
+        """Nᵀ(c − passive) (n, na) and, for inverse dynamics, Nᵀ M N (n, na, na) at the sampled
+        fields (``fieldbus.SAMPLED``), every sum in fieldbus.c's order."""
+        basis = self.basis(sample["site_xpos"], sample["xpos"], sample["xmat"], sample["xaxis"], sample["xanchor"])
+        force = sample["qfrc_bias"] - sample["qfrc_passive"]
+        bias = np.zeros(basis.shape[::2])
+        for v in range(self.nv):
+            bias += basis[:, v] * force[:, v, None]
+        if not inverse_dynamics:
+            return bias, None
+        inertia = self.dense_inertia(sample["M"])
+        mn = np.zeros(basis.shape)
+        for u in range(self.nv):
+            mn += inertia[:, :, u, None] * basis[:, None, u, :]
+        reduced = np.zeros(basis.shape[:1] + basis.shape[2:] * 2)
+        for v in range(self.nv):
+            reduced += basis[:, v, :, None] * mn[:, v, None, :]
+        return bias, reduced
+
+
+def _gram(x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """xᵀy of stacks (n, R, p), (n, R, q) → (n, p, q), summed over R in order."""
+    out = np.zeros((x.shape[0], x.shape[2], y.shape[2]))
+    for r in range(x.shape[1]):
+        out += x[:, r, :, None] * y[:, r, None, :]
+    return out
+
+
+def _cholesky_solve(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """x of a x = b for stacks of symmetric positive definite a (n, m, m), b (n, m, c): by
+    Cholesky, operation for operation as fieldbus.c's cholesky_solve (np.linalg.solve's LAPACK
+    order cannot be reproduced there)."""
+    m = a.shape[1]
+    low = np.zeros_like(a)
+    for j in range(m):
+        d = a[:, j, j].copy()
+        for k in range(j):
+            d = d - low[:, j, k] * low[:, j, k]
+        low[:, j, j] = np.sqrt(d)
+        for i in range(j + 1, m):
+            s = a[:, i, j].copy()
+            for k in range(j):
+                s = s - low[:, i, k] * low[:, j, k]
+            low[:, i, j] = s / low[:, j, j]
+    x = b.copy()
+    for i in range(m):  # L y = b
+        s = x[:, i].copy()
+        for k in range(i):
+            s = s - low[:, i, k, None] * x[:, k]
+        x[:, i] = s / low[:, i, i, None]
+    for i in reversed(range(m)):  # Lᵀ x = y
+        s = x[:, i].copy()
+        for k in range(i + 1, m):
+            s = s - low[:, k, i, None] * x[:, k]
+        x[:, i] = s / low[:, i, i, None]
+    return x
 
 
 def _model_fields_differing(models: list[mujoco.MjModel]) -> list[str]:
@@ -223,8 +280,9 @@ class _NumpyCycles:
     feed-forward's fields of the latest sample.
     """
 
-    def __init__(self, configs, tasks, home, *, act, actuator, ee, window, latency, substeps, max_speed, arrays, logs):
+    def __init__(self, configs, tasks, home, *, kin, act, actuator, ee, window, latency, substeps, max_speed, check_cycles, feedforward, period, arrays, logs):  # fmt: skip
         model = configs[tasks[0].config].model
+        self.kin, self.check_cycles, self.feedforward, self.period = kin, check_cycles, feedforward, period
         self.batch = batch = mjbatch.Batch(model, nsim=len(tasks), nthread=1)
         config_of = [t.config for t in tasks]
         for name in _model_fields_differing([configs[c].model for c in sorted(set(config_of))]):
@@ -251,8 +309,31 @@ class _NumpyCycles:
         self.qvel[:] = 0.0
         batch.forward()
 
-    def run(self, k0, k1, b0, tff, check, alive):
-        """As ``fieldbus.CompiledCycles.run``."""
+    def run(self, k0, k1, b0, alive):
+        """As ``fieldbus.CompiledCycles.run``: in spans that end where the feed-forward's model
+        terms are refreshed (every ``period`` cycles, from the latest sample) or the state is
+        checked (every ``check_cycles``)."""
+        a, P, C = self.a, self.period, self.check_cycles
+        failed: dict[int, tuple[int, str | None]] = {}
+        alive = alive.copy()
+        k = k0
+        while k < k1 and alive.any():
+            if self.feedforward and k % P == 0:
+                a["ff_bias"][:], reduced = self.kin.feedforward_terms(self.sample, self.feedforward == 2)
+                if reduced is not None:
+                    a["reduced"][:] = reduced
+                if k == 0:  # before the first command arrives the drive holds the home pose
+                    a["applied"][:] = np.clip(a["ff_bias"], -a["limit"], a["limit"]) * a["inv_gear"]
+            end = min(k1, (k // C + 1) * C, (k // P + 1) * P if self.feedforward else k1)
+            tff = feedforward_torque(a["ff_bias"], a["reduced"] if self.feedforward == 2 else None, a["ddref"][k:end])
+            for i, why in self._cycles(k, end, b0, tff, end % C == 0, alive).items():
+                failed[i], alive[i] = why, False
+            k = end
+        return failed
+
+    def _cycles(self, k0, k1, b0, tff, check, alive):
+        """Cycles [k0, k1) with the feed-forward torque ``tff`` (k1 - k0, n, na); the state checked
+        after the last when ``check``."""
         a, W, L, act = self.a, self.W, self.L, self.act
         time, qpos, qvel, ctrl, timestep, batch = self.time, self.qpos, self.qvel, self.ctrl, self.timestep, self.batch
         log_time, log_q, log_qd, log_cmd, log_applied = (
@@ -411,6 +492,18 @@ def simulate_chunk(
         "t_ring": _buffer("t_ring", (W + 1, n)),
         "cmd_ring": _buffer("cmd_ring", (L + 1, n, na)),
         "applied": np.zeros((n, na)),  # what each drive holds
+        # the feed-forward: reference accelerations, the loop closures it projects through,
+        # and its model terms Nᵀ(c − passive), Nᵀ M N (refreshed every P cycles)
+        "ddref": ddref,
+        "passive_dofs": np.ascontiguousarray(lead.passive_dofs, np.int32),
+        "end_site": np.array([site for ends in kin.points for site, _, _ in ends], np.int32),
+        "end_body": np.array([body for ends in kin.points for _, body, _ in ends], np.int32),
+        "end_anchor": np.array([np.zeros(3) if anchor is None else anchor for ends in kin.points for _, _, anchor in ends]).reshape(-1, 3),
+        "end_sign": np.ascontiguousarray(kin.end_signs),
+        "is_hinge": kin.is_hinge.astype(np.uint8),
+        "m_index": np.ascontiguousarray(kin.m_index, np.int32),
+        "ff_bias": np.zeros((n, na)),
+        "reduced": np.zeros((n, na, na)),
     }
 
     # --- one block of logs, episode-major (each episode's frames contiguous), reused ---------
@@ -422,11 +515,13 @@ def simulate_chunk(
     post = (_CompiledBlockPost if compiled and kin.site_form else _BlockPost)(mechs, scenario, kin, ee, noise, drop, dt, log)
 
     home = np.array([m.home for m in mechs])
+    feedforward = {"none": 0, "gravity": 1, "inverse_dynamics": 2}[ctl.feedforward]
     options = dict(act=act, actuator=acts, ee=ee, window=W, latency=L, substeps=fb.substeps, max_speed=scenario.checks.max_speed)
+    options |= dict(check_cycles=CHECK_CYCLES, feedforward=feedforward, period=P)
     if compiled:
         loop = fieldbus.CompiledCycles([m.model for m in mechs], home, **options, arrays=state, logs=log)
     else:
-        loop = _NumpyCycles(configs, tasks, home, **options, arrays=state, logs=log)
+        loop = _NumpyCycles(configs, tasks, home, kin=kin, **options, arrays=state, logs=log)
 
     alive = np.ones(n, bool)
     reasons = [""] * n
@@ -445,40 +540,22 @@ def simulate_chunk(
         if len(rows):
             write(rows, b0, channels)
 
-    feedforward = ctl.feedforward != "none"
-    inverse_dynamics = ctl.feedforward == "inverse_dynamics"
-    ff_bias, reduced = np.zeros((n, na)), np.zeros((n, na, na))
     errstate = np.errstate(all="ignore")  # a diverging episode must not spam warnings: it is caught below
     errstate.__enter__()
-    b0 = k0 = 0
-    while k0 < K:
-        # model terms of the feed-forward, from the latest sample (every P cycles)
-        if feedforward and k0 % P == 0:
-            sample = loop.sample
-            basis = kin.basis(sample["site_xpos"], sample["xpos"], sample["xmat"], sample["xaxis"], sample["xanchor"])
-            ff_bias = np.einsum("nva,nv->na", basis, sample["qfrc_bias"] - sample["qfrc_passive"])
-            if inverse_dynamics:
-                reduced = basis.transpose(0, 2, 1) @ kin.dense_inertia(sample["M"]) @ basis
-        if k0 == 0:  # before the first command arrives the drive holds the home pose
-            state["applied"][:] = np.clip(ff_bias, -limit, limit) * inv_gear
-        # a span of cycles ends where Python has work: a feed-forward refresh, a check, a full block
-        k1 = min(K, b0 + B, (k0 // CHECK_CYCLES + 1) * CHECK_CYCLES, (k0 // P + 1) * P if feedforward else K)
-        tff = feedforward_torque(ff_bias, reduced if inverse_dynamics else None, ddref[k0:k1])
-        for i, (k, error) in loop.run(k0, k1, b0, tff, k1 % CHECK_CYCLES == 0, alive).items():
+    for b0 in range(0, K, B):
+        k1 = min(K, b0 + B)
+        for i, (k, error) in loop.run(b0, k1, b0, alive).items():
             t = log["time"][i, k - b0]
             if error is None:
                 reasons[i] = f"state diverged at t={t:.3f} s (non-finite or faster than {scenario.checks.max_speed:g})"
             else:
                 reasons[i] = f"MuJoCo error at t={t:.3f} s: {error}"
             alive[i] = False
-        if k1 - b0 == B or k1 == K:
-            if progress:
-                progress((k1 - b0) * int(alive.sum()) * fb.substeps)
-            hand_off(b0, k1 - b0)
-            b0 = k1
+        if progress:
+            progress((k1 - b0) * int(alive.sum()) * fb.substeps)
+        hand_off(b0, k1 - b0)
         if not alive.any():
             break
-        k0 = k1
     errstate.__exit__(None, None, None)
 
     stats = post.stats
