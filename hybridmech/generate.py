@@ -21,6 +21,7 @@ import shlex
 import shutil
 import signal
 import sys
+import threading
 import time
 import zlib
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
@@ -210,9 +211,7 @@ def _run_local(pending, init, *, workers, address):
         for k, chunk in pending:
             yield (*_run_chunk(k, chunk), counter.value)
         return
-    # forkserver: workers fork from a clean server that has imported the simulator once, so they
-    # start fast (spawn re-imports everything) without inheriting this process's threads
-    context = multiprocessing.get_context("forkserver")
+    context = multiprocessing.get_context(_start_method())
     context.set_forkserver_preload(["hybridmech.simulate", "hybridmech.dataset", "hybridmech.mechanism"])
     counter = context.Value("q", 0)
     with ProcessPoolExecutor(workers, mp_context=context, initializer=_local_worker_init, initargs=(os.getpid(), *init, counter)) as pool:
@@ -226,6 +225,13 @@ def _run_local(pending, init, *, workers, address):
                     raise UserError("a generation worker died (out of memory, or killed); rerun the same command to resume") from None
             if not finished:
                 yield (None, None, counter.value)
+
+
+def _start_method() -> str:
+    """fork where this process runs no other thread: workers start at once, with the simulator
+    imported; else forkserver, whose workers fork from a clean server (a fork inherits no lock
+    that another thread held) but wait for it to import the simulator (~0.2 s)."""
+    return "fork" if threading.active_count() == 1 and "fork" in multiprocessing.get_all_start_methods() else "forkserver"
 
 
 def _run_ray(pending, init, *, workers, address):
