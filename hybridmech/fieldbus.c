@@ -4,7 +4,7 @@
 // multiply-adds: numpy rounds every product).
 //
 // Arrays are C-contiguous doubles unless noted. n episodes, na actuated joints, K cycles,
-// B frames per log block; "frame-major" inputs are (K, n, ...), logs are (n, B, ...).
+// B frames per log block; inputs are (n, K, ...), logs (n, B, ...): episode-major.
 
 #include <errno.h>
 #include <math.h>
@@ -20,7 +20,7 @@
 typedef struct {
   int n, na, nv, nM, nsite, nbody, njnt, ee;  // sizes; ee: the end-effector site
   int window, latency, substeps;              // drive velocity window, bus latency (cycles)
-  int block;                                  // B
+  int block, cycles;                          // B, K
   double max_speed;                           // a faster joint has diverged
   int nstate;                                 // size of a state row (mjSTATE_INTEGRATION)
   mjModel** models;                           // (n) each episode's model (its own timestep)
@@ -31,9 +31,9 @@ typedef struct {
   const double* res;                          // (na) encoder grid; 0: exact readings
   const double* inv_res;                      // (na) 1 / res (1 where res is 0)
   const double *kp, *kd, *limit, *inv_gear;   // (n, na)
-  const double* substep;                      // (K, n) physics step of each cycle
-  const double *ref, *dref;                   // (K, n, na)
-  const unsigned char* drop;                  // (K, n) frame dropped
+  const double* substep;                      // (n, K) physics step of each cycle
+  const double *ref, *dref;                   // (n, K, na)
+  const unsigned char* drop;                  // (n, K) frame dropped
   double *q_ring, *t_ring, *cmd_ring;         // (W+1, n, na), (W+1, n), (L+1, n, na)
   double* applied;                            // (n, na) what each drive holds
   int* cycle;                                 // (n) the cycle each episode last began
@@ -47,7 +47,7 @@ typedef struct {
   const double* end_sign;                     // (nend, njnt) +1 / -1 on the joints above each end
   const unsigned char* is_hinge;              // (njnt) else slide
   const int* m_index;                         // (nv, nv) entry of MuJoCo's sparse M row; -1: zero
-  const double* ddref;                        // (K, n, na)
+  const double* ddref;                        // (n, K, na)
   double *ff_bias, *reduced;                  // (n, na) N^T (c - passive), (n, na, na) N^T M N
   // logs, (n, B, ...)
   double *time, *q, *qd, *cmd, *applied_log, *qacc, *bias, *passive, *constraint, *actuation;
@@ -251,8 +251,8 @@ static int run_episode(const Chunk* c, int i, int k0, int k1, int b0) {
     const double* q_past = c->q_ring + ((size_t)past * n + i) * na;
     double elapsed = t - c->t_ring[(size_t)past * n + i];
     // the controller: tau = tff + kp (ref - q_meas) + kd (dref - v_meas), clipped
-    const double* ref = c->ref + ((size_t)k * n + i) * na;
-    const double* dref = c->dref + ((size_t)k * n + i) * na;
+    const double* ref = c->ref + ((size_t)i * c->cycles + k) * na;
+    const double* dref = c->dref + ((size_t)i * c->cycles + k) * na;
     double* cmd = c->cmd_ring + ((size_t)(k % (L + 1)) * n + i) * na;
     // the feed-forward's model terms, from the latest sample: MuJoCo's fields of the last step
     // (at the start of a run they belong to another episode: the sample kept for this one)
@@ -268,7 +268,7 @@ static int run_episode(const Chunk* c, int i, int k0, int k1, int b0) {
         }
     }
     double ff[na];
-    const double* ddref = c->ddref + ((size_t)k * n + i) * na;
+    const double* ddref = c->ddref + ((size_t)i * c->cycles + k) * na;
     const double* reduced = c->reduced + (size_t)i * na * na;
     for (int a = 0; a < na; a++) {
       ff[a] = c->ff_bias[(size_t)i * na + a];
@@ -289,14 +289,14 @@ static int run_episode(const Chunk* c, int i, int k0, int k1, int b0) {
     copy(c->cmd + f * na, cmd, na);
 
     // the bus: the command of cycle k - L arrives, unless this frame is dropped
-    if (!c->drop[(size_t)k * n + i]) {
+    if (!c->drop[(size_t)i * c->cycles + k]) {
       const double* fresh = k >= L ? c->cmd_ring + ((size_t)((k - L) % (L + 1)) * n + i) * na : applied;
       copy(applied, fresh, na);
     }
     copy(c->applied_log + f * na, applied, na);
     for (int a = 0; a < na; a++) d->ctrl[c->actuator[a]] = applied[a];
 
-    m->opt.timestep = c->substep[(size_t)k * n + i];
+    m->opt.timestep = c->substep[(size_t)i * c->cycles + k];
     mj_step(m, d);
     log_derived(c, d, i, j);
     for (int s = 1; s < c->substeps; s++) mj_step(m, d);
@@ -346,15 +346,15 @@ typedef struct {
 } Stat;
 
 typedef struct {
-  int n, block, nv, na, nM, nloop, ee, nsite, window;
+  int n, block, cycles, nv, na, nM, nloop, ee, nsite, window;
   const int* act;                  // (na) dofs with a torque sensor
   const double *res, *inv_res;     // (nv) encoder grid of every joint (0: exact), its inverse (1 where 0)
   double torque_res, inv_torque_res;
   const int* m_index;              // (nv, nv) entry of MuJoCo's sparse M row; -1: structural zero
   const int* loop_sites;           // (nloop, 2) the two sites each loop closure joins
-  const double* noise;             // (K, n, na) torque-sensor noise
-  const double* dt;                // (K, n) duration of each cycle
-  const unsigned char* drop;       // (K, n)
+  const double* noise;             // (n, K, na) torque-sensor noise
+  const double* dt;                // (n, K) duration of each cycle
+  const unsigned char* drop;       // (n, K)
   double max_gap;                  // a larger loop gap fails the episode
   // logs of the block, (n, B, ...)
   const double *time, *q_exact, *tau_exact, *M_sparse, *site_xpos, *ee_xmat;
@@ -419,7 +419,7 @@ static void post_channels(const Post* p, int i, int b0, int b) {
     for (int v = 0; v < nv; v++) qd[v] = elapsed > 0 ? (q[v] - q_past[v]) / elapsed : 0.0;
     // the torque sensor: noise, then resolution, on the actuated joints
     double* tau = p->tau + f * nv;
-    const double* noise = p->noise + ((size_t)k * n + i) * na;
+    const double* noise = p->noise + ((size_t)i * p->cycles + k) * na;
     memset(tau, 0, sizeof(double) * nv);
     for (int a = 0; a < na; a++) {
       double x = p->tau_exact[f * nv + p->act[a]] + noise[a];
@@ -436,8 +436,8 @@ static void post_channels(const Post* p, int i, int b0, int b) {
       double dx = pa[0] - pb[0], dy = pa[1] - pb[1], dz = pa[2] - pb[2];
       p->loop_gap[f * p->nloop + l] = sqrt(dx * dx + dy * dy + dz * dz);
     }
-    p->dt_out[f] = p->dt[(size_t)k * n + i];
-    p->dropped[f] = p->drop[(size_t)k * n + i];
+    p->dt_out[f] = p->dt[(size_t)i * p->cycles + k];
+    p->dropped[f] = p->drop[(size_t)i * p->cycles + k];
   }
   // the carry: the last W frames of (carry, block), right-aligned; ascending order reads each
   // source before it is overwritten

@@ -37,7 +37,7 @@ class Chunk(ctypes.Structure):
     """fieldbus.c's Chunk, field for field."""
 
     _fields_ = [
-        *((name, ctypes.c_int) for name in ("n", "na", "nv", "nM", "nsite", "nbody", "njnt", "ee", "window", "latency", "substeps", "block")),
+        *((name, ctypes.c_int) for name in ("n", "na", "nv", "nM", "nsite", "nbody", "njnt", "ee", "window", "latency", "substeps", "block", "cycles")),
         ("max_speed", ctypes.c_double),
         ("nstate", ctypes.c_int),
         ("models", ctypes.POINTER(_p)),
@@ -73,7 +73,7 @@ class Post(ctypes.Structure):
     """fieldbus.c's Post, field for field."""
 
     _fields_ = [
-        *((name, ctypes.c_int) for name in ("n", "block", "nv", "na", "nM", "nloop", "ee", "nsite", "window")),
+        *((name, ctypes.c_int) for name in ("n", "block", "cycles", "nv", "na", "nM", "nloop", "ee", "nsite", "window")),
         ("act", _p),
         ("res", _p),
         ("inv_res", _p),
@@ -231,7 +231,7 @@ class CompiledCycles:
         c = Chunk(
             n=n, na=len(act), nv=m.nv, nM=m.nM, nsite=m.nsite, nbody=m.nbody, njnt=m.njnt, ee=ee,
             window=window, latency=latency, substeps=substeps, block=next(iter(logs.values())).shape[1], max_speed=max_speed,
-            check_cycles=check_cycles, feedforward=feedforward, period=period, npassive=len(arrays["passive_dofs"]),
+            cycles=arrays["ref"].shape[1], check_cycles=check_cycles, feedforward=feedforward, period=period, npassive=len(arrays["passive_dofs"]),
             nend=len(arrays["end_site"]),
             nstate=self.states.shape[1], models=addresses[0], datas=addresses[1], states=pointer(self.states),
             act=ints[0].ctypes.data_as(ctypes.POINTER(ctypes.c_int)), actuator=ints[1].ctypes.data_as(ctypes.POINTER(ctypes.c_int)),

@@ -297,7 +297,7 @@ class _NumpyCycles:
         self.act, self.actuator, self.ee, self.substeps, self.max_speed = act, actuator, ee, substeps, max_speed
         self.W, self.L = window, latency
         self.a, self.logs = arrays, logs
-        self.any_drop = arrays["drop"].view(bool).any(axis=1)  # (K,): a cycle with a dropped frame
+        self.any_drop = arrays["drop"].view(bool).any(axis=0)  # (K,): a cycle with a dropped frame
         self.quantized = bool(np.all(arrays["res"] > 0))  # encoder_resolution_deg = 0: exact readings
         # frame-major views of the logs: log[j] is frame j of every episode, and where it comes from
         self.logged = [
@@ -325,7 +325,7 @@ class _NumpyCycles:
                 if k == 0:  # before the first command arrives the drive holds the home pose
                     a["applied"][:] = np.clip(a["ff_bias"], -a["limit"], a["limit"]) * a["inv_gear"]
             end = min(k1, (k // C + 1) * C, (k // P + 1) * P if self.feedforward else k1)
-            tff = feedforward_torque(a["ff_bias"], a["reduced"] if self.feedforward == 2 else None, a["ddref"][k:end])
+            tff = feedforward_torque(a["ff_bias"], a["reduced"] if self.feedforward == 2 else None, a["ddref"][:, k:end].swapaxes(0, 1))
             for i, why in self._cycles(k, end, b0, tff, end % C == 0, alive).items():
                 failed[i], alive[i] = why, False
             k = end
@@ -365,8 +365,8 @@ class _NumpyCycles:
             else:
                 v_meas = np.zeros_like(q_meas)
             tau[:] = tff[k - k0]
-            tau += kp * (ref[k] - q_meas)
-            tau += kd * (dref[k] - v_meas)
+            tau += kp * (ref[:, k] - q_meas)
+            tau += kd * (dref[:, k] - v_meas)
             np.maximum(tau, low, out=tau)  # clip, without np.clip's wrapper (4x the clipping itself)
             np.minimum(tau, limit, out=tau)
             cmd = cmd_ring[k % (L + 1)]
@@ -375,12 +375,12 @@ class _NumpyCycles:
             # the bus: the command of cycle k - L arrives, unless this frame is dropped
             fresh = cmd_ring[(k - L) % (L + 1)] if k >= L else applied
             if any_drop[k]:
-                applied[:] = np.where(drop[k][:, None], applied, fresh)
+                applied[:] = np.where(drop[:, k, None], applied, fresh)
             else:
                 applied[:] = fresh
             log_applied[j] = applied
             ctrl[:, self.actuator] = applied
-            timestep[:] = substep[k]
+            timestep[:] = substep[:, k]
             try:
                 batch.step(ids)
                 if self.substeps > 1:
@@ -453,21 +453,22 @@ def simulate_chunk(
     kin = _Kinematics(lead)
 
     # --- everything random, drawn up front from each episode's own stream --------------------
-    dt = _buffer("dt", (K, n))
-    ref, dref, ddref = (_buffer(name, (K, n, na)) for name in ("ref", "dref", "ddref"))
-    drop = np.empty((K, n), bool)
-    noise = _buffer("noise", (K, n, na))
+    # episode-major, (n, K, ...): each episode's inputs in one piece, as the C loop reads them
+    dt = _buffer("dt", (n, K))
+    ref, dref, ddref = (_buffer(name, (n, K, na)) for name in ("ref", "dref", "ddref"))
+    drop = np.empty((n, K), bool)
+    noise = _buffer("noise", (n, K, na))
     sigma = fb.jitter_std_s
     for i, task in enumerate(tasks):
         rng = episode_rng(scenario, task.index)
-        dt[:, i] = fb.cycle_s + np.clip(rng.normal(0.0, sigma, K), -3 * sigma, 3 * sigma) if sigma > 0 else fb.cycle_s
-        t = np.concatenate([[0.0], np.cumsum(dt[:-1, i])])
+        dt[i] = fb.cycle_s + np.clip(rng.normal(0.0, sigma, K), -3 * sigma, 3 * sigma) if sigma > 0 else fb.cycle_s
+        t = np.concatenate([[0.0], np.cumsum(dt[i, :-1])])
         lo, hi = mechs[i].model.jnt_range[act].T
         limited = mechs[i].model.jnt_limited[act].astype(bool)
         lo, hi = np.where(limited, lo, -np.inf), np.where(limited, hi, np.inf)
-        ref[:, i], dref[:, i], ddref[:, i] = reference(task.family, t, mechs[i].home[act], lo, hi, scenario.motion, rng)
-        drop[:, i] = rng.random(K) < fb.drop_probability
-        noise[:, i] = rng.normal(0.0, fb.torque_noise_std, (K, na)) if fb.torque_noise_std > 0 else 0.0
+        ref[i], dref[i], ddref[i] = reference(task.family, t, mechs[i].home[act], lo, hi, scenario.motion, rng)
+        drop[i] = rng.random(K) < fb.drop_probability
+        noise[i] = rng.normal(0.0, fb.torque_noise_std, (K, na)) if fb.torque_noise_std > 0 else 0.0
 
     gains = ControllerConfig(ctl.bandwidth_hz, ctl.damping_ratio)
     per_config = {c: pd_gains(configs[c], gains) for c in sorted({t.config for t in tasks})}
@@ -482,7 +483,7 @@ def simulate_chunk(
         "kd": np.array([per_config[t.config][1] for t in tasks]),
         "limit": limit,
         "inv_gear": inv_gear,
-        "substep": dt / fb.substeps,  # (K, n)
+        "substep": dt / fb.substeps,  # (n, K)
         "ref": ref,
         "dref": dref,
         "drop": drop.view(np.uint8),
@@ -660,7 +661,7 @@ class _BlockPost:
         r = len(rows)
         q = quantize(q_exact, self.resolution)
         tau = np.zeros_like(tau_exact)
-        tau[..., self.act] = quantize(tau_exact[..., self.act] + self.noise[b0 : b0 + b, rows].swapaxes(0, 1), fb.torque_resolution)
+        tau[..., self.act] = quantize(tau_exact[..., self.act] + self.noise[sel, b0 : b0 + b], fb.torque_resolution)
         site_xpos = raw["site_xpos"]
         if self.kin.site_form:  # site-form: from the log
             flat = site_xpos.reshape((r * b,) + site_xpos.shape[2:])
@@ -672,7 +673,7 @@ class _BlockPost:
         self.sparse_inertia = raw["M"]
         return {
             "time": time,
-            "dt": np.ascontiguousarray(self.dt[b0 : b0 + b, rows].T),
+            "dt": self.dt[sel, b0 : b0 + b],
             "q": q,
             "qd": self._velocity(q, time, b0, rows),
             "tau": tau,
@@ -690,7 +691,7 @@ class _BlockPost:
             "ee_quat": mat_to_quat(raw["ee_xmat"].reshape(r * b, 9)).reshape(r, b, 4),
             "joint_pos": raw["xanchor"],
             "loop_gap": gap,
-            "dropped": np.ascontiguousarray(self.drop[b0 : b0 + b, rows].T, dtype=np.uint8),
+            "dropped": self.drop[sel, b0 : b0 + b].view(np.uint8),
         }
 
     def _velocity(self, q, time, b0, rows):
@@ -835,7 +836,9 @@ class _CompiledBlockPost:
             name: {"count": 0, **{key: np.zeros((n,) + self.sources[name].shape[2:]) for key in ("mean", "m2", "min", "max")}}
             for name in STATS_CHANNELS
         }
-        sizes = dict(n=n, block=B, nv=nv, na=len(mechs[0].actuated_dofs), nM=model.nM, nloop=len(sites), ee=ee, nsite=model.nsite, window=W)
+        sizes = dict(
+            n=n, block=B, cycles=dt.shape[1], nv=nv, na=len(mechs[0].actuated_dofs), nM=model.nM, nloop=len(sites), ee=ee, nsite=model.nsite, window=W
+        )
         tres = fb.torque_resolution
         sizes |= dict(torque_res=tres, inv_torque_res=1.0 / tres if tres > 0 else 1.0, max_gap=scenario.checks.max_loop_gap)
         arrays = {
