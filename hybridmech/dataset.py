@@ -211,13 +211,19 @@ class RawWriter:
             if value.dtype != dtype or (len(value) and not value[0].flags.c_contiguous):  # each row's frames in one piece
                 value = np.ascontiguousarray(value, dtype=dtype)
             columns.append((value, self.layout.offsets.get(f"data/{c.name}") or 0))
-        if fieldbus.write_block(self.fd, columns, rows, slots, K, start, crcs):
+        out = fieldbus.sink(self.fd, columns, K)
+        if out is not None:
+            fieldbus.write_block(out, rows, slots, start, columns[0][0].shape[1], crcs)
             return
         for e, (row, slot) in enumerate(zip(rows, slots, strict=True)):  # the same in Python
             for c, (value, offset) in enumerate(columns):
                 if self.layout.frame_bytes[CHANNELS[c].name]:  # e.g. loop_gap of a mechanism without loops has none
                     crcs[row, c] = zlib.crc32(memoryview(value[e]).cast("B"), int(crcs[row, c]))
                     self._pwrite(value[e], offset + (slot * K + start) * self.layout.frame_bytes[CHANNELS[c].name])
+
+    def target(self) -> tuple[int, list[int]]:
+        """For ``fieldbus.sink``: the file, and each channel's offset in it (schema order)."""
+        return self.fd, [self.layout.offsets.get(f"data/{c.name}") or 0 for c in CHANNELS]
 
     def array(self, key: str, value: np.ndarray) -> None:
         """The whole of a pre-allocated dataset (``episodes/status``, ``stats/q/mean``, …)."""

@@ -396,7 +396,7 @@ static void mat_to_quat(const double* r, double* quat) {
 }
 
 static void post_channels(const Post* p, int i, int b0, int b) {
-  int nv = p->nv, na = p->na, n = p->n, W = p->window;
+  int nv = p->nv, na = p->na, W = p->window;
   size_t row = (size_t)i * p->block;  // the episode's first frame in the block buffers
   double* carry_q = p->carry_q + (size_t)i * W * nv;
   double* carry_t = p->carry_t + (size_t)i * W;
@@ -522,32 +522,96 @@ typedef struct {
   const unsigned char* base;       // frame 0 of row 0
   long long episode_stride;        // bytes from one row to the next
   long long frame_bytes;           // bytes of one frame
-  long long offset;                // file offset of the channel's first frame
+  long long offset;                // file offset of the channel's first frame (or its address, fd -1)
 } Column;
 
-// Frames [start, start + b) of nrows episodes (the columns' rows) into file rows slot: each
-// column's bytes of each episode are CRC-32'd onto its entry of crcs (n, ncol), row pos[r],
-// then pwritten. Returns 0, or the errno of the write that failed.
-int hm_write(int fd, Crc32 crc32, int ncol, const Column* cols, int nrows, const long long* pos, const long long* slot,
-             long long frames_per_episode, long long start, long long b, unsigned int* crcs) {
-  for (int r = 0; r < nrows; r++) {
-    for (int c = 0; c < ncol; c++) {
-      const Column* col = cols + c;
-      if (!col->frame_bytes) continue;
-      const unsigned char* src = col->base + r * col->episode_stride;
-      size_t size = (size_t)(b * col->frame_bytes);
-      unsigned int* crc = crcs + (size_t)pos[r] * ncol + c;
-      *crc = (unsigned int)crc32(*crc, src, (unsigned int)size);
-      off_t at = (off_t)(col->offset + (slot[r] * frames_per_episode + start) * col->frame_bytes);
-      while (size) {
-        ssize_t done = pwrite(fd, src, size, at);
-        if (done < 0) {
-          if (errno == EINTR) continue;
-          return errno;
-        }
-        src += done, size -= (size_t)done, at += done;
+typedef struct {
+  int fd;                          // the file; -1: each column's offset is an address in memory
+  Crc32 crc32;
+  int ncol;
+  const Column* cols;
+  long long frames_per_episode;
+} Sink;
+
+// Frames [start, start + b) of the columns' row r into file row slot: each column's bytes are
+// CRC-32'd onto its entry of crcs (ncol), then written. Returns 0, or the errno of a failed write.
+static int write_row(const Sink* s, int r, long long slot, long long start, long long b, unsigned int* crcs) {
+  for (int c = 0; c < s->ncol; c++) {
+    const Column* col = s->cols + c;
+    if (!col->frame_bytes) continue;
+    const unsigned char* src = col->base + r * col->episode_stride;
+    size_t size = (size_t)(b * col->frame_bytes);
+    crcs[c] = (unsigned int)s->crc32(crcs[c], src, (unsigned int)size);
+    long long at = col->offset + (slot * s->frames_per_episode + start) * col->frame_bytes;
+    if (s->fd < 0) {
+      memcpy((unsigned char*)(size_t)at, src, size);
+      continue;
+    }
+    while (size) {
+      ssize_t done = pwrite(s->fd, src, size, (off_t)at);
+      if (done < 0) {
+        if (errno == EINTR) continue;
+        return errno;
       }
+      src += done, size -= (size_t)done, at += done;
     }
   }
   return 0;
+}
+
+// Frames [start, start + b) of nrows episodes (the columns' rows) into file rows slot, each
+// one's CRC-32s carried on in crcs (n, ncol) row pos[r]: dataset.RawWriter.block. Returns 0, or
+// the errno of the write that failed.
+int hm_write(const Sink* s, int nrows, const long long* pos, const long long* slot, long long start, long long b, unsigned int* crcs) {
+  for (int r = 0; r < nrows; r++) {
+    int err = write_row(s, r, slot[r], start, b, crcs + (size_t)pos[r] * s->ncol);
+    if (err) return err;
+  }
+  return 0;
+}
+
+// ---------------------------------------------------------------------------------------------
+// A whole episode, block by block: the cycles, then the block's channels, statistics and
+// checks, then its CRC-32 and write, while the block is still in cache.
+
+typedef struct {
+  int status;                      // 0 done, 1 diverged, 2 MuJoCo error, 3 failed a check, 4 a write failed
+  int cycle;                       // the cycle it stopped at (status 1, 2)
+  int verdict;                     // status 3: as post_checks
+  int errnum;                      // status 4
+  double gap, when;                // status 3, verdict -1
+  char error[ERROR_SIZE];          // status 2
+} Outcome;
+
+void hm_episode(const Chunk* c, const Post* p, const Sink* s, int i, long long slot, unsigned int* crcs, Outcome* out) {
+  void (*previous)(const char*) = mju_user_error;
+  mju_user_error = catch_error;
+  memset(out, 0, sizeof(*out));
+  if (setjmp(on_error)) {  // the episode is not stepped again: its mjData's stack may be left marked
+    mju_user_error = previous;
+    out->status = 2, out->cycle = c->cycle[i];
+    memcpy(out->error, error_text, ERROR_SIZE);
+    return;
+  }
+  int K = c->cycles, B = c->block;
+  for (int b0 = 0; b0 < K; b0 += B) {
+    int b = K - b0 < B ? K - b0 : B;
+    if (run_episode(c, i, b0, b0 + b, b0)) {
+      out->status = 1, out->cycle = c->cycle[i];
+      break;
+    }
+    post_channels(p, i, b0, b);
+    post_stats(p, i, b0, b);
+    out->verdict = post_checks(p, i, b, &out->gap, &out->when);
+    if (out->verdict) {
+      out->status = 3;
+      break;
+    }
+    out->errnum = write_row(s, i, slot, b0, b, crcs);
+    if (out->errnum) {
+      out->status = 4;
+      break;
+    }
+  }
+  mju_user_error = previous;
 }

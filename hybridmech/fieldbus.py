@@ -104,6 +104,29 @@ class Column(ctypes.Structure):
     _fields_ = [("base", _p), *((name, ctypes.c_longlong) for name in ("episode_stride", "frame_bytes", "offset"))]
 
 
+class Sink(ctypes.Structure):
+    _fields_ = [
+        ("fd", ctypes.c_int),
+        ("crc32", _p),
+        ("ncol", ctypes.c_int),
+        ("cols", ctypes.POINTER(Column)),
+        ("frames_per_episode", ctypes.c_longlong),
+    ]
+
+
+class Outcome(ctypes.Structure):
+    """How ``hm_episode`` left an episode: status 0 done, 1 diverged (at ``cycle``), 2 MuJoCo
+    error (``error``, at ``cycle``), 3 failed a check (``verdict`` as ``CompiledPost.process``'s,
+    ``gap``, ``when``), 4 a write failed (``errnum``)."""
+
+    _fields_ = [
+        *((name, ctypes.c_int) for name in ("status", "cycle", "verdict", "errnum")),
+        ("gap", ctypes.c_double),
+        ("when", ctypes.c_double),
+        ("error", ctypes.c_char * ERROR_SIZE),
+    ]
+
+
 def _mujoco_library() -> Path:
     here = Path(mujoco.__file__).parent
     found = sorted(here.glob("libmujoco.so*")) or sorted(here.glob("libmujoco*.dylib"))
@@ -169,7 +192,9 @@ def _load() -> tuple[ctypes.CDLL | None, str]:
     cdll.hm_post.argtypes = [ctypes.POINTER(Post), ctypes.c_int, ctypes.c_int, _p, _p, _p, _p]
     cdll.hm_write.restype = ctypes.c_int
     ll = ctypes.c_longlong
-    cdll.hm_write.argtypes = [ctypes.c_int, _p, ctypes.c_int, ctypes.POINTER(Column), ctypes.c_int, _p, _p, ll, ll, ll, _p]
+    cdll.hm_write.argtypes = [ctypes.POINTER(Sink), ctypes.c_int, _p, _p, ll, ll, _p]
+    cdll.hm_episode.restype = None
+    cdll.hm_episode.argtypes = [ctypes.POINTER(Chunk), ctypes.POINTER(Post), ctypes.POINTER(Sink), ctypes.c_int, ll, _p, ctypes.POINTER(Outcome)]
     return cdll, ""
 
 
@@ -253,6 +278,18 @@ class CompiledCycles:
         alive_bytes = np.ascontiguousarray(alive, np.uint8)
         self.status[:] = 0
         self.lib.hm_run(self.chunk, k0, k1, b0, alive_bytes.ctypes.data, self.status.ctypes.data, self.errors.ctypes.data)
+        return self._failed()
+
+    def episode(self, i: int, post: CompiledPost, out: Sink, slot: int, crcs: np.ndarray) -> Outcome:
+        """All cycles of episode i, block by block, each block's channels, statistics and checks
+        (``post``) and its write (``out``, into file row ``slot``, CRC-32s onto ``crcs``
+        (columns,) uint32) while it is in cache; it stops at the first failure."""
+        outcome = Outcome()
+        assert crcs.dtype == np.uint32 and crcs.flags.c_contiguous
+        self.lib.hm_episode(self.chunk, post.post, ctypes.byref(out), i, slot, crcs.ctypes.data, ctypes.byref(outcome))
+        return outcome
+
+    def _failed(self):
         return {
             int(i): (int(self.cycle[i]), bytes(self.errors[i]).split(b"\0", 1)[0].decode(errors="replace") if self.status[i] == 2 else None)
             for i in np.flatnonzero(self.status)
@@ -314,24 +351,28 @@ def _crc32() -> int | None:
         return None
 
 
-def write_block(
-    fd: int, columns: list[tuple[np.ndarray, int]], rows: np.ndarray, slots: np.ndarray, frames_per_episode: int, start: int, crcs: np.ndarray
-) -> bool:
-    """``dataset.RawWriter.block`` in C: False when it cannot run here (then nothing was written).
-
-    ``columns``: each (r, b, ...) array (each row's frames contiguous, of the file's dtype) with
-    its file offset; ``rows`` (r) the entries of ``crcs`` (n, columns) they carry on."""
+def sink(fd: int, columns: list[tuple[np.ndarray, int]], frames_per_episode: int) -> Sink | None:
+    """fieldbus.c's writer of ``columns`` into file ``fd``, each an (r, B, ...) array (each row's
+    frames contiguous, of the file's dtype) with the file offset of its frame 0 — or, where fd
+    is -1, the address of a (rows, K, ...) array in memory; None where the C code or zlib is not
+    at hand."""
     lib, crc32 = library(), _crc32()
     if lib is None or crc32 is None:
-        return False
-    assert crcs.dtype == np.uint32 and crcs.flags.c_contiguous and crcs.shape[1] == len(columns)
+        return None
     cols = (Column * len(columns))()
     for col, (a, offset) in zip(cols, columns, strict=True):
-        assert not len(a) or a[0].flags.c_contiguous, "each row's frames in one piece"
+        assert a[0].flags.c_contiguous, "each row's frames in one piece"
         col.base, col.episode_stride, col.frame_bytes, col.offset = a.ctypes.data, a.strides[0], a[0, :1].nbytes, offset
-    b = columns[0][0].shape[1]
+    out = Sink(fd=fd, crc32=crc32, ncol=len(columns), cols=cols, frames_per_episode=frames_per_episode)
+    out.keep = (cols, columns)  # the arrays it points into
+    return out
+
+
+def write_block(out: Sink, rows: np.ndarray, slots: np.ndarray, start: int, frames: int, crcs: np.ndarray) -> None:
+    """Frames [start, start + frames) of the sink's rows 0 … r-1 into file rows ``slots`` (r),
+    each CRC-32'd onto ``crcs`` (n, columns) uint32 row ``rows[e]``: ``dataset.RawWriter.block``."""
+    assert crcs.dtype == np.uint32 and crcs.flags.c_contiguous and crcs.shape[1] == out.ncol
     pos, slot = np.ascontiguousarray(rows, np.int64), np.ascontiguousarray(slots, np.int64)
-    err = lib.hm_write(fd, crc32, len(columns), cols, len(pos), pos.ctypes.data, slot.ctypes.data, frames_per_episode, start, b, crcs.ctypes.data)
+    err = library().hm_write(ctypes.byref(out), len(pos), pos.ctypes.data, slot.ctypes.data, start, frames, crcs.ctypes.data)
     if err:
         raise OSError(err, os.strerror(err))
-    return True

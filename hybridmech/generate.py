@@ -154,23 +154,16 @@ def _progress(counter):
 def _run_chunk(number: int, tasks: list[EpisodeTask]) -> tuple[int, list[dict]]:
     w = _WORKER
     writer = dataset.RawWriter(w["partial"], w["layout"])
-    crcs = np.zeros((len(tasks), len(CHANNELS)), np.uint32)  # each episode's channels' CRC-32 so far
-    slots = np.array([t.index for t in tasks])
-
-    def write(positions, start, channels):
-        writer.block(positions, slots[positions], start, channels, crcs)
-
     try:
         # No fsync here: bytes handed to the kernel survive the process being killed; only the
         # finished file is synced (power loss is not among the faults guarded against).
         with _quiet_mujoco():
-            results = simulate_chunk(w["configs"], tasks, w["scenario"], write=write, progress=_progress(w["counter"]))
+            results = simulate_chunk(
+                w["configs"], tasks, w["scenario"], writer=writer, slots=[t.index for t in tasks], progress=_progress(w["counter"])
+            )
     finally:
         writer.close()
     out = [_jsonable(r) for r in results]
-    for pos, r in enumerate(out):
-        if r["status"] == "ok":
-            r["crc32"] = crcs[pos].tolist()
     return number, out
 
 
@@ -195,6 +188,8 @@ def _drop_warning(message: str) -> None:
 
 def _jsonable(result: dict) -> dict:
     out = {"status": result["status"], "reason": result["reason"]}
+    if "crc32" in result:
+        out["crc32"] = result["crc32"]
     if "stats" in result:
         out["stats"] = {name: {k: (v.tolist() if isinstance(v, np.ndarray) else v) for k, v in s.items()} for name, s in result["stats"].items()}
     return out

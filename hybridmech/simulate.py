@@ -30,6 +30,7 @@ touched (first-touch page faults cost more here than the step whose data they ho
 
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass
 
 import mujoco
@@ -41,7 +42,7 @@ from hybridmech.control import ControllerConfig, pd_gains
 from hybridmech.mechanism import EE_SITE, Mechanism
 from hybridmech.motion import reference
 from hybridmech.scenario import Scenario
-from hybridmech.schema import CHANNELS
+from hybridmech.schema import CHANNELS, frame_shape
 
 SLIDE_RESOLUTION = 1e-5  # m: encoder grid of slide joints
 
@@ -406,35 +407,37 @@ class _NumpyCycles:
 
 
 def simulate_chunk(
-    configs: list[Mechanism], tasks: list[EpisodeTask], scenario: Scenario, *, write=None, progress=None, compiled: bool | None = None
+    configs: list[Mechanism],
+    tasks: list[EpisodeTask],
+    scenario: Scenario,
+    *,
+    writer=None,
+    slots=None,
+    progress=None,
+    compiled: bool | None = None,
 ) -> list[dict]:
     """Run ``tasks`` (episodes) of ``configs`` together, as one chunk.
 
-    The logs go out in blocks of ``BLOCK_CYCLES``: ``write(positions, start, channels)``
-    receives the episodes still valid (their positions in ``tasks``, (r,)) and every schema
-    channel of their frames [start, start + B), (r, B, ...) each, valid only during the call
-    (each episode's frames contiguous). Without ``write`` the result keeps whole copies under
-    ``channels``. An episode that diverges or breaks a check stops receiving
-    blocks; its earlier blocks are left to the caller to discard. Returns one dict per task:
-    ``status`` ("ok" | "diverged"), ``reason`` and, for "ok", ``stats`` (per channel of
-    STATS_CHANNELS: count, mean, m2, min, max over frames). ``progress(steps)`` is called now and
+    Every schema channel goes to ``writer`` (a ``dataset.RawWriter``), episode ``tasks[e]`` into
+    file row ``slots[e]``, block by block (``BLOCK_CYCLES`` frames) as the episode runs. An
+    episode that diverges or breaks a check stops there; its earlier blocks are left to the
+    caller to discard. Without ``writer`` the result keeps the channels in memory instead, under
+    ``channels``. Returns one dict per task: ``status`` ("ok" | "diverged"), ``reason`` and, for
+    "ok", ``stats`` (per channel of STATS_CHANNELS: count, mean, m2, min, max over frames) and
+    ``crc32`` (each channel's CRC-32, in schema order). ``progress(steps)`` is called now and
     then with the simulation steps done since the last.
 
     ``compiled`` picks the cycle's implementation: the C loop of ``fieldbus.py`` (True), the
     numpy loop on ``mujoco.batch`` (False), or the C loop where it can be built (None). Both log
     the same bits.
     """
-    if write is None:
-        kept: list[list[dict]] = [[] for _ in tasks]
-
-        def write(positions, start, channels):
-            for e, pos in enumerate(positions):
-                kept[pos].append({name: value[e].copy() for name, value in channels.items()})
-
-        results = simulate_chunk(configs, tasks, scenario, write=write, progress=progress, compiled=compiled)
+    if writer is None:
+        memory = _MemoryWriter(configs[tasks[0].config], len(tasks), scenario.cycles)
+        results = simulate_chunk(configs, tasks, scenario, writer=memory, slots=np.arange(len(tasks)), progress=progress, compiled=compiled)
         for pos, r in enumerate(results):
+            r.pop("crc32", None)  # of the memory written: no file to check
             if r["status"] == "ok":
-                r["channels"] = {name: np.concatenate([b[name] for b in kept[pos]]) for name in kept[pos][0]}
+                r["channels"] = {name: value[pos] for name, value in memory.arrays.items()}
         return results
 
     if compiled is None:
@@ -526,37 +529,53 @@ def simulate_chunk(
 
     alive = np.ones(n, bool)
     reasons = [""] * n
+    slots = np.asarray(slots)
+    crcs = np.zeros((n, len(CHANNELS)), np.uint32)  # each episode's channels' CRC-32 so far
 
-    def hand_off(b0, b):
-        """Post-process frames [b0, b0 + b) of the live episodes and pass them to ``write``."""
-        rows = np.flatnonzero(alive)
-        if not len(rows):
-            return
-        channels, rejected = post.process(b0, b, rows)
-        if rejected:
-            for e, reason in rejected.items():
-                alive[rows[e]], reasons[rows[e]] = False, reason
-            keep = np.array([e for e in range(len(rows)) if e not in rejected], int)
-            rows, channels = rows[keep], {name: value[keep] for name, value in channels.items()}
-        if len(rows):
-            write(rows, b0, channels)
+    def diverged(i, k, error):
+        t = log["time"][i, k % B]
+        if error is None:
+            reasons[i] = f"state diverged at t={t:.3f} s (non-finite or faster than {scenario.checks.max_speed:g})"
+        else:
+            reasons[i] = f"MuJoCo error at t={t:.3f} s: {error}"
+        alive[i] = False
 
     errstate = np.errstate(all="ignore")  # a diverging episode must not spam warnings: it is caught below
     errstate.__enter__()
-    for b0 in range(0, K, B):
-        k1 = min(K, b0 + B)
-        for i, (k, error) in loop.run(b0, k1, b0, alive).items():
-            t = log["time"][i, k - b0]
-            if error is None:
-                reasons[i] = f"state diverged at t={t:.3f} s (non-finite or faster than {scenario.checks.max_speed:g})"
-            else:
-                reasons[i] = f"MuJoCo error at t={t:.3f} s: {error}"
-            alive[i] = False
-        if progress:
-            progress((k1 - b0) * int(alive.sum()) * fb.substeps)
-        hand_off(b0, k1 - b0)
-        if not alive.any():
-            break
+    sink = None
+    if isinstance(post, _CompiledBlockPost):
+        fd, offsets = writer.target()
+        sink = fieldbus.sink(fd, list(zip(post.sources.values(), offsets, strict=True)), K)
+    if sink is not None:  # the C loop, post and writer: one episode after the other, block by block
+        for i in range(n):
+            outcome = loop.episode(i, post.post, sink, int(slots[i]), crcs[i])
+            if outcome.status == 4:
+                raise OSError(outcome.errnum, os.strerror(outcome.errnum))
+            if outcome.status in (1, 2):
+                diverged(i, outcome.cycle, outcome.error.decode(errors="replace") if outcome.status == 2 else None)
+            elif outcome.status == 3:
+                reasons[i], alive[i] = post.reason(outcome.verdict, outcome.gap, outcome.when), False
+            if progress:
+                progress((K if alive[i] else outcome.cycle + 1) * fb.substeps)
+        for st in post.stats.values():
+            st["count"] = K
+    else:  # block by block, all episodes together
+        for b0 in range(0, K, B):
+            k1 = min(K, b0 + B)
+            for i, (k, error) in loop.run(b0, k1, b0, alive).items():
+                diverged(i, k, error)
+            if progress:
+                progress((k1 - b0) * int(alive.sum()) * fb.substeps)
+            rows = np.flatnonzero(alive)
+            if len(rows):
+                channels, rejected = post.process(b0, k1 - b0, rows)
+                for e, reason in rejected.items():
+                    alive[rows[e]], reasons[rows[e]] = False, reason
+                keep = np.array([e for e in range(len(rows)) if e not in rejected], int)
+                if len(keep):
+                    writer.block(rows[keep], slots[rows[keep]], b0, {name: value[keep] for name, value in channels.items()}, crcs)
+            if not alive.any():
+                break
     errstate.__exit__(None, None, None)
 
     stats = post.stats
@@ -565,6 +584,7 @@ def simulate_chunk(
             "status": "ok",
             "reason": "",
             "stats": {name: {key: value if key == "count" else value[i] for key, value in s.items()} for name, s in stats.items()},
+            "crc32": crcs[i].tolist(),
         }
         if alive[i]
         else {"status": "diverged", "reason": reasons[i]}
@@ -746,6 +766,22 @@ class _BlockPost:
             total["count"] += part["count"]
 
 
+class _MemoryWriter:
+    """``simulate_chunk``'s writer without a file: every channel of every episode, (n, K, ...)."""
+
+    def __init__(self, mech: Mechanism, n: int, K: int):
+        sizes = {"joints": mech.model.njnt, "actuators": len(mech.actuated_dofs), "loops": len(mech.loops)}
+        self.arrays = {c.name: np.zeros((n, K) + frame_shape(c, **sizes), np.uint8 if c.name == "dropped" else float) for c in CHANNELS}
+
+    def target(self) -> tuple[int, list[int]]:
+        """For ``fieldbus.sink``: no file (-1), and the address of each channel's first frame."""
+        return -1, [a.ctypes.data for a in self.arrays.values()]
+
+    def block(self, rows, slots, start, channels, crcs) -> None:
+        for name, value in channels.items():
+            self.arrays[name][slots, start : start + value.shape[1]] = value
+
+
 def _body_form_gaps(mech: Mechanism, q_exact: np.ndarray) -> np.ndarray:
     from hybridmech.mechanism import loop_gaps
 
@@ -862,6 +898,10 @@ class _CompiledBlockPost:
         self.post = fieldbus.CompiledPost(sizes, arrays, checks, stats)
         self.limit = scenario.checks.max_loop_gap
 
+    def reason(self, verdict: int, gap: float, when: float) -> str:
+        """Why an episode failed the checks, from fieldbus.c's verdict."""
+        return f"non-finite values in {self.checked[verdict - 1]}" if verdict > 0 else _gap_reason(gap, when, self.limit)
+
     def process(self, b0: int, b: int, rows: np.ndarray) -> tuple[dict[str, np.ndarray], dict[int, str]]:
         """As ``_BlockPost.process``."""
         n = len(self.sources["time"])
@@ -871,9 +911,6 @@ class _CompiledBlockPost:
         for s in self.stats.values():
             s["count"] += b
         position = {int(i): e for e, i in enumerate(rows)}
-        rejected = {
-            position[i]: f"non-finite values in {self.checked[verdict - 1]}" if verdict > 0 else _gap_reason(gap, when, self.limit)
-            for i, (verdict, gap, when) in failed.items()
-        }
+        rejected = {position[i]: self.reason(*why) for i, why in failed.items()}
         sel = slice(None) if len(rows) == n else rows  # a view when all are alive
         return {name: src[sel, :b] for name, src in self.sources.items()}, rejected

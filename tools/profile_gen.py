@@ -26,7 +26,8 @@ from hybridmech.simulate import tasks_for
 
 # category -> (file suffix, function name) whose cumulative time it is; builtins by their name
 CATEGORIES = {
-    "the fieldbus cycles, compiled (MuJoCo included)": ("fieldbus.py", "run"),
+    "whole episodes in C: cycles, channels, checks, statistics, CRC-32, pwrite": ("fieldbus.py", "episode"),
+    "the fieldbus cycles, compiled, block by block (body-form loops)": ("fieldbus.py", "run"),
     "the fieldbus cycles, numpy (HYBRIDMECH_LOOP=numpy)": ("simulate.py", "run"),
     "  of which MuJoCo (Batch.step)": ("", "<built-in method mujoco._batch.step>"),
     "  of which logging the derived fields": ("simulate.py", "_log_derived"),
