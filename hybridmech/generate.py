@@ -126,8 +126,11 @@ _WORKER: dict = {}
 def _worker_init(dof, model, scenario_json, partial, layout, counter):
     from hybridmech.scenario import from_json
 
-    scenario = from_json(scenario_json)
-    _WORKER.update(scenario=scenario, configs=configurations(dof, model, scenario), partial=partial, layout=layout, counter=counter)
+    init = (dof, model, scenario_json, partial, layout)
+    if _WORKER.get("init") != init:  # a forked worker inherits the generator's (see _generate)
+        scenario = from_json(scenario_json)
+        _WORKER.update(scenario=scenario, configs=configurations(dof, model, scenario), partial=partial, layout=layout, init=init)
+    _WORKER["counter"] = counter
 
 
 def _local_worker_init(parent: int, *args):
@@ -250,9 +253,7 @@ def _run_ray(pending, init, *, workers, address):
 
 def _ray_chunk(init, number, tasks):
     """One chunk as a Ray task: the worker state is built once per worker process."""
-    if _WORKER.get("init") != init:
-        _worker_init(*init, None)
-        _WORKER["init"] = init
+    _worker_init(*init, None)
     return _run_chunk(number, tasks)
 
 
@@ -491,6 +492,8 @@ def _generate(dof, model, scenario: Scenario, out: Path, workers, backend, addre
     episodes_done = sum(len(chunks[k]) for k in done)
     steps_done = 0
     init = (dof, str(model) if model else None, scenario.to_json(), partial, layout)
+    # what a worker builds from init, built already: workers that fork from here start with it
+    _WORKER.update(scenario=scenario, configs=configs, partial=partial, layout=layout, init=init)
     runner = {"local": _run_local, "ray": _run_ray}[backend]
     for k, results, steps in runner(pending, init, workers=workers, address=address):
         if k is not None:  # (None, None, steps) is a progress heartbeat
