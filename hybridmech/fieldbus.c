@@ -516,7 +516,10 @@ void hm_post(const Post* p, int b0, int b, const unsigned char* alive, int* verd
 // ---------------------------------------------------------------------------------------------
 // Checksummed scatter write of a block: dataset.RawWriter.block.
 
-typedef unsigned long (*Crc32)(unsigned long crc, const unsigned char* buf, unsigned int len);
+// CRC-32 (the same checksum either way): zlib's crc32, or libdeflate's, which folds with
+// carry-less multiplication (~5x zlib's speed here)
+typedef unsigned long (*ZlibCrc32)(unsigned long crc, const unsigned char* buf, unsigned int len);
+typedef unsigned int (*DeflateCrc32)(unsigned int crc, const void* buf, size_t len);
 
 typedef struct {
   const unsigned char* base;       // frame 0 of row 0
@@ -527,7 +530,8 @@ typedef struct {
 
 typedef struct {
   int fd;                          // the file; -1: each column's offset is an address in memory
-  Crc32 crc32;
+  void* crc32;                     // a ZlibCrc32 (crc32_kind 0) or a DeflateCrc32 (1)
+  int crc32_kind;
   int ncol;
   const Column* cols;
   long long frames_per_episode;
@@ -541,7 +545,8 @@ static int write_row(const Sink* s, int r, long long slot, long long start, long
     if (!col->frame_bytes) continue;
     const unsigned char* src = col->base + r * col->episode_stride;
     size_t size = (size_t)(b * col->frame_bytes);
-    crcs[c] = (unsigned int)s->crc32(crcs[c], src, (unsigned int)size);
+    crcs[c] = s->crc32_kind ? ((DeflateCrc32)s->crc32)(crcs[c], src, size)
+                            : (unsigned int)((ZlibCrc32)s->crc32)(crcs[c], src, (unsigned int)size);
     long long at = col->offset + (slot * s->frames_per_episode + start) * col->frame_bytes;
     if (s->fd < 0) {
       memcpy((unsigned char*)(size_t)at, src, size);

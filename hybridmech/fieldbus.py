@@ -108,6 +108,7 @@ class Sink(ctypes.Structure):
     _fields_ = [
         ("fd", ctypes.c_int),
         ("crc32", _p),
+        ("crc32_kind", ctypes.c_int),
         ("ncol", ctypes.c_int),
         ("cols", ctypes.POINTER(Column)),
         ("frames_per_episode", ctypes.c_longlong),
@@ -340,15 +341,19 @@ class CompiledPost:
 
 
 @functools.cache
-def _crc32() -> int | None:
-    """Address of zlib's crc32 (the function Python's zlib.crc32 calls), None without a zlib."""
+def _crc32() -> tuple[int, int] | None:
+    """A CRC-32 for fieldbus.c, (address, kind): libdeflate's (kind 1) where the system has it,
+    ~5x zlib's speed here; else zlib's crc32 (0), the one Python's zlib.crc32 calls. The same
+    checksum either way. None without either."""
     import ctypes.util
 
-    name = ctypes.util.find_library("z")
-    try:
-        return ctypes.cast(ctypes.CDLL(name).crc32, _p).value if name else None
-    except OSError:
-        return None
+    for kind, library, symbol in ((1, "deflate", "libdeflate_crc32"), (0, "z", "crc32")):
+        name = ctypes.util.find_library(library)
+        try:
+            return ctypes.cast(getattr(ctypes.CDLL(name), symbol), _p).value, kind
+        except (OSError, AttributeError, TypeError):  # not found (name None), or no such symbol
+            continue
+    return None
 
 
 def sink(fd: int, columns: list[tuple[np.ndarray, int]], frames_per_episode: int) -> Sink | None:
@@ -363,7 +368,7 @@ def sink(fd: int, columns: list[tuple[np.ndarray, int]], frames_per_episode: int
     for col, (a, offset) in zip(cols, columns, strict=True):
         assert a[0].flags.c_contiguous, "each row's frames in one piece"
         col.base, col.episode_stride, col.frame_bytes, col.offset = a.ctypes.data, a.strides[0], a[0, :1].nbytes, offset
-    out = Sink(fd=fd, crc32=crc32, ncol=len(columns), cols=cols, frames_per_episode=frames_per_episode)
+    out = Sink(fd=fd, crc32=crc32[0], crc32_kind=crc32[1], ncol=len(columns), cols=cols, frames_per_episode=frames_per_episode)
     out.keep = (cols, columns)  # the arrays it points into
     return out
 
