@@ -1,14 +1,17 @@
-"""The fieldbus cycle compiled: ``fieldbus.c``, built on first use against the installed MuJoCo.
+"""The generator's hot path compiled: ``fieldbus.c``, built on first use against the installed MuJoCo.
 
-In the simulator's numpy loop (``simulate.py``) the cycle costs ~1 µs of Python per simulated
-step beside MuJoCo's own ~4 µs (dof6); this C loop runs the same cycle — measurement, controller, bus, ``mj_step``,
-logging — for one episode after the other, bit for bit the same (``tests/test_fieldbus.py``).
+With it an episode runs whole in one call (``CompiledCycles.episode``), block by block: the
+1 kHz cycles — measurement, controller with the feed-forward's model terms, bus, ``mj_step``,
+logging — then the block's schema channels, checks and running statistics (``CompiledPost``),
+then each channel's CRC-32 and ``pwrite`` (``sink``) while the block is still in cache. The
+numpy loop on ``mujoco.batch`` and numpy's post-processing in ``simulate.py`` are its reference:
+the same channels bit for bit, the statistics to rounding (``tests/test_fieldbus.py``).
 
 It is compiled once per MuJoCo version and source with the system's C compiler (``cc``, or
 ``$CC``) into ``$XDG_CACHE_HOME/hybridmech`` (``~/.cache/hybridmech``) and linked against the
 ``libmujoco`` that the ``mujoco`` package ships, so its struct layouts are always the running
-MuJoCo's. Without a compiler the generator keeps the numpy loop; ``HYBRIDMECH_LOOP=numpy``
-asks for it.
+MuJoCo's. Without a compiler the generator keeps the numpy loop (~40 % slower end to end);
+``HYBRIDMECH_LOOP=numpy`` asks for it.
 """
 
 from __future__ import annotations
@@ -341,27 +344,28 @@ class CompiledPost:
 
 
 @functools.cache
-def _crc32() -> tuple[int, int] | None:
-    """A CRC-32 for fieldbus.c, (address, kind): libdeflate's (kind 1) where the system has it,
-    ~5x zlib's speed here; else zlib's crc32 (0), the one Python's zlib.crc32 calls. The same
-    checksum either way. None without either."""
+def crc32_functions() -> tuple[tuple[int, int], ...]:
+    """The CRC-32s at hand for fieldbus.c, best first, as (address, kind): libdeflate's (kind 1)
+    where the system has it, ~5x zlib's speed here; zlib's crc32 (0), the one Python's
+    zlib.crc32 calls. The same checksum either way."""
     import ctypes.util
 
+    found = []
     for kind, library, symbol in ((1, "deflate", "libdeflate_crc32"), (0, "z", "crc32")):
         name = ctypes.util.find_library(library)
         try:
-            return ctypes.cast(getattr(ctypes.CDLL(name), symbol), _p).value, kind
+            found.append((ctypes.cast(getattr(ctypes.CDLL(name), symbol), _p).value, kind))
         except (OSError, AttributeError, TypeError):  # not found (name None), or no such symbol
             continue
-    return None
+    return tuple(found)
 
 
-def sink(fd: int, columns: list[tuple[np.ndarray, int]], frames_per_episode: int) -> Sink | None:
+def sink(fd: int, columns: list[tuple[np.ndarray, int]], frames_per_episode: int, *, crc32: tuple[int, int] | None = None) -> Sink | None:
     """fieldbus.c's writer of ``columns`` into file ``fd``, each an (r, B, ...) array (each row's
     frames contiguous, of the file's dtype) with the file offset of its frame 0 — or, where fd
     is -1, the address of a (rows, K, ...) array in memory; None where the C code or zlib is not
-    at hand."""
-    lib, crc32 = library(), _crc32()
+    at hand. ``crc32``: one of ``crc32_functions()`` (the first by default)."""
+    lib, crc32 = library(), crc32 or next(iter(crc32_functions()), None)
     if lib is None or crc32 is None:
         return None
     cols = (Column * len(columns))()

@@ -17,15 +17,17 @@ model fields, expanded per simulation). Both log the same bits. Per cycle k:
 The feed-forward τ_ff = Nᵀ(M N θ̈_ref + c − passive) projects the dynamics through the loop
 null-space basis N (``control.py``); M, c, N are refreshed every ``feedforward_period_cycles``
 from the latest sampled state (the exact one rather than its 0.01°-quantized reading: the
-model terms differ by less than 2e-4 relative), and Nᵀ M N θ̈_ref is applied every cycle.
-The cycles run in spans that end where Python has work: a refresh of these terms (numpy, for
-either loop), a divergence check every ``CHECK_CYCLES``, a full block.
+model terms differ by less than 2e-4 relative), and Nᵀ M N θ̈_ref is applied every cycle. The
+state is checked for divergence every ``CHECK_CYCLES``. The numpy loop runs in spans between
+these points; the C loop does both inside.
 
-The logs leave in blocks of ``BLOCK_CYCLES``: every BLOCK_CYCLES cycles the block's raw fields
-become schema channels for all episodes at once (``_BlockPost``), are checked, folded into
-running per-episode statistics and handed to ``write``, and the block's buffers are reused. A
-chunk's memory thus depends on its episodes, not on their length, and stays in pages already
-touched (first-touch page faults cost more here than the step whose data they hold).
+The logs leave in blocks of ``BLOCK_CYCLES``: a block's raw fields become schema channels, are
+checked, folded into running per-episode statistics and written, and the block's buffers are
+reused. A chunk's memory thus depends on its episodes, not on their length, and stays in pages
+already touched (first-touch page faults cost more here than the step whose data they hold).
+With the C loop each episode runs whole, block after block, post-processed and written in C
+(``fieldbus.py``); the numpy loop does a block of all episodes at once (``_BlockPost``), as
+does the C loop where a loop closes between bodies rather than sites.
 """
 
 from __future__ import annotations

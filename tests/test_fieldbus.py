@@ -9,6 +9,7 @@ import dataclasses
 import os
 import subprocess
 import sys
+import zlib
 
 import mujoco
 import numpy as np
@@ -17,7 +18,7 @@ import pytest
 from hybridmech import fieldbus
 from hybridmech.generate import configurations
 from hybridmech.scenario import load
-from hybridmech.simulate import simulate_chunk, tasks_for
+from hybridmech.simulate import _Kinematics, simulate_chunk, tasks_for
 
 pytestmark = pytest.mark.skipif(fieldbus.library() is None, reason=f"no compiled loop: {fieldbus.unavailable()}")
 
@@ -78,6 +79,36 @@ def test_compiled_loop_logs_the_numpy_loops_bits(case):
     assert_same(reference, compiled)
 
 
+# the four-bar of test_user_model, its loop closed between a point of one body and another
+# (connect body1/body2/anchor) rather than between two sites
+BODY_FOUR_BAR = """
+<mujoco>
+  <option timestep="0.001" integrator="implicitfast"><flag contact="disable"/></option>
+  <default><equality solref="0.002 1" solimp="0.99 0.999 0.0001"/><geom type="capsule" size="0.02" density="1000"/></default>
+  <worldbody>
+    <body name="crank" pos="0 0 1"><joint name="a" axis="0 1 0" range="-0.4 0.4"/><geom fromto="0 0 0 0 0 0.1"/>
+      <body name="coupler" pos="0 0 0.1"><joint name="b" axis="0 1 0"/><geom fromto="0 0 0 0.4 0 0"/></body>
+    </body>
+    <body name="rocker" pos="0.4 0 1"><joint name="c" axis="0 1 0"/><geom fromto="0 0 0 0 0 0.1"/></body>
+  </worldbody>
+  <equality><connect body1="coupler" body2="rocker" anchor="0.4 0 0"/></equality>
+  <actuator><motor joint="a" ctrlrange="-20 20"/></actuator>
+</mujoco>
+"""
+
+
+def test_loops_closed_between_bodies_alike(tmp_path):
+    # the C loop's feed-forward takes the loop points from body poses; numpy post-processes
+    path = tmp_path / "four_bar.xml"
+    path.write_text(BODY_FOUR_BAR)
+    sc = scenario(episodes=3)
+    configs = configurations(None, str(path), sc)
+    assert configs[0].loops and not any(site >= 0 for ends in _Kinematics(configs[0]).points for site, _, _ in ends)
+    reference, compiled = both_loops(configs, sc)
+    assert all(r["status"] == "ok" for r in reference), [r["reason"] for r in reference]
+    assert_same(reference, compiled)
+
+
 def test_diverging_episodes_fail_alike():
     # stiff undamped gains behind two cycles of latency: some episodes go unstable, not all
     sc = scenario(episodes=6, duration_s=2.0, fieldbus={"latency_cycles": 2}, controller={"bandwidth_hz": 30.0, "damping_ratio": 0.0})
@@ -124,3 +155,18 @@ def test_without_a_compiler_gen_runs_the_numpy_loop(tmp_path):
     assert done.returncode == 0, done.stderr
     assert "numpy loop" in done.stderr and "Traceback" not in done.stderr
     assert subprocess.run([sys.executable, "-m", "hybridmech", "verify", str(out)], capture_output=True).returncode == 0
+
+
+@pytest.mark.parametrize("kind", [kind for _, kind in fieldbus.crc32_functions()])
+def test_every_crc32_at_hand_is_zlibs(kind):
+    """libdeflate's CRC-32 where the system has it, zlib's otherwise: the file's checksums are
+    the same either way (verify recomputes them with Python's zlib)."""
+    rng = np.random.default_rng(kind)
+    block = rng.normal(size=(3, 250, 7))  # 3 episodes' frames of one channel
+    out = np.zeros((3, 1000, 7))  # in memory: fd -1, the offset is the address
+    crcs = np.full((3, 1), 12345, np.uint32)
+    function = next(f for f in fieldbus.crc32_functions() if f[1] == kind)
+    sink = fieldbus.sink(-1, [(block, out.ctypes.data)], 1000, crc32=function)
+    fieldbus.write_block(sink, np.arange(3), np.arange(3), 250, 250, crcs)
+    assert np.array_equal(out[:, 250:500], block)
+    assert crcs[:, 0].tolist() == [zlib.crc32(block[e].tobytes(), 12345) for e in range(3)]

@@ -5,6 +5,9 @@ commands of a generated episode open loop, so both paths integrate the same kind
 End-to-end is the whole ``generate`` call on all cores: process start, reference motions, the
 fieldbus loop (compiled where it can be built: the result records which), every channel, HDF5
 writing and the final statistics.
+
+Each figure is the best of several runs, as ``timeit`` takes the best: on a shared machine the
+noise only ever slows a run down (single bare runs here vary by ±15 %). The result keeps every run.
 """
 
 from __future__ import annotations
@@ -57,16 +60,21 @@ def run(settings: dict, *, out: Path, quick: bool) -> Result:
         for dof in settings["dofs"]:
             scenario = load().replace(episodes=settings["episodes"], duration_s=settings["duration_s"], chunk_episodes=settings["chunk_episodes"])
             path = Path(tmp) / f"dof{dof}.h5"
-            summary = generate(dof=dof, model=None, scenario=scenario, out=path, workers=cores, command="bench gen")
-            gen_rate = summary.sim_steps / summary.seconds
-            inputs = replay_inputs(path)
-            path.unlink()  # before timing bare: the kernel drops a deleted file's dirty pages instead of writing them back meanwhile
-            bare = bare_steps_per_second(*inputs)
+            gen_rates, bare_rates = [], []
+            for _ in range(settings["repeats"]):  # gen, then bare in five short runs; each the best of its runs
+                summary = generate(dof=dof, model=None, scenario=scenario, out=path, workers=cores, command="bench gen")
+                gen_rates.append(summary.sim_steps / summary.seconds)
+                inputs = replay_inputs(path)
+                path.unlink()  # before timing bare: the kernel drops a deleted file's dirty pages instead of writing them back meanwhile
+                bare_rates += [bare_steps_per_second(*inputs, seconds=0.6) for _ in range(5)]
+            gen_rate, bare = max(gen_rates), max(bare_rates)
             ratio = gen_rate / bare
             data[f"dof{dof}"] = {
                 "gen_steps_per_s": gen_rate,
                 "bare_steps_per_s": bare,
                 "ratio": ratio,
+                "gen_runs_steps_per_s": gen_rates,
+                "bare_runs_steps_per_s": bare_rates,
                 "seconds": summary.seconds,
                 "sim_steps": summary.sim_steps,
                 "bytes": summary.bytes,
