@@ -37,7 +37,7 @@ from hybridmech.lifetime import exit_with_parent
 from hybridmech.mechanism import Mechanism, build
 from hybridmech.scenario import Scenario
 from hybridmech.schema import CHANNELS
-from hybridmech.simulate import STATS_CHANNELS, EpisodeTask, chunk_memory, merge_stats, simulate_chunk, tasks_for
+from hybridmech.simulate import STATS_CHANNELS, EpisodeTask, chunk_memory, pool_stats, simulate_chunk, tasks_for
 
 
 @dataclass
@@ -589,7 +589,7 @@ def _write_final(partial, layout, scenario, configs, tasks, results, fingerprint
         writer.array("episodes/reason", np.array([r["reason"].encode()[: dataset.REASON_BYTES] for r in results], dtype=f"S{dataset.REASON_BYTES}"))
         if rows:
             for name in STATS_CHANNELS:
-                total = merge_stats([{k: np.asarray(v) if k != "count" else v for k, v in r["stats"][name].items()} for r in results])
+                total = pool_stats(*(np.array([r["stats"][name][key] for r in results]) for key in ("count", "mean", "m2", "min", "max")))
                 for what, value in (
                     ("mean", total["mean"]),
                     ("std", np.sqrt(total["m2"] / total["count"])),

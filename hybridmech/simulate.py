@@ -651,6 +651,22 @@ def merge_stats(parts: list[dict]) -> dict:
     return total
 
 
+def pool_stats(count: np.ndarray, mean: np.ndarray, m2: np.ndarray, low: np.ndarray, high: np.ndarray) -> dict:
+    """The statistics of E parts pooled at once, each given stacked along axis 0 (count (E,),
+    the others (E, ...)): mean = Σ nᵢ μᵢ / N and m2 = Σ m2ᵢ + Σ nᵢ (μᵢ − mean)², the two-pass form
+    of ``merge_stats`` without its E sequential steps."""
+    n = np.asarray(count, dtype=float).reshape((-1,) + (1,) * (np.ndim(mean) - 1))
+    total = n.sum()
+    pooled = (n * mean).sum(axis=0) / total
+    return {
+        "count": int(total),
+        "mean": pooled,
+        "m2": m2.sum(axis=0) + (n * (mean - pooled) ** 2).sum(axis=0),
+        "min": low.min(axis=0),
+        "max": high.max(axis=0),
+    }
+
+
 class _BlockPost:
     """Turns a block of raw logs into the schema channels, checks them and keeps running
     per-episode statistics — for all episodes of the block at once."""

@@ -6,7 +6,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
-from hybridmech.simulate import merge_stats, partial_stats
+from hybridmech.simulate import merge_stats, partial_stats, pool_stats
 
 
 def _blockwise(x: np.ndarray, cuts: list[int]) -> dict:
@@ -43,3 +43,17 @@ def test_the_block_is_left_as_it_was():
     before = x.copy()
     partial_stats(x)
     assert np.array_equal(x, before)
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.lists(arrays(np.float64, st.tuples(st.integers(1, 30), st.just(2)), elements=values), min_size=1, max_size=6))
+def test_episodes_pool_to_the_statistics_of_all_their_frames(episodes):
+    # the file's statistics pool every episode's at once (generate._write_final)
+    parts = [partial_stats(e[None]) for e in episodes]
+    total = pool_stats(*(np.array([p[key] if key == "count" else p[key][0] for p in parts]) for key in ("count", "mean", "m2", "min", "max")))
+    frames = np.concatenate(episodes)
+    assert total["count"] == len(frames)
+    assert np.array_equal(total["min"], frames.min(axis=0)) and np.array_equal(total["max"], frames.max(axis=0))
+    scale = np.abs(frames).max(axis=0) + 1e-300
+    np.testing.assert_allclose(total["mean"], frames.mean(axis=0), rtol=0, atol=1e-12 * scale.max())
+    np.testing.assert_allclose(np.sqrt(total["m2"] / total["count"]), frames.std(axis=0), rtol=0, atol=1e-6 * scale.max())
