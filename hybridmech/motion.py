@@ -32,12 +32,16 @@ def _smoothstep(t: np.ndarray, ramp: float):
 
 
 def _sinusoids(t, amplitude, omega, phase):
-    """Sum over the last axis of a·sin(ωt + φ) and its two derivatives; shapes (K, na)."""
-    arg = omega[None] * t[:, None, None] + phase[None]
-    sin = np.sin(arg)
-    f = (amplitude[None] * sin).sum(-1)
-    df = (amplitude[None] * omega[None] * np.cos(arg)).sum(-1)
-    ddf = (-amplitude[None] * omega[None] ** 2 * sin).sum(-1)
+    """Σ over the last axis of a·sin(ωt + φ) (parameters (na, n)) and its two derivatives, each
+    (K, na); one harmonic at a time (numpy sums a short last axis slowly)."""
+    f, df, ddf = (np.zeros((len(t), len(amplitude))) for _ in range(3))
+    for h in range(amplitude.shape[1]):
+        a, w = amplitude[:, h], omega[:, h]
+        arg = t[:, None] * w + phase[:, h]
+        sin = np.sin(arg)
+        f += a * sin
+        df += a * w * np.cos(arg)
+        ddf -= a * w**2 * sin
     return f, df, ddf
 
 
