@@ -66,11 +66,13 @@ def gen(
         console=err_console,
         transient=True,
         disable=not err_console.is_terminal,  # in a log or a pipe: no bar, and no blank line where it was
-        auto_refresh=False,  # no refresh thread: the workers then fork straight from here (generate._start_method)
+        # locally no refresh thread, so the workers fork straight from here (generate._start_method):
+        # the local backend reports progress at least every 0.2 s; Ray's only as chunks finish
+        auto_refresh=backend != "local",
     ) as bar:
         task = bar.add_task("gen", total=total_steps, episodes="", rate="")
 
-        def progress(done, total, steps):  # called at least every 0.2 s
+        def progress(done, total, steps):
             elapsed = max(time.perf_counter() - started, 1e-9)
             bar.update(task, completed=steps, episodes=f"episodes {done}/{total}", rate=f"{steps / elapsed / 1e3:.0f}k sim-steps/s", refresh=True)
 
