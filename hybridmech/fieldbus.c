@@ -581,7 +581,7 @@ int hm_write(const Sink* s, int nrows, const long long* pos, const long long* sl
 
 typedef struct {
   int status;                      // 0 done, 1 diverged, 2 MuJoCo error, 3 failed a check, 4 a write failed
-  int cycle;                       // the cycle it stopped at (status 1, 2)
+  int cycle;                       // the last cycle it ran
   int verdict;                     // status 3: as post_checks
   int errnum;                      // status 4
   double gap, when;                // status 3, verdict -1
@@ -618,5 +618,6 @@ void hm_episode(const Chunk* c, const Post* p, const Sink* s, int i, long long s
       break;
     }
   }
+  out->cycle = c->cycle[i];
   mju_user_error = previous;
 }

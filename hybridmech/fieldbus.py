@@ -119,9 +119,9 @@ class Sink(ctypes.Structure):
 
 
 class Outcome(ctypes.Structure):
-    """How ``hm_episode`` left an episode: status 0 done, 1 diverged (at ``cycle``), 2 MuJoCo
-    error (``error``, at ``cycle``), 3 failed a check (``verdict`` as ``CompiledPost.process``'s,
-    ``gap``, ``when``), 4 a write failed (``errnum``)."""
+    """How ``hm_episode`` left an episode, after its last cycle ``cycle``: status 0 done, 1
+    diverged, 2 MuJoCo error (``error``), 3 failed a check (``verdict`` as
+    ``CompiledPost.process``'s, ``gap``, ``when``), 4 a write failed (``errnum``)."""
 
     _fields_ = [
         *((name, ctypes.c_int) for name in ("status", "cycle", "verdict", "errnum")),

@@ -531,7 +531,7 @@ def simulate_chunk(
 
     alive = np.ones(n, bool)
     reasons = [""] * n
-    slots = np.asarray(slots)
+    slots = np.arange(n) if slots is None else np.asarray(slots)
     crcs = np.zeros((n, len(CHANNELS)), np.uint32)  # each episode's channels' CRC-32 so far
 
     def diverged(i, k, error):
@@ -542,43 +542,41 @@ def simulate_chunk(
             reasons[i] = f"MuJoCo error at t={t:.3f} s: {error}"
         alive[i] = False
 
-    errstate = np.errstate(all="ignore")  # a diverging episode must not spam warnings: it is caught below
-    errstate.__enter__()
-    sink = None
-    if isinstance(post, _CompiledBlockPost):
-        fd, offsets = writer.target()
-        sink = fieldbus.sink(fd, list(zip(post.sources.values(), offsets, strict=True)), K)
-    if sink is not None:  # the C loop, post and writer: one episode after the other, block by block
-        for i in range(n):
-            outcome = loop.episode(i, post.post, sink, int(slots[i]), crcs[i])
-            if outcome.status == 4:
-                raise OSError(outcome.errnum, os.strerror(outcome.errnum))
-            if outcome.status in (1, 2):
-                diverged(i, outcome.cycle, outcome.error.decode(errors="replace") if outcome.status == 2 else None)
-            elif outcome.status == 3:
-                reasons[i], alive[i] = post.reason(outcome.verdict, outcome.gap, outcome.when), False
-            if progress:
-                progress((K if alive[i] else outcome.cycle + 1) * fb.substeps)
-        for st in post.stats.values():
-            st["count"] = K
-    else:  # block by block, all episodes together
-        for b0 in range(0, K, B):
-            k1 = min(K, b0 + B)
-            for i, (k, error) in loop.run(b0, k1, b0, alive).items():
-                diverged(i, k, error)
-            if progress:
-                progress((k1 - b0) * int(alive.sum()) * fb.substeps)
-            rows = np.flatnonzero(alive)
-            if len(rows):
-                channels, rejected = post.process(b0, k1 - b0, rows)
-                for e, reason in rejected.items():
-                    alive[rows[e]], reasons[rows[e]] = False, reason
-                keep = np.array([e for e in range(len(rows)) if e not in rejected], int)
-                if len(keep):
-                    writer.block(rows[keep], slots[rows[keep]], b0, {name: value[keep] for name, value in channels.items()}, crcs)
-            if not alive.any():
-                break
-    errstate.__exit__(None, None, None)
+    with np.errstate(all="ignore"):  # a diverging episode must not spam warnings: it is caught
+        sink = None
+        if isinstance(post, _CompiledBlockPost):
+            fd, offsets = writer.target()
+            sink = fieldbus.sink(fd, list(zip(post.sources.values(), offsets, strict=True)), K)
+        if sink is not None:  # the C loop, post and writer: one episode after the other, block by block
+            for i in range(n):
+                outcome = loop.episode(i, post.post, sink, int(slots[i]), crcs[i])
+                if outcome.status == 4:
+                    raise OSError(outcome.errnum, os.strerror(outcome.errnum))
+                if outcome.status in (1, 2):
+                    diverged(i, outcome.cycle, outcome.error.decode(errors="replace") if outcome.status == 2 else None)
+                elif outcome.status == 3:
+                    reasons[i], alive[i] = post.reason(outcome.verdict, outcome.gap, outcome.when), False
+                if progress:
+                    progress((outcome.cycle + 1) * fb.substeps)
+            for st in post.stats.values():
+                st["count"] = K
+        else:  # block by block, all episodes together
+            for b0 in range(0, K, B):
+                k1 = min(K, b0 + B)
+                for i, (k, error) in loop.run(b0, k1, b0, alive).items():
+                    diverged(i, k, error)
+                if progress:
+                    progress((k1 - b0) * int(alive.sum()) * fb.substeps)
+                rows = np.flatnonzero(alive)
+                if len(rows):
+                    channels, rejected = post.process(b0, k1 - b0, rows)
+                    for e, reason in rejected.items():
+                        alive[rows[e]], reasons[rows[e]] = False, reason
+                    keep = np.array([e for e in range(len(rows)) if e not in rejected], int)
+                    if len(keep):
+                        writer.block(rows[keep], slots[rows[keep]], b0, {name: value[keep] for name, value in channels.items()}, crcs)
+                if not alive.any():
+                    break
 
     stats = post.stats
     return [
