@@ -19,6 +19,7 @@ from hybridmech import fieldbus
 from hybridmech.generate import configurations
 from hybridmech.scenario import load
 from hybridmech.simulate import _Kinematics, simulate_chunk, tasks_for
+from tests.test_user_model import FOUR_BAR
 
 pytestmark = pytest.mark.skipif(fieldbus.library() is None, reason=f"no compiled loop: {fieldbus.unavailable()}")
 
@@ -81,20 +82,11 @@ def test_compiled_loop_logs_the_numpy_loops_bits(case):
 
 # the four-bar of test_user_model, its loop closed between a point of one body and another
 # (connect body1/body2/anchor) rather than between two sites
-BODY_FOUR_BAR = """
-<mujoco>
-  <option timestep="0.001" integrator="implicitfast"><flag contact="disable"/></option>
-  <default><equality solref="0.002 1" solimp="0.99 0.999 0.0001"/><geom type="capsule" size="0.02" density="1000"/></default>
-  <worldbody>
-    <body name="crank" pos="0 0 1"><joint name="a" axis="0 1 0" range="-0.4 0.4"/><geom fromto="0 0 0 0 0 0.1"/>
-      <body name="coupler" pos="0 0 0.1"><joint name="b" axis="0 1 0"/><geom fromto="0 0 0 0.4 0 0"/></body>
-    </body>
-    <body name="rocker" pos="0.4 0 1"><joint name="c" axis="0 1 0"/><geom fromto="0 0 0 0 0 0.1"/></body>
-  </worldbody>
-  <equality><connect body1="coupler" body2="rocker" anchor="0.4 0 0"/></equality>
-  <actuator><motor joint="a" ctrlrange="-20 20"/></actuator>
-</mujoco>
-"""
+BODY_FOUR_BAR = (
+    FOUR_BAR.replace('<site name="s1" pos="0.4 0 0"/>', "")
+    .replace('<site name="s2" pos="0 0 0.1"/>', "")
+    .replace('<connect site1="s1" site2="s2"/>', '<connect body1="coupler" body2="rocker" anchor="0.4 0 0"/>')
+)
 
 
 def test_loops_closed_between_bodies_alike(tmp_path):
