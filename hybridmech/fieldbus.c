@@ -337,7 +337,7 @@ void hm_run(const Chunk* c, int k0, int k1, int b0, const unsigned char* alive, 
 
 // ---------------------------------------------------------------------------------------------
 // A block's schema channels from its logs, their checks and running statistics: simulate.py's
-// _BlockPost for every live episode, the channels bit for bit (same operations, same order).
+// _BlockPost for one episode (hm_episode), the channels bit for bit (same operations, same order).
 
 typedef struct {
   const double* src;               // (n, B, width): a log or a computed channel
@@ -500,17 +500,6 @@ static int post_checks(const Post* p, int i, int b, double* gap, double* when) {
   if (!(most > p->max_gap)) return 0;
   *gap = most, *when = p->time[(size_t)i * p->block + worst];
   return -1;
-}
-
-// Frames [b0, b0 + b) of every live episode: channels, statistics, then checks (verdict[i]
-// as post_checks; gap and when (n) for the loop-gap message).
-void hm_post(const Post* p, int b0, int b, const unsigned char* alive, int* verdict, double* gap, double* when) {
-  for (int i = 0; i < p->n; i++) {
-    if (!alive[i]) continue;
-    post_channels(p, i, b0, b);
-    post_stats(p, i, b0, b);
-    verdict[i] = post_checks(p, i, b, gap + i, when + i);
-  }
 }
 
 // ---------------------------------------------------------------------------------------------

@@ -120,8 +120,9 @@ class Sink(ctypes.Structure):
 
 class Outcome(ctypes.Structure):
     """How ``hm_episode`` left an episode, after its last cycle ``cycle``: status 0 done, 1
-    diverged, 2 MuJoCo error (``error``), 3 failed a check (``verdict`` as
-    ``CompiledPost.process``'s, ``gap``, ``when``), 4 a write failed (``errnum``)."""
+    diverged, 2 MuJoCo error (``error``), 3 failed a check (``verdict``: c + 1 for a non-finite
+    value in ``CompiledPost``'s ``checks[c]``, -1 for a loop gap beyond the limit, ``gap`` at
+    ``when``), 4 a write failed (``errnum``)."""
 
     _fields_ = [
         *((name, ctypes.c_int) for name in ("status", "cycle", "verdict", "errnum")),
@@ -192,8 +193,6 @@ def _load() -> tuple[ctypes.CDLL | None, str]:
         return None, str(exc)
     cdll.hm_run.restype = None
     cdll.hm_run.argtypes = [ctypes.POINTER(Chunk), ctypes.c_int, ctypes.c_int, ctypes.c_int, _p, _p, _p]
-    cdll.hm_post.restype = None
-    cdll.hm_post.argtypes = [ctypes.POINTER(Post), ctypes.c_int, ctypes.c_int, _p, _p, _p, _p]
     cdll.hm_write.restype = ctypes.c_int
     ll = ctypes.c_longlong
     cdll.hm_write.argtypes = [ctypes.POINTER(Sink), ctypes.c_int, _p, _p, ll, ll, _p]
@@ -210,6 +209,13 @@ _LOG_SLOTS = {
     "qfrc_bias": "bias", "qfrc_passive": "passive", "qfrc_constraint": "constraint", "qfrc_actuator": "actuation",
     "M": "M", "site_xpos": "site_xpos", "xanchor": "xanchor", "ee_xmat": "ee_xmat",
 }  # fmt: skip
+
+
+def _pinned(a: np.ndarray, *, keep: list) -> int:
+    """The address of ``a`` for fieldbus.c, which reads it C-contiguous; ``keep`` holds it alive."""
+    assert a.flags.c_contiguous, "fieldbus.c reads C-contiguous arrays"
+    keep.append(a)
+    return a.ctypes.data
 
 
 class CompiledCycles:
@@ -248,11 +254,7 @@ class CompiledCycles:
         self.status = np.zeros(n, np.uint8)
         self.cycle = np.zeros(n, np.int32)
         self.errors = np.zeros((n, ERROR_SIZE), np.uint8)
-
-        def pointer(a: np.ndarray):
-            assert a.flags.c_contiguous, "fieldbus.c reads C-contiguous arrays"
-            self._keep.append(a)
-            return a.ctypes.data
+        pointer = functools.partial(_pinned, keep=self._keep)
 
         ints = [np.ascontiguousarray(x, np.int32) for x in (act, actuator)]
         addresses = [(_p * n)(*(x._address for x in self.models)), (_p * n)(*(x._address for x in self.datas))]
@@ -301,8 +303,8 @@ class CompiledCycles:
 
 
 class CompiledPost:
-    """A chunk's block post-processing by ``fieldbus.c`` (``hm_post``): ``simulate._BlockPost``'s
-    channels, checks and running statistics for every live episode in one call.
+    """A chunk's block post-processing by ``fieldbus.c``, for ``CompiledCycles.episode``:
+    ``simulate._BlockPost``'s channels, checks and running statistics.
 
     ``sizes`` and ``arrays`` fill Post's fields by name (arrays C-contiguous, kept alive here);
     ``checks`` are the (n, B, ...) float channels checked for non-finite values, in schema
@@ -313,16 +315,11 @@ class CompiledPost:
     def __init__(self, sizes: dict[str, int | float], arrays: dict[str, np.ndarray], checks: list[np.ndarray], stats: list[tuple[np.ndarray, tuple]]):
         self.lib = library()
         self._keep: list = []
-
-        def pointer(a: np.ndarray):
-            assert a.flags.c_contiguous, "fieldbus.c reads C-contiguous arrays"
-            self._keep.append(a)
-            return a.ctypes.data
+        pointer = functools.partial(_pinned, keep=self._keep)
 
         p = Post(**sizes)
         for name, a in arrays.items():
             setattr(p, name, pointer(a))
-        n = sizes["n"]
         check_ptrs = (_p * max(len(checks), 1))(*(pointer(a) for a in checks))
         widths = (ctypes.c_int * max(len(checks), 1))(*(int(np.prod(a.shape[2:], dtype=int)) for a in checks))
         table = (Stat * max(len(stats), 1))(
@@ -331,16 +328,6 @@ class CompiledPost:
         p.ncheck, p.check, p.check_width, p.nstat, p.stats = len(checks), check_ptrs, widths, len(stats), table
         self._keep += [check_ptrs, widths, table, p]
         self.post = ctypes.byref(p)
-        self.verdict, self.gap, self.when = np.zeros(n, np.int32), np.zeros(n), np.zeros(n)
-
-    def process(self, b0: int, b: int, alive: np.ndarray) -> dict[int, tuple[int, float, float]]:
-        """Frames [b0, b0 + b) of the live episodes; those that fail a check: {episode: (verdict,
-        worst loop gap, its time)}, verdict c + 1 for a non-finite value in ``checks[c]``, -1
-        for a loop gap beyond the limit."""
-        alive_bytes = np.ascontiguousarray(alive, np.uint8)
-        self.verdict[:] = 0
-        self.lib.hm_post(self.post, b0, b, alive_bytes.ctypes.data, self.verdict.ctypes.data, self.gap.ctypes.data, self.when.ctypes.data)
-        return {int(i): (int(self.verdict[i]), float(self.gap[i]), float(self.when[i])) for i in np.flatnonzero(self.verdict)}
 
 
 @functools.cache

@@ -518,7 +518,9 @@ def simulate_chunk(
     shapes |= {name: (nv,) for name in ("qfrc_bias", "qfrc_passive", "qfrc_constraint", "qfrc_actuator")}
     shapes |= {"M": (model.nM,), "site_xpos": (model.nsite, 3), "xanchor": (model.njnt, 3), "ee_xmat": (9,)}
     log = {name: _buffer(name, (n, B) + shape) for name, shape in shapes.items()}
-    post = (_CompiledBlockPost if compiled and kin.site_form else _BlockPost)(mechs, scenario, kin, ee, noise, drop, dt, log)
+    # whole episodes in C where the loop closes between sites and a CRC-32 is at hand; else block by block
+    in_c = compiled and kin.site_form and bool(fieldbus.crc32_functions())
+    post = (_CompiledBlockPost if in_c else _BlockPost)(mechs, scenario, kin, ee, noise, drop, dt, log)
 
     home = np.array([m.home for m in mechs])
     feedforward = {"none": 0, "gravity": 1, "inverse_dynamics": 2}[ctl.feedforward]
@@ -543,11 +545,9 @@ def simulate_chunk(
         alive[i] = False
 
     with np.errstate(all="ignore"):  # a diverging episode must not spam warnings: it is caught
-        sink = None
-        if isinstance(post, _CompiledBlockPost):
+        if in_c:  # the C loop, post and writer: one episode after the other, block by block
             fd, offsets = writer.target()
             sink = fieldbus.sink(fd, list(zip(post.sources.values(), offsets, strict=True)), K)
-        if sink is not None:  # the C loop, post and writer: one episode after the other, block by block
             for i in range(n):
                 outcome = loop.episode(i, post.post, sink, int(slots[i]), crcs[i])
                 if outcome.status == 4:
@@ -869,9 +869,10 @@ FROM_LOG = {
 
 
 class _CompiledBlockPost:
-    """``_BlockPost`` in C (``fieldbus.CompiledPost``), for loops that close between sites: the
-    same channels bit for bit and the same checks; the statistics equal to rounding (the sums
-    over a block's frames run in another order than numpy's pairwise ones)."""
+    """``_BlockPost`` in C (``fieldbus.CompiledPost``, run by ``CompiledCycles.episode``), for
+    loops that close between sites: the same channels bit for bit and the same checks; the
+    statistics equal to rounding (the sums over a block's frames run in another order than
+    numpy's pairwise ones)."""
 
     def __init__(self, mechs: list[Mechanism], scenario: Scenario, kin: _Kinematics, ee: int, noise, drop, dt, log: dict):
         model, fb = mechs[0].model, scenario.fieldbus
@@ -917,16 +918,3 @@ class _CompiledBlockPost:
     def reason(self, verdict: int, gap: float, when: float) -> str:
         """Why an episode failed the checks, from fieldbus.c's verdict."""
         return f"non-finite values in {self.checked[verdict - 1]}" if verdict > 0 else _gap_reason(gap, when, self.limit)
-
-    def process(self, b0: int, b: int, rows: np.ndarray) -> tuple[dict[str, np.ndarray], dict[int, str]]:
-        """As ``_BlockPost.process``."""
-        n = len(self.sources["time"])
-        alive = np.zeros(n, bool)
-        alive[rows] = True
-        failed = self.post.process(b0, b, alive)
-        for s in self.stats.values():
-            s["count"] += b
-        position = {int(i): e for e, i in enumerate(rows)}
-        rejected = {position[i]: self.reason(*why) for i, why in failed.items()}
-        sel = slice(None) if len(rows) == n else rows  # a view when all are alive
-        return {name: src[sel, :b] for name, src in self.sources.items()}, rejected

@@ -35,7 +35,6 @@ CATEGORIES = {
     "feed-forward torque": ("simulate.py", "feedforward_torque"),
     "reference motions": ("motion.py", "reference"),
     "channels, checks, statistics": ("simulate.py", "process"),
-    "  of which in C (fieldbus.c)": ("fieldbus.py", "process"),
     "CRC-32 and pwrite, in C (fieldbus.c)": ("fieldbus.py", "write_block"),
     "CRC-32, in Python": ("", "<built-in method zlib.crc32>"),
     "pwrite, in Python": ("", "<built-in method posix.pwrite>"),
