@@ -451,31 +451,46 @@ static void post_channels(const Post* p, int i, int b0, int b) {
   }
 }
 
-// partial_stats of the block, merged into the running statistics as merge_stats does
+// partial_stats of the block, merged into the running statistics as merge_stats does. Frames
+// outer and columns inner, a tile of columns at a time: each column's sums still run over the
+// frames in order, but the columns are independent lanes the compiler vectorizes. np.minimum
+// and np.maximum let a NaN win: counted apart, so that the min/max lanes stay plain compares.
+enum { TILE = 64 };
+
 static void post_stats(const Post* p, int i, int b0, int b) {
   for (int s = 0; s < p->nstat; s++) {
     const Stat* st = p->stats + s;
     int w = st->width;
     const double* x = st->src + (size_t)i * p->block * w;
-    for (int c = 0; c < w; c++) {
-      double first = x[c], low = first, high = first, total = 0.0, squares = 0.0;
+    for (int c0 = 0; c0 < w; c0 += TILE) {
+      int n = w - c0 < TILE ? w - c0 : TILE;
+      double first[TILE], low[TILE], high[TILE], total[TILE], squares[TILE], nans[TILE];
+      for (int c = 0; c < n; c++)
+        first[c] = low[c] = high[c] = x[c0 + c], total[c] = squares[c] = nans[c] = 0.0;
       for (int j = 0; j < b; j++) {
-        double v = x[(size_t)j * w + c];
-        low = np_min(low, v), high = np_max(high, v);
-        double d = v - first;
-        total += d;
-        squares += d * d;
+        const double* row = x + (size_t)j * w + c0;
+        for (int c = 0; c < n; c++) {
+          double v = row[c], d = v - first[c];
+          low[c] = v < low[c] ? v : low[c];
+          high[c] = v > high[c] ? v : high[c];
+          nans[c] += v != v;
+          total[c] += d;
+          squares[c] += d * d;
+        }
       }
-      double mean = first + total / b, m2 = np_max(squares - total * total / b, 0.0);
-      size_t o = (size_t)i * w + c;
-      if (b0 == 0) {
-        st->mean[o] = mean, st->m2[o] = m2, st->min[o] = low, st->max[o] = high;
-      } else {
-        long long n_a = b0, n_b = b, total_n = n_a + n_b;
-        double delta = mean - st->mean[o];
-        st->mean[o] = st->mean[o] + delta * ((double)n_b / (double)total_n);
-        st->m2[o] = st->m2[o] + m2 + delta * delta * ((double)(n_a * n_b) / (double)total_n);
-        st->min[o] = np_min(st->min[o], low), st->max[o] = np_max(st->max[o], high);
+      for (int c = 0; c < n; c++) {
+        if (nans[c]) low[c] = high[c] = NAN;
+        double mean = first[c] + total[c] / b, m2 = np_max(squares[c] - total[c] * total[c] / b, 0.0);
+        size_t o = (size_t)i * w + c0 + c;
+        if (b0 == 0) {
+          st->mean[o] = mean, st->m2[o] = m2, st->min[o] = low[c], st->max[o] = high[c];
+        } else {
+          long long n_a = b0, n_b = b, total_n = n_a + n_b;
+          double delta = mean - st->mean[o];
+          st->mean[o] = st->mean[o] + delta * ((double)n_b / (double)total_n);
+          st->m2[o] = st->m2[o] + m2 + delta * delta * ((double)(n_a * n_b) / (double)total_n);
+          st->min[o] = np_min(st->min[o], low[c]), st->max[o] = np_max(st->max[o], high[c]);
+        }
       }
     }
   }

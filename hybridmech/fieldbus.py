@@ -30,7 +30,8 @@ import mujoco
 import numpy as np
 
 SOURCE = Path(__file__).with_name("fieldbus.c")
-FLAGS = ["-O2", "-fPIC", "-shared", "-ffp-contract=off", "-fno-fast-math"]
+# -O3 vectorizes the statistics across columns; with no fast-math and no contraction the bits are -O2's
+FLAGS = ["-O3", "-fPIC", "-shared", "-ffp-contract=off", "-fno-fast-math"]
 ERROR_SIZE = 200  # as in fieldbus.c
 
 _p = ctypes.c_void_p

@@ -1,7 +1,8 @@
 """``hybridmech gen``: structural configurations × episodes → one crash-safe HDF5 file.
 
-Episodes are simulated in fixed chunks (``scenario.chunk_episodes``), so every array depends
-only on the scenario, the seed and the episode index: 1 worker or 8 give the same file. Each
+Episodes are simulated in fixed chunks (``chunk_sizes``: ``scenario.chunk_episodes``, tapering
+towards the end), so every array depends only on the scenario, the seed and the episode index:
+1 worker or 8 give the same file. Each
 worker writes its chunk's bytes into the pre-laid-out ``OUT.partial`` (``dataset.py``) and
 the journal records the chunk once its data is on disk; rerunning the same command skips the
 journaled chunks. The last step writes the episode table, statistics and splits, sets the
@@ -14,6 +15,7 @@ import contextlib
 import dataclasses
 import errno
 import hashlib
+import itertools
 import json
 import multiprocessing
 import os
@@ -88,6 +90,18 @@ def chunk_size(scenario: Scenario, mech: Mechanism) -> int:
     CHUNK_MEMORY. It depends on the scenario and the mechanism only (never on the workers),
     so the arrays stay the same whatever runs them."""
     return max(1, min(scenario.chunk_episodes, CHUNK_MEMORY // max(1, chunk_memory(1, scenario.cycles, mech))))
+
+
+def chunk_sizes(episodes: int, size: int) -> list[int]:
+    """Episodes in each chunk, in order: a quarter of those left, at most ``size`` and at least
+    ⅛ of it (guided scheduling), so the chunks taper towards the end and the workers run out of
+    work close together instead of one idling through another's last full chunk. It depends on
+    the scenario only, never on the workers: the chunk is also the journal's unit of resume."""
+    sizes, left, least = [], episodes, max(1, size // 8)
+    while left:
+        sizes.append(min(left, size, max(least, -(-left // 4))))
+        left -= sizes[-1]
+    return sizes
 
 
 def configurations(dof, model, scenario: Scenario) -> list[Mechanism]:
@@ -293,14 +307,15 @@ def _probe(address: str) -> None:
 # journal
 
 
-def _read_journal(path: Path, fingerprint: str) -> dict[int, list[dict]] | None:
-    """Finished chunks of the run with ``fingerprint``; None if the journal is another run's."""
+def _read_journal(path: Path, fingerprint: str, sizes: list[int]) -> dict[int, list[dict]] | None:
+    """Finished chunks of the run with ``fingerprint`` cut into chunks of ``sizes``; None if the
+    journal is another run's."""
     lines = path.read_text().splitlines()
     try:
         header = json.loads(lines[0])
     except json.JSONDecodeError:
         return None
-    if header.get("fingerprint") != fingerprint:
+    if header.get("fingerprint") != fingerprint or header.get("chunks") != sizes:
         return None
     done = {}
     for line in lines[1:]:
@@ -421,8 +436,8 @@ def _generate(dof, model, scenario: Scenario, out: Path, workers, backend, addre
     journal = out.with_name(out.name + ".partial.journal")
     _check_size(out, scenario, configs[0], workers, fresh=not (partial.exists() and journal.exists()) and not out.exists())
     tasks = tasks_for(scenario)
-    per_chunk = chunk_size(scenario, configs[0])
-    chunks = [tasks[i : i + per_chunk] for i in range(0, len(tasks), per_chunk)]
+    sizes = chunk_sizes(len(tasks), chunk_size(scenario, configs[0]))
+    chunks = [tasks[a:b] for a, b in itertools.pairwise(np.cumsum([0, *sizes]).tolist())]
     command = command or " ".join(shlex.quote(a) for a in ["hybridmech", *sys.argv[1:]])
 
     if out.exists():
@@ -437,7 +452,7 @@ def _generate(dof, model, scenario: Scenario, out: Path, workers, backend, addre
         if not same:
             raise UserError(f"{out} already exists and holds another dataset; choose another --out or delete it")
         # a run killed between its rename and its clean-up leaves these behind
-        if journal.exists() and _read_journal(journal, fingerprint) is not None:
+        if journal.exists() and _read_journal(journal, fingerprint, sizes) is not None:
             for leftover in (journal, partial, partial.with_name(partial.name.replace(".partial", ".compact.partial"))):
                 leftover.unlink(missing_ok=True)
         return Summary(
@@ -454,7 +469,7 @@ def _generate(dof, model, scenario: Scenario, out: Path, workers, backend, addre
 
     # an empty journal: the run was killed while starting (before its header was written)
     started_before = journal.exists() and partial.exists() and journal.stat().st_size > 0
-    done = _read_journal(journal, fingerprint) if started_before else None
+    done = _read_journal(journal, fingerprint, sizes) if started_before else None
     if done is None:
         if started_before:
             raise UserError(
@@ -476,7 +491,7 @@ def _generate(dof, model, scenario: Scenario, out: Path, workers, backend, addre
                 f"{out}: needs {need / 1e6:.1f} MB more on disk, {free / 1e6:.1f} MB are free in {out.parent.resolve()}; free space, or choose another --out, fewer --episodes or a shorter --duration"
             )
         with open(journal, "w") as f:
-            f.write(json.dumps({"fingerprint": fingerprint, "layout": dataclasses.asdict(layout)}) + "\n")
+            f.write(json.dumps({"fingerprint": fingerprint, "chunks": sizes, "layout": dataclasses.asdict(layout)}) + "\n")
             f.flush()
             os.fsync(f.fileno())
         done = {}

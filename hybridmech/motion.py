@@ -46,9 +46,13 @@ def _sinusoids(t, amplitude, omega, phase):
 
 
 def _ramped(t, f, df, ddf, ramp):
-    w, dw, ddw = _smoothstep(t, ramp)
-    w, dw, ddw = w[:, None], dw[:, None], ddw[:, None]
-    return w * f, dw * f + w * df, ddw * f + 2 * dw * df + w * ddf
+    """(w·f)(t) and its two derivatives, in place; from t = ramp on (t ascends) w = 1 and
+    w' = w'' = 0 exactly, so only the ramp's rows change."""
+    n = int(np.searchsorted(t, ramp))
+    w, dw, ddw = (x[:, None] for x in _smoothstep(t[:n], ramp))
+    head = slice(0, n)
+    f[head], df[head], ddf[head] = w * f[head], dw * f[head] + w * df[head], ddw * f[head] + 2 * dw * df[head] + w * ddf[head]
+    return f, df, ddf
 
 
 def _smooth(t, half, rng, m: Motion):

@@ -249,7 +249,10 @@ def _buffer(name: str, shape: tuple[int, ...]) -> np.ndarray:
     return pooled[:size].reshape(shape)
 
 
-BLOCK_CYCLES = 250  # cycles logged between two hand-offs to ``write``: memory no longer grows with the episode
+# cycles logged between two hand-offs to ``write``: memory no longer grows with the episode. 1000
+# rather than 250: the page cache takes a channel's 80 kB pieces ~20 % cheaper per byte than 20 kB
+# ones, 3 % of a 10-joint worker's time (docs/benchmarks.md)
+BLOCK_CYCLES = 1000
 CHECK_CYCLES = 50  # cycles between two checks of the state for divergence
 
 

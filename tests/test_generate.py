@@ -10,10 +10,12 @@ import h5py
 import mujoco
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from hybridmech.dataset import open_dataset
 from hybridmech.errors import UserError
-from hybridmech.generate import generate
+from hybridmech.generate import chunk_sizes, generate
 from hybridmech.scenario import load
 from hybridmech.verify import _actuators, verify
 from tests.conftest import assert_one_line_error, run_cli
@@ -122,15 +124,19 @@ def test_batch_fast_path_is_bit_identical_to_a_naive_mj_step_loop(dof6):
                 assert np.array_equal(data.qfrc_constraint, ep["qfrc_constraint"][k]), (row, k)
 
 
-def test_streamed_blocks_join_into_the_episodes_a_whole_run_would_log(dof6):
+def test_streamed_blocks_join_into_the_episodes_a_whole_run_would_log(dof6, monkeypatch):
     """Logs leave the simulator in blocks of BLOCK_CYCLES: the file holds whole episodes all the
     same — the drive's velocity window reaches across block edges, the statistics are exact over
-    all frames, and the in-memory path (no writer) returns the very bytes of the file."""
+    all frames, and the in-memory path (no writer), in blocks of another length, returns the very
+    bytes of the file."""
+    from hybridmech import simulate
     from hybridmech.generate import configurations
-    from hybridmech.simulate import BLOCK_CYCLES, STATS_CHANNELS, simulate_chunk, tasks_for, window_velocity
+    from hybridmech.simulate import STATS_CHANNELS, simulate_chunk, tasks_for, window_velocity
 
     sc = small()
-    assert sc.cycles > 4 * BLOCK_CYCLES  # several blocks, and a last one of another length would do too
+    assert sc.cycles > simulate.BLOCK_CYCLES  # the file's episodes were written in several blocks
+    monkeypatch.setattr(simulate, "BLOCK_CYCLES", 300)  # the rerun's: 6 blocks and a shorter last one
+    assert sc.cycles % 300
     with open_dataset(dof6) as ds:
         for row in range(len(ds.episodes.index)):
             ep = ds.episode(row, ["q", "qd", "time"])
@@ -147,6 +153,21 @@ def test_streamed_blocks_join_into_the_episodes_a_whole_run_would_log(dof6):
             stored = ds.episode(row)
             for name, value in result["channels"].items():
                 assert np.array_equal(value, stored[name]), (row, name)
+
+
+@settings(max_examples=300, deadline=None)
+@given(episodes=st.integers(1, 3000), size=st.integers(1, 64))
+def test_chunks_cover_every_episode_once_and_taper_towards_the_end(episodes, size):
+    """The run's chunks (its units of resume): in episode order, none larger than the scenario's
+    chunk_episodes, the big ones first and the last one at most ⅛ of it, so that no worker
+    idles through another's last full chunk."""
+    sizes = chunk_sizes(episodes, size)
+    assert sum(sizes) == episodes and all(1 <= n <= size for n in sizes)
+    assert sizes == sorted(sizes, reverse=True)
+    assert sizes[-1] <= max(1, size // 8)
+    if episodes >= 8 * size:
+        assert sizes[0] == size  # a long run is mostly full chunks
+        assert sum(n < size for n in sizes) <= 12  # the taper: a dozen chunks at most
 
 
 def test_same_seed_same_arrays_whatever_the_workers(tmp_path, dof6):
