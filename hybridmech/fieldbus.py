@@ -351,8 +351,8 @@ def crc32_functions() -> tuple[tuple[int, int], ...]:
 def sink(fd: int, columns: list[tuple[np.ndarray, int]], frames_per_episode: int, *, crc32: tuple[int, int] | None = None) -> Sink | None:
     """fieldbus.c's writer of ``columns`` into file ``fd``, each an (r, B, ...) array (each row's
     frames contiguous, of the file's dtype) with the file offset of its frame 0 — or, where fd
-    is -1, the address of a (rows, K, ...) array in memory; None where the C code or zlib is not
-    at hand. ``crc32``: one of ``crc32_functions()`` (the first by default)."""
+    is -1, the address of a (rows, K, ...) array in memory; None where the C code or a CRC-32 is
+    not at hand. ``crc32``: one of ``crc32_functions()`` (the first by default)."""
     lib, crc32 = library(), crc32 or next(iter(crc32_functions()), None)
     if lib is None or crc32 is None:
         return None

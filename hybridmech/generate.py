@@ -2,10 +2,9 @@
 
 Episodes are simulated in fixed chunks (``chunk_sizes``: ``scenario.chunk_episodes``, tapering
 towards the end), so every array depends only on the scenario, the seed and the episode index:
-1 worker or 8 give the same file. Each
-worker writes its chunk's bytes into the pre-laid-out ``OUT.partial`` (``dataset.py``) and
-the journal records the chunk once its data is on disk; rerunning the same command skips the
-journaled chunks. The last step writes the episode table, statistics and splits, sets the
+1 worker or 8 give the same file. Each worker writes its chunk's bytes into the pre-laid-out
+``OUT.partial`` (``dataset.py``) and the journal records the chunk once its data is on disk;
+rerunning the same command skips the journaled chunks. The last step writes the episode table, statistics and splits, sets the
 complete flag and renames the file into place.
 """
 
@@ -437,7 +436,7 @@ def _generate(dof, model, scenario: Scenario, out: Path, workers, backend, addre
     _check_size(out, scenario, configs[0], workers, fresh=not (partial.exists() and journal.exists()) and not out.exists())
     tasks = tasks_for(scenario)
     sizes = chunk_sizes(len(tasks), chunk_size(scenario, configs[0]))
-    chunks = [tasks[a:b] for a, b in itertools.pairwise(np.cumsum([0, *sizes]).tolist())]
+    chunks = [tasks[a:b] for a, b in itertools.pairwise(itertools.accumulate(sizes, initial=0))]
     command = command or " ".join(shlex.quote(a) for a in ["hybridmech", *sys.argv[1:]])
 
     if out.exists():

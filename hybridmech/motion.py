@@ -19,10 +19,8 @@ from hybridmech.scenario import Motion
 
 
 def _smoothstep(t: np.ndarray, ramp: float):
-    """w(t) rising 0 → 1 over [0, ramp] with zero 1st and 2nd derivatives at both ends."""
-    if ramp <= 0:
-        one = np.ones_like(t)
-        return one, 0 * one, 0 * one
+    """w(t) rising 0 → 1 over [0, ramp] with zero 1st and 2nd derivatives at both ends (t
+    before ramp: ``_ramped`` asks for no others, so a ramp of 0 asks for none)."""
     s = np.clip(t / ramp, 0.0, 1.0)
     inside = (t > 0) & (t < ramp)
     w = s**3 * (10 - 15 * s + 6 * s**2)
@@ -50,8 +48,8 @@ def _ramped(t, f, df, ddf, ramp):
     w' = w'' = 0 exactly, so only the ramp's rows change."""
     n = int(np.searchsorted(t, ramp))
     w, dw, ddw = (x[:, None] for x in _smoothstep(t[:n], ramp))
-    head = slice(0, n)
-    f[head], df[head], ddf[head] = w * f[head], dw * f[head] + w * df[head], ddw * f[head] + 2 * dw * df[head] + w * ddf[head]
+    g, dg, ddg = f[:n], df[:n], ddf[:n]  # views of the ramp's rows
+    g[:], dg[:], ddg[:] = w * g, dw * g + w * dg, ddw * g + 2 * dw * dg + w * ddg
     return f, df, ddf
 
 
