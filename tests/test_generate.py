@@ -200,7 +200,7 @@ def test_kill_9_then_rerun_resumes_to_the_same_file(tmp_path, dof6):
     journal = tmp_path / "killed.h5.partial.journal"
     deadline = time.time() + 120
     while time.time() < deadline and (not journal.exists() or len(journal.read_text().splitlines()) < 2):
-        time.sleep(0.05)
+        time.sleep(0.002)  # the last chunks are single 2 s episodes, ~10 ms each: kill right after the first
     os.kill(proc.pid, signal.SIGKILL)
     proc.wait()
     assert not out.exists(), "a killed run never leaves a file under the final name"
@@ -209,7 +209,7 @@ def test_kill_9_then_rerun_resumes_to_the_same_file(tmp_path, dof6):
     assert_one_line_error(run_cli("info", partial), "incomplete")
     assert_one_line_error(run_cli("verify", partial), "incomplete")
     done_before = len(journal.read_text().splitlines()) - 1
-    assert 1 <= done_before < 3
+    assert 1 <= done_before < len(chunk_sizes(SMALL["episodes"], SMALL["chunk_episodes"]))  # killed mid-way
     rerun = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
     assert rerun.returncode == 0, rerun.stderr
     assert "resumed" in rerun.stdout
