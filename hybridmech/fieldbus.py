@@ -16,6 +16,7 @@ MuJoCo's. Without a compiler the generator keeps the numpy loop (~40 % slower en
 
 from __future__ import annotations
 
+import contextlib
 import copy
 import ctypes
 import functools
@@ -139,6 +140,28 @@ def _mujoco_library() -> Path:
     if not found:
         raise OSError(f"no libmujoco shared library in {here}")
     return found[0]
+
+
+@contextlib.contextmanager
+def profiler_off():
+    """MuJoCo's built-in profiler off for the duration; the timer set before is put back after.
+
+    The profiler runs whenever ``mjcb_time`` is set, and MuJoCo's Python bindings set it when they
+    load (``mujoco.get_mjcb_time()`` still answers None, and ``set_mjcb_time(None)`` puts the
+    bindings' timer back). Every stage of every ``mj_step`` then reads the clock for the statistics
+    in ``mjData.timer``: 10–15 % of a step of these mechanisms here. The generator reads no timers,
+    so its loops run as MuJoCo's C library does by default, without one.
+    """
+    try:
+        slot = ctypes.c_void_p.in_dll(ctypes.CDLL(str(_mujoco_library())), "mjcb_time")
+    except (OSError, ValueError):  # no libmujoco beside the bindings: leave the profiler as it is
+        yield
+        return
+    previous, slot.value = slot.value, None
+    try:
+        yield
+    finally:
+        slot.value = previous
 
 
 def _cache_dir() -> Path:

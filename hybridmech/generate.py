@@ -10,12 +10,14 @@ complete flag and renames the file into place.
 
 from __future__ import annotations
 
+import base64
 import contextlib
 import dataclasses
 import errno
 import hashlib
 import itertools
 import json
+import math
 import multiprocessing
 import os
 import shlex
@@ -82,6 +84,7 @@ def variants(base: Mechanism, scenario: Scenario) -> list[tuple[str, ...]]:
 
 
 CHUNK_MEMORY = 2 << 30  # bytes one worker holds for a chunk (simulate.chunk_memory)
+JOURNAL_VERSION = 2  # 2: statistics as one base64 blob per episode (_jsonable); a journal of another version is another run's
 
 
 def chunk_size(scenario: Scenario, mech: Mechanism) -> int:
@@ -92,13 +95,14 @@ def chunk_size(scenario: Scenario, mech: Mechanism) -> int:
 
 
 def chunk_sizes(episodes: int, size: int) -> list[int]:
-    """Episodes in each chunk, in order: a quarter of those left, at most ``size`` and at least
-    ⅛ of it (guided scheduling), so the chunks taper towards the end and the workers run out of
-    work close together instead of one idling through another's last full chunk. It depends on
-    the scenario only, never on the workers: the chunk is also the journal's unit of resume."""
-    sizes, left, least = [], episodes, max(1, size // 8)
+    """Episodes in each chunk, in order: a quarter of those left (rounded up), at most ``size``
+    (guided scheduling), so the chunks taper down to single episodes and the workers run out of
+    work within about an episode of each other instead of one idling through another's last
+    full chunk. It depends on the scenario only, never on the workers: the chunk is also the
+    journal's unit of resume."""
+    sizes, left = [], episodes
     while left:
-        sizes.append(min(left, size, max(least, -(-left // 4))))
+        sizes.append(min(left, size, -(-left // 4)))
         left -= sizes[-1]
     return sizes
 
@@ -203,12 +207,36 @@ def _drop_warning(message: str) -> None:
 
 
 def _jsonable(result: dict) -> dict:
+    """A chunk result as the journal keeps it. The statistics go as one base64 blob of float64
+    per episode (every channel's mean, m2, min, max in turn): exact, and ~20× cheaper for the
+    parent to journal than lists of floats, which had cost ~1 % of a run's CPU."""
     out = {"status": result["status"], "reason": result["reason"]}
     if "crc32" in result:
         out["crc32"] = result["crc32"]
     if "stats" in result:
-        out["stats"] = {name: {k: (v.tolist() if isinstance(v, np.ndarray) else v) for k, v in s.items()} for name, s in result["stats"].items()}
+        stats = result["stats"]
+        blob = np.concatenate([np.ravel(s[key]) for s in stats.values() for key in _MOMENTS]).astype("<f8")
+        out["stats"] = {
+            "count": {name: s["count"] for name, s in stats.items()},
+            "shape": {name: np.shape(s["mean"]) for name, s in stats.items()},
+            "f8": base64.b64encode(blob).decode(),
+        }
     return out
+
+
+_MOMENTS = ("mean", "m2", "min", "max")
+
+
+def _pooled_stats(results: list[dict]) -> dict[str, dict]:
+    """Each channel's statistics over all frames of ``results`` (journal form, same mechanism)."""
+    table = np.stack([np.frombuffer(base64.b64decode(r["stats"]["f8"]), "<f8") for r in results])  # (E, every statistic)
+    pooled, at = {}, 0
+    for name, shape in results[0]["stats"]["shape"].items():
+        width = math.prod(shape)
+        moments = [table[:, at + m * width : at + (m + 1) * width].reshape(len(results), *shape) for m in range(len(_MOMENTS))]
+        at += len(_MOMENTS) * width
+        pooled[name] = pool_stats(np.array([r["stats"]["count"][name] for r in results]), *moments)
+    return pooled
 
 
 # ---------------------------------------------------------------------------------------------
@@ -314,7 +342,7 @@ def _read_journal(path: Path, fingerprint: str, sizes: list[int]) -> dict[int, l
         header = json.loads(lines[0])
     except json.JSONDecodeError:
         return None
-    if header.get("fingerprint") != fingerprint or header.get("chunks") != sizes:
+    if header.get("journal") != JOURNAL_VERSION or header.get("fingerprint") != fingerprint or header.get("chunks") != sizes:
         return None
     done = {}
     for line in lines[1:]:
@@ -490,7 +518,8 @@ def _generate(dof, model, scenario: Scenario, out: Path, workers, backend, addre
                 f"{out}: needs {need / 1e6:.1f} MB more on disk, {free / 1e6:.1f} MB are free in {out.parent.resolve()}; free space, or choose another --out, fewer --episodes or a shorter --duration"
             )
         with open(journal, "w") as f:
-            f.write(json.dumps({"fingerprint": fingerprint, "chunks": sizes, "layout": dataclasses.asdict(layout)}) + "\n")
+            header = {"journal": JOURNAL_VERSION, "fingerprint": fingerprint, "chunks": sizes, "layout": dataclasses.asdict(layout)}
+            f.write(json.dumps(header) + "\n")
             f.flush()
             os.fsync(f.fileno())
         done = {}
@@ -602,8 +631,9 @@ def _write_final(partial, layout, scenario, configs, tasks, results, fingerprint
         writer.array("episodes/family", np.array([t.family.encode() for t in tasks], dtype=f"S{dataset.FAMILY_BYTES}"))
         writer.array("episodes/reason", np.array([r["reason"].encode()[: dataset.REASON_BYTES] for r in results], dtype=f"S{dataset.REASON_BYTES}"))
         if rows:
+            pooled = _pooled_stats(results)
             for name in STATS_CHANNELS:
-                total = pool_stats(*(np.array([r["stats"][name][key] for r in results]) for key in ("count", "mean", "m2", "min", "max")))
+                total = pooled[name]
                 for what, value in (
                     ("mean", total["mean"]),
                     ("std", np.sqrt(total["m2"] / total["count"])),

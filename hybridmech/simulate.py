@@ -547,7 +547,8 @@ def simulate_chunk(
             reasons[i] = f"MuJoCo error at t={t:.3f} s: {error}"
         alive[i] = False
 
-    with np.errstate(all="ignore"):  # a diverging episode must not spam warnings: it is caught
+    # a diverging episode must not spam warnings (it is caught); nobody reads MuJoCo's timers
+    with np.errstate(all="ignore"), fieldbus.profiler_off():
         if in_c:  # the C loop, post and writer: one episode after the other, block by block
             fd, offsets = writer.target()
             sink = fieldbus.sink(fd, list(zip(post.sources.values(), offsets, strict=True)), K)

@@ -124,6 +124,26 @@ def test_batch_fast_path_is_bit_identical_to_a_naive_mj_step_loop(dof6):
                 assert np.array_equal(data.qfrc_constraint, ep["qfrc_constraint"][k]), (row, k)
 
 
+def test_the_loop_runs_without_mujocos_profiler_and_gives_the_callers_timer_back(tmp_path):
+    """MuJoCo's Python bindings switch its profiler on (a clock read at every stage of every
+    step, 10–15 % of a step here); the generator's loop runs without it, and a timer the caller
+    set is in place again afterwards. (That the data do not depend on it, the replay above
+    shows: the file is logged without the profiler, replayed with it, bit for bit.)"""
+    reads = []
+    mujoco.set_mjcb_time(lambda: float(len(reads.append(1) or reads)))
+    try:
+        summary = generate(dof=6, model=None, scenario=small(episodes=2), out=tmp_path / "x.h5", workers=1)
+        during = len(reads)
+        model = mujoco.MjModel.from_xml_string("<mujoco><worldbody><body><joint/><geom size='.1'/></body></worldbody></mujoco>")
+        mujoco.mj_step(model, mujoco.MjData(model))
+        after = len(reads) - during
+    finally:
+        mujoco.set_mjcb_time(None)
+    assert summary.sim_steps == 4000
+    assert during < summary.sim_steps  # set-up's few mj_forward calls, none of the loop's steps
+    assert after > 0
+
+
 def test_streamed_blocks_join_into_the_episodes_a_whole_run_would_log(dof6, monkeypatch):
     """Logs leave the simulator in blocks of BLOCK_CYCLES: the file holds whole episodes all the
     same — the drive's velocity window reaches across block edges, the statistics are exact over
@@ -159,15 +179,15 @@ def test_streamed_blocks_join_into_the_episodes_a_whole_run_would_log(dof6, monk
 @given(episodes=st.integers(1, 3000), size=st.integers(1, 64))
 def test_chunks_cover_every_episode_once_and_taper_towards_the_end(episodes, size):
     """The run's chunks (its units of resume): in episode order, none larger than the scenario's
-    chunk_episodes, the big ones first and the last one at most ⅛ of it, so that no worker
-    idles through another's last full chunk."""
+    chunk_episodes, the big ones first and the last a single episode, so that no worker idles
+    through another's last full chunk."""
     sizes = chunk_sizes(episodes, size)
     assert sum(sizes) == episodes and all(1 <= n <= size for n in sizes)
     assert sizes == sorted(sizes, reverse=True)
-    assert sizes[-1] <= max(1, size // 8)
+    assert sizes[-1] == 1
     if episodes >= 8 * size:
         assert sizes[0] == size  # a long run is mostly full chunks
-        assert sum(n < size for n in sizes) <= 12  # the taper: a dozen chunks at most
+        assert sum(n < size for n in sizes) <= 2 * size.bit_length() + 6  # the taper shrinks geometrically (by ¾)
 
 
 def test_same_seed_same_arrays_whatever_the_workers(tmp_path, dof6):

@@ -107,3 +107,16 @@ def test_tiny_loader_suite_measures_both_paths_and_memory_per_size(tmp_path):
     assert set(memory) == {"1", "2"} and memory["2"]["train_windows"] > memory["1"]["train_windows"]
     assert all(m["steps"] == 5 and m["peak_rss_mb"] > 50 for m in memory.values())  # a real process with torch in it
     assert "linear" in result.summary and "2× larger" in result.summary
+
+
+def test_tiny_gen_suite_reports_both_baselines_from_the_runs_it_keeps(tmp_path):
+    from hybridmech.bench import gen
+
+    settings = {"dofs": [6], "episodes": 4, "duration_s": 2.0, "chunk_episodes": 2, "repeats": 1, "bare_s": 0.05, "default_run": False}
+    result = gen.run(settings, out=tmp_path, quick=True)
+    r = result.data["dof6"]
+    assert r["sim_steps"] == 4 * 2000 and r["gen_runs_steps_per_s"] == [r["gen_steps_per_s"]]
+    assert len(r["bare_runs_steps_per_s"]) == len(r["bare_profiler_off_runs_steps_per_s"]) == 5
+    assert r["bare_steps_per_s"] == max(r["bare_runs_steps_per_s"]) and r["ratio"] == r["gen_steps_per_s"] / r["bare_steps_per_s"]
+    assert r["ratio_profiler_off"] == r["gen_steps_per_s"] / r["bare_profiler_off_steps_per_s"]
+    assert "dof6:" in result.summary and "profiler off in both" in result.summary
