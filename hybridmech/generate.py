@@ -206,6 +206,9 @@ def _drop_warning(message: str) -> None:
     pass
 
 
+_MOMENTS = ("mean", "m2", "min", "max")
+
+
 def _jsonable(result: dict) -> dict:
     """A chunk result as the journal keeps it. The statistics go as one base64 blob of float64
     per episode (every channel's mean, m2, min, max in turn): exact, and ~20× cheaper for the
@@ -222,9 +225,6 @@ def _jsonable(result: dict) -> dict:
             "f8": base64.b64encode(blob).decode(),
         }
     return out
-
-
-_MOMENTS = ("mean", "m2", "min", "max")
 
 
 def _pooled_stats(results: list[dict]) -> dict[str, dict]:

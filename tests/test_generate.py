@@ -1,5 +1,6 @@
 """The generator end to end: real MuJoCo, real HDF5 files, the CLI as users run it."""
 
+import json
 import os
 import signal
 import subprocess
@@ -237,6 +238,33 @@ def test_kill_9_then_rerun_resumes_to_the_same_file(tmp_path, dof6):
     for key in a:
         assert np.array_equal(a[key], b[key]), key
     assert not partial.exists() and not journal.exists()
+
+
+def test_a_journal_of_another_version_is_refused_and_left_as_it_was(tmp_path):
+    """A partial run journaled by an older version (statistics as lists, no version in the
+    header) is not resumed: one line says to delete it, and neither file is touched; with this
+    version's header the same command resumes it."""
+    scenario = tmp_path / "small.toml"
+    scenario.write_text(f"episodes = {SMALL['episodes']}\nduration_s = {SMALL['duration_s']}\nchunk_episodes = {SMALL['chunk_episodes']}\n")
+    out = tmp_path / "x.h5"
+
+    def stop_after_the_first_chunk(episodes, total, steps):
+        raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        generate(dof=6, model=None, scenario=load(scenario), out=out, workers=1, on_progress=stop_after_the_first_chunk)
+    partial, journal = tmp_path / "x.h5.partial", tmp_path / "x.h5.partial.journal"
+    header, *entries = journal.read_text().splitlines()
+    old = json.loads(header)
+    del old["journal"]
+    journal.write_text("\n".join([json.dumps(old), *entries]) + "\n")
+    before = partial.read_bytes(), journal.read_bytes()
+    proc = run_cli("gen", "--dof", 6, "--scenario", scenario, "--workers", 1, "--out", out)
+    assert_one_line_error(proc, "belongs to another run", "delete it")
+    assert (partial.read_bytes(), journal.read_bytes()) == before and not out.exists()
+    journal.write_text("\n".join([header, *entries]) + "\n")  # this version's header: the same command resumes
+    proc = run_cli("gen", "--dof", 6, "--scenario", scenario, "--workers", 1, "--out", out)
+    assert proc.returncode == 0 and "resumed 1 chunks" in proc.stdout, proc.stderr
 
 
 def test_a_file_marked_incomplete_is_refused(tmp_path, dof6):
