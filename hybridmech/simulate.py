@@ -411,6 +411,7 @@ class _NumpyCycles:
         self.log_xmat[j] = self.site_xmat[:, self.ee]
 
 
+@fieldbus.profiler_off()  # nobody reads MuJoCo's timers (and mujoco.batch refuses a Python one)
 def simulate_chunk(
     configs: list[Mechanism],
     tasks: list[EpisodeTask],
@@ -547,8 +548,7 @@ def simulate_chunk(
             reasons[i] = f"MuJoCo error at t={t:.3f} s: {error}"
         alive[i] = False
 
-    # a diverging episode must not spam warnings (it is caught); nobody reads MuJoCo's timers
-    with np.errstate(all="ignore"), fieldbus.profiler_off():
+    with np.errstate(all="ignore"):  # a diverging episode must not spam warnings: it is caught
         if in_c:  # the C loop, post and writer: one episode after the other, block by block
             fd, offsets = writer.target()
             sink = fieldbus.sink(fd, list(zip(post.sources.values(), offsets, strict=True)), K)

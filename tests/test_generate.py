@@ -16,8 +16,9 @@ from hypothesis import strategies as st
 
 from hybridmech.dataset import open_dataset
 from hybridmech.errors import UserError
-from hybridmech.generate import chunk_sizes, generate
+from hybridmech.generate import chunk_sizes, configurations, generate
 from hybridmech.scenario import load
+from hybridmech.simulate import simulate_chunk, tasks_for
 from hybridmech.verify import _actuators, verify
 from tests.conftest import assert_one_line_error, run_cli
 
@@ -125,23 +126,28 @@ def test_batch_fast_path_is_bit_identical_to_a_naive_mj_step_loop(dof6):
                 assert np.array_equal(data.qfrc_constraint, ep["qfrc_constraint"][k]), (row, k)
 
 
-def test_the_loop_runs_without_mujocos_profiler_and_gives_the_callers_timer_back(tmp_path):
+@pytest.mark.parametrize("loop", ["as gen picks it", "numpy"])
+def test_the_loop_runs_without_mujocos_profiler_and_gives_the_callers_timer_back(tmp_path, loop):
     """MuJoCo's Python bindings switch its profiler on (a clock read at every stage of every
-    step, 10–15 % of a step here); the generator's loop runs without it, and a timer the caller
-    set is in place again afterwards. (That the data do not depend on it, the replay above
-    shows: the file is logged without the profiler, replayed with it, bit for bit.)"""
+    step, 10–15 % of a step here); the generator's loops run without it — the numpy one too,
+    whose mujoco.batch would refuse a Python timer — and a timer the caller set is in place
+    again afterwards. (That the data do not depend on it, the replay above shows: the file is
+    logged without the profiler, replayed with it, bit for bit.)"""
     reads = []
     mujoco.set_mjcb_time(lambda: float(len(reads.append(1) or reads)))
     try:
-        summary = generate(dof=6, model=None, scenario=small(episodes=2), out=tmp_path / "x.h5", workers=1)
+        if loop == "numpy":
+            sc = small(episodes=2)
+            simulate_chunk(configurations(6, None, sc), tasks_for(sc), sc, compiled=False)
+        else:
+            assert generate(dof=6, model=None, scenario=small(episodes=2), out=tmp_path / "x.h5", workers=1).sim_steps == 4000
         during = len(reads)
         model = mujoco.MjModel.from_xml_string("<mujoco><worldbody><body><joint/><geom size='.1'/></body></worldbody></mujoco>")
         mujoco.mj_step(model, mujoco.MjData(model))
         after = len(reads) - during
     finally:
         mujoco.set_mjcb_time(None)
-    assert summary.sim_steps == 4000
-    assert during < summary.sim_steps  # set-up's few mj_forward calls, none of the loop's steps
+    assert during < 4000  # set-up's calls (one mj_step reads the clock ~28 times), none of the loop's 4000 steps
     assert after > 0
 
 
@@ -151,8 +157,7 @@ def test_streamed_blocks_join_into_the_episodes_a_whole_run_would_log(dof6, monk
     all frames, and the in-memory path (no writer), in blocks of another length, returns the very
     bytes of the file."""
     from hybridmech import simulate
-    from hybridmech.generate import configurations
-    from hybridmech.simulate import STATS_CHANNELS, simulate_chunk, tasks_for, window_velocity
+    from hybridmech.simulate import STATS_CHANNELS, window_velocity
 
     sc = small()
     assert sc.cycles > simulate.BLOCK_CYCLES  # the file's episodes were written in several blocks
