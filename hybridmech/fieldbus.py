@@ -150,7 +150,8 @@ def profiler_off():
     load (``mujoco.get_mjcb_time()`` still answers None, and ``set_mjcb_time(None)`` puts the
     bindings' timer back). Every stage of every ``mj_step`` then reads the clock for the statistics
     in ``mjData.timer``: 10–15 % of a step of these mechanisms here. The generator reads no timers,
-    so its loops run as MuJoCo's C library does by default, without one.
+    so its loops run as MuJoCo's C library does by default, without one. Like every MuJoCo
+    callback the timer is process-wide: this is not for threads that step MuJoCo side by side.
     """
     try:
         slot = ctypes.c_void_p.in_dll(ctypes.CDLL(str(_mujoco_library())), "mjcb_time")
