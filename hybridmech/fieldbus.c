@@ -9,6 +9,7 @@
 #include <errno.h>
 #include <math.h>
 #include <setjmp.h>
+#include <stdint.h>
 #include <stdio.h>
 #include <string.h>
 #include <unistd.h>
@@ -498,12 +499,24 @@ static void post_stats(const Post* p, int i, int b0, int b) {
 
 // 0 if episode i's block passes; c + 1 if check channel c holds a non-finite value; -1 if a loop
 // gap exceeds max_gap (the worst and its time in *gap, *when)
+// 1 if any of x[0, n) is NaN or ±inf, i.e. has every exponent bit set: adding one to a full
+// exponent field carries into the sign bit. Plain integer lanes without an early exit, so -O3
+// vectorizes it (an isfinite() loop that returns at the first hit stays scalar: ~1 % of a step).
+int hm_any_nonfinite(const double* x, size_t n) {
+  const uint64_t exponent = 0x7FF0000000000000u, one = 0x0010000000000000u, sign = 0x8000000000000000u;
+  uint64_t bad = 0;
+  for (size_t e = 0; e < n; e++) {
+    uint64_t bits;
+    memcpy(&bits, x + e, sizeof bits);
+    bad |= (bits & exponent) + one;
+  }
+  return (bad & sign) != 0;
+}
+
 static int post_checks(const Post* p, int i, int b, double* gap, double* when) {
   for (int c = 0; c < p->ncheck; c++) {
     int w = p->check_width[c];
-    const double* x = p->check[c] + (size_t)i * p->block * w;
-    for (size_t e = 0; e < (size_t)b * w; e++)
-      if (!isfinite(x[e])) return c + 1;
+    if (hm_any_nonfinite(p->check[c] + (size_t)i * p->block * w, (size_t)b * w)) return c + 1;
   }
   if (!p->nloop) return 0;
   int worst = 0;

@@ -223,6 +223,8 @@ def _load() -> tuple[ctypes.CDLL | None, str]:
     cdll.hm_write.argtypes = [ctypes.POINTER(Sink), ctypes.c_int, _p, _p, ll, ll, _p]
     cdll.hm_episode.restype = None
     cdll.hm_episode.argtypes = [ctypes.POINTER(Chunk), ctypes.POINTER(Post), ctypes.POINTER(Sink), ctypes.c_int, ll, _p, ctypes.POINTER(Outcome)]
+    cdll.hm_any_nonfinite.restype = ctypes.c_int
+    cdll.hm_any_nonfinite.argtypes = [_p, ctypes.c_size_t]
     return cdll, ""
 
 

@@ -14,6 +14,8 @@ import zlib
 import mujoco
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from hybridmech import fieldbus
 from hybridmech.generate import configurations
@@ -162,3 +164,13 @@ def test_every_crc32_at_hand_is_zlibs(kind):
     fieldbus.write_block(sink, np.arange(3), np.arange(3), 250, 250, crcs)
     assert np.array_equal(out[:, 250:500], block)
     assert crcs[:, 0].tolist() == [zlib.crc32(block[e].tobytes(), 12345) for e in range(3)]
+
+
+@settings(max_examples=300, deadline=None)
+@given(values=st.lists(st.floats(allow_nan=True, allow_infinity=True, allow_subnormal=True), max_size=40))
+def test_the_finiteness_check_finds_every_nan_and_infinity(values):
+    """The C checks' scan (bit arithmetic, so that it vectorizes) agrees with np.isfinite on every
+    kind of double: NaN, ±inf, the largest finite, subnormals, -0. No scenario reaches it first
+    (the state's divergence check fires before), so it is tested on its own."""
+    x = np.array(values + [np.finfo(float).max, -0.0], dtype=float)
+    assert fieldbus.library().hm_any_nonfinite(x.ctypes.data, len(x)) == (not np.isfinite(x).all())
