@@ -218,7 +218,7 @@ def _jsonable(result: dict) -> dict:
         out["crc32"] = result["crc32"]
     if "stats" in result:
         stats = result["stats"]
-        blob = np.concatenate([np.ravel(s[key]) for s in stats.values() for key in _MOMENTS]).astype("<f8")
+        blob = np.concatenate([s[key] for s in stats.values() for key in _MOMENTS], axis=None, dtype="<f8")
         out["stats"] = {
             "count": {name: s["count"] for name, s in stats.items()},
             "shape": {name: np.shape(s["mean"]) for name, s in stats.items()},
