@@ -153,9 +153,8 @@ def profiler_off():
     so its loops run as MuJoCo's C library does by default, without one. Like every MuJoCo
     callback the timer is process-wide: this is not for threads that step MuJoCo side by side.
     """
-    try:
-        slot = ctypes.c_void_p.in_dll(ctypes.CDLL(str(_mujoco_library())), "mjcb_time")
-    except (OSError, ValueError):  # no libmujoco beside the bindings: leave the profiler as it is
+    slot = _timer_slot()
+    if slot is None:  # no libmujoco beside the bindings: leave the profiler as it is
         yield
         return
     previous, slot.value = slot.value, None
@@ -163,6 +162,15 @@ def profiler_off():
         yield
     finally:
         slot.value = previous
+
+
+@functools.cache
+def _timer_slot() -> ctypes.c_void_p | None:
+    """MuJoCo's ``mjcb_time`` global, as a settable pointer; None where libmujoco is not found."""
+    try:
+        return ctypes.c_void_p.in_dll(ctypes.CDLL(str(_mujoco_library())), "mjcb_time")
+    except (OSError, ValueError):
+        return None
 
 
 def _cache_dir() -> Path:

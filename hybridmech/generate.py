@@ -4,8 +4,8 @@ Episodes are simulated in fixed chunks (``chunk_sizes``: ``scenario.chunk_episod
 towards the end), so every array depends only on the scenario, the seed and the episode index:
 1 worker or 8 give the same file. Each worker writes its chunk's bytes into the pre-laid-out
 ``OUT.partial`` (``dataset.py``) and the journal records the chunk once its data is on disk;
-rerunning the same command skips the journaled chunks. The last step writes the episode table, statistics and splits, sets the
-complete flag and renames the file into place.
+rerunning the same command skips the journaled chunks. The last step writes the episode table,
+statistics and splits, sets the complete flag and renames the file into place.
 """
 
 from __future__ import annotations
@@ -40,7 +40,7 @@ from hybridmech.lifetime import exit_with_parent
 from hybridmech.mechanism import Mechanism, build
 from hybridmech.scenario import Scenario
 from hybridmech.schema import CHANNELS
-from hybridmech.simulate import STATS_CHANNELS, EpisodeTask, chunk_memory, pool_stats, simulate_chunk, tasks_for
+from hybridmech.simulate import MOMENTS, STATS_CHANNELS, EpisodeTask, chunk_memory, pool_stats, simulate_chunk, tasks_for
 
 
 @dataclass
@@ -206,9 +206,6 @@ def _drop_warning(message: str) -> None:
     pass
 
 
-_MOMENTS = ("mean", "m2", "min", "max")
-
-
 def _jsonable(result: dict) -> dict:
     """A chunk result as the journal keeps it. The statistics go as one base64 blob of float64
     per episode (every channel's mean, m2, min, max in turn): exact, and ~20× cheaper for the
@@ -218,7 +215,7 @@ def _jsonable(result: dict) -> dict:
         out["crc32"] = result["crc32"]
     if "stats" in result:
         stats = result["stats"]
-        blob = np.concatenate([s[key] for s in stats.values() for key in _MOMENTS], axis=None, dtype="<f8")
+        blob = np.concatenate([s[key] for s in stats.values() for key in MOMENTS], axis=None, dtype="<f8")
         out["stats"] = {
             "count": {name: s["count"] for name, s in stats.items()},
             "shape": {name: np.shape(s["mean"]) for name, s in stats.items()},
@@ -233,8 +230,8 @@ def _pooled_stats(results: list[dict]) -> dict[str, dict]:
     pooled, at = {}, 0
     for name, shape in results[0]["stats"]["shape"].items():
         width = math.prod(shape)
-        moments = [table[:, at + m * width : at + (m + 1) * width].reshape(len(results), *shape) for m in range(len(_MOMENTS))]
-        at += len(_MOMENTS) * width
+        moments = [table[:, at + m * width : at + (m + 1) * width].reshape(len(results), *shape) for m in range(len(MOMENTS))]
+        at += len(MOMENTS) * width
         pooled[name] = pool_stats(np.array([r["stats"]["count"][name] for r in results]), *moments)
     return pooled
 

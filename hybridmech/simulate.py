@@ -611,6 +611,7 @@ STATS_CHANNELS = (
     "ee_pos",
     "loop_gap",
 )
+MOMENTS = ("mean", "m2", "min", "max")  # a channel's running statistics besides its count
 
 
 def partial_stats(x: np.ndarray) -> dict:
@@ -774,14 +775,14 @@ class _BlockPost:
             part = partial_stats(channels[name])
             if name not in self.stats:
                 shape = part["mean"].shape[1:]
-                self.stats[name] = {"count": 0, **{key: np.zeros((len(self.mechs),) + shape) for key in ("mean", "m2", "min", "max")}}
+                self.stats[name] = {"count": 0, **{key: np.zeros((len(self.mechs),) + shape) for key in MOMENTS}}
             total = self.stats[name]
             if total["count"] == 0:
-                for key in ("mean", "m2", "min", "max"):
+                for key in MOMENTS:
                     total[key][rows] = part[key]
             else:
-                merged = merge_stats([{"count": total["count"], **{key: total[key][rows] for key in ("mean", "m2", "min", "max")}}, part])
-                for key in ("mean", "m2", "min", "max"):
+                merged = merge_stats([{"count": total["count"], **{key: total[key][rows] for key in MOMENTS}}, part])
+                for key in MOMENTS:
                     total[key][rows] = merged[key]
             total["count"] += part["count"]
 
@@ -889,10 +890,7 @@ class _CompiledBlockPost:
         computed["dropped"] = np.empty((n, B), np.uint8)
         self.sources = {c.name: log[FROM_LOG[c.name]] if c.name in FROM_LOG else computed[c.name] for c in CHANNELS}  # (n, B, ...) each
         self.checked = [name for name in CHECKED if self.sources[name].size]
-        self.stats = {
-            name: {"count": 0, **{key: np.zeros((n,) + self.sources[name].shape[2:]) for key in ("mean", "m2", "min", "max")}}
-            for name in STATS_CHANNELS
-        }
+        self.stats = {name: {"count": 0, **{key: np.zeros((n,) + self.sources[name].shape[2:]) for key in MOMENTS}} for name in STATS_CHANNELS}
         sizes = dict(
             n=n, block=B, cycles=dt.shape[1], nv=nv, na=len(mechs[0].actuated_dofs), nM=model.nM, nloop=len(sites), ee=ee, nsite=model.nsite, window=W
         )
@@ -915,7 +913,7 @@ class _CompiledBlockPost:
             "carry_t": np.zeros((n, W)),
         }
         checks = [log["M"] if name == "M" else self.sources[name] for name in self.checked]  # M: MuJoCo's sparse rows hold the same numbers
-        stats = [(self.sources[name], tuple(s[key] for key in ("mean", "m2", "min", "max"))) for name, s in self.stats.items()]
+        stats = [(self.sources[name], tuple(s[key] for key in MOMENTS)) for name, s in self.stats.items()]
         self.post = fieldbus.CompiledPost(sizes, arrays, checks, stats)
         self.limit = scenario.checks.max_loop_gap
 
