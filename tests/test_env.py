@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from hybridmech import env
+from hybridmech.sim import env
 
 
 @pytest.mark.parametrize("dof", [6, 10])

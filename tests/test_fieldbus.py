@@ -17,10 +17,12 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from hybridmech import fieldbus
-from hybridmech.generate import configurations
-from hybridmech.scenario import load
-from hybridmech.simulate import _Kinematics, simulate_chunk, tasks_for
+from hybridmech.gen.plan import configurations
+from hybridmech.sim.chunk import simulate_chunk
+from hybridmech.sim.episodes import tasks_for
+from hybridmech.sim.loop_kinematics import LoopKinematics
+from hybridmech.sim.native import fieldbus
+from hybridmech.sim.scenario import load
 from tests.test_user_model import FOUR_BAR
 
 pytestmark = pytest.mark.skipif(fieldbus.library() is None, reason=f"no compiled loop: {fieldbus.unavailable()}")
@@ -97,7 +99,7 @@ def test_loops_closed_between_bodies_alike(tmp_path):
     path.write_text(BODY_FOUR_BAR)
     sc = scenario(episodes=3)
     configs = configurations(None, str(path), sc)
-    assert configs[0].loops and not any(site >= 0 for ends in _Kinematics(configs[0]).points for site, _, _ in ends)
+    assert configs[0].loops and not any(site >= 0 for ends in LoopKinematics(configs[0]).points for site, _, _ in ends)
     reference, compiled = both_loops(configs, sc)
     assert all(r["status"] == "ok" for r in reference), [r["reason"] for r in reference]
     assert_same(reference, compiled)

@@ -14,12 +14,14 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from hybridmech.dataset import open_dataset
-from hybridmech.errors import UserError
-from hybridmech.generate import chunk_sizes, configurations, generate
-from hybridmech.scenario import load
-from hybridmech.simulate import simulate_chunk, tasks_for
-from hybridmech.verify import _actuators, verify
+from hybridmech.core.errors import UserError
+from hybridmech.data import open_dataset
+from hybridmech.data.verify import verify
+from hybridmech.gen import generate
+from hybridmech.gen.plan import chunk_sizes, configurations
+from hybridmech.sim.chunk import simulate_chunk
+from hybridmech.sim.episodes import tasks_for
+from hybridmech.sim.scenario import load
 from tests.conftest import assert_one_line_error, run_cli
 
 SMALL = {"episodes": 6, "duration_s": 2.0, "chunk_episodes": 2}
@@ -115,7 +117,7 @@ def test_batch_fast_path_is_bit_identical_to_a_naive_mj_step_loop(dof6):
             model = ds.config_model(int(ds.episodes.config[row]), source="mjb")
             data = mujoco.MjData(model)
             ep = ds.episode(row, ["time", "dt", "q_exact", "qd_exact", "ctrl_applied", "qfrc_constraint"])
-            acts = _actuators(model, ds)
+            acts = ds.actuator_indices(model)
             data.qpos[:], data.qvel[:] = ep["q_exact"][0], ep["qd_exact"][0]
             mujoco.mj_forward(model, data)
             for k in range(len(ep["time"]) - 1):
@@ -156,8 +158,9 @@ def test_streamed_blocks_join_into_the_episodes_a_whole_run_would_log(dof6, monk
     same — the drive's velocity window reaches across block edges, the statistics are exact over
     all frames, and the in-memory path (no writer), in blocks of another length, returns the very
     bytes of the file."""
-    from hybridmech import simulate
-    from hybridmech.simulate import STATS_CHANNELS, window_velocity
+    from hybridmech.sim import chunk as simulate
+    from hybridmech.sim.measure import window_velocity
+    from hybridmech.sim.stats import STATS_CHANNELS
 
     sc = small()
     assert sc.cycles > simulate.BLOCK_CYCLES  # the file's episodes were written in several blocks

@@ -28,7 +28,7 @@ def test_wheel_install_renders_from_another_directory(tmp_path):
     assert proc.returncode == 0, proc.stderr
     assert (elsewhere / "x.png").stat().st_size > 10_000
     where = subprocess.run(
-        [str(py), "-c", "import hybridmech.resources as r; print(r.data_dir('models_xml'))"],
+        [str(py), "-c", "import hybridmech.core.resources as r; print(r.data_dir('models_xml'))"],
         cwd=elsewhere,
         capture_output=True,
         text=True,

@@ -4,9 +4,9 @@ import mujoco
 import numpy as np
 import pytest
 
-from hybridmech.control import hold_and_excite
-from hybridmech.family import DOFS, FAMILY
-from hybridmech.mechanism import build, loop_gaps
+from hybridmech.sim.control import hold_and_excite
+from hybridmech.sim.family import DOFS, FAMILY
+from hybridmech.sim.mechanism import build, loop_gaps
 
 
 @pytest.fixture(scope="module", params=DOFS, ids=[f"dof{n}" for n in DOFS])
@@ -58,7 +58,7 @@ def test_passive_joints_follow_the_loop_not_gravity():
     """Moving the crank alone turns the elbow through the parallelogram: j3 = j4 - j2."""
     mech = build(dof=6)
     m, d = mech.model, mujoco.MjData(mech.model)
-    from hybridmech.mechanism import assemble
+    from hybridmech.sim.mechanism import assemble
 
     q = mech.home.copy()
     q[m.joint("crank").id] = 0.3

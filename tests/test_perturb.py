@@ -2,10 +2,10 @@ import mujoco
 import numpy as np
 import pytest
 
-from hybridmech.control import hold_and_excite
-from hybridmech.errors import UserError
-from hybridmech.mechanism import build
-from hybridmech.perturb import parse, parse_file
+from hybridmech.core.errors import UserError
+from hybridmech.sim.control import hold_and_excite
+from hybridmech.sim.mechanism import build
+from hybridmech.sim.perturb import parse, parse_file
 
 LOOP_LINKS = [(6, "coupler"), (6, "upper_arm"), (6, "crank"), (8, "wrist_link"), (10, "distal_l")]
 

@@ -1,4 +1,4 @@
-"""The file's exact statistics are folded block by block (``simulate.partial_stats`` of each
+"""The file's exact statistics are folded block by block (``sim.stats.partial_stats`` of each
 block, ``merge_stats`` across blocks): they must equal numpy's over all frames at once."""
 
 import numpy as np
@@ -6,7 +6,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
-from hybridmech.simulate import merge_stats, partial_stats, pool_stats
+from hybridmech.sim.stats import merge_stats, partial_stats, pool_stats
 
 
 def _blockwise(x: np.ndarray, cuts: list[int]) -> dict:
@@ -48,7 +48,7 @@ def test_the_block_is_left_as_it_was():
 @settings(max_examples=60, deadline=None)
 @given(st.lists(arrays(np.float64, st.tuples(st.integers(1, 30), st.just(2)), elements=values), min_size=1, max_size=6))
 def test_episodes_pool_to_the_statistics_of_all_their_frames(episodes):
-    # the file's statistics pool every episode's at once (generate._write_final)
+    # the file's statistics pool every episode's at once (data.writer.finalize)
     parts = [partial_stats(e[None]) for e in episodes]
     total = pool_stats(*(np.array([p[key] if key == "count" else p[key][0] for p in parts]) for key in ("count", "mean", "m2", "min", "max")))
     frames = np.concatenate(episodes)

@@ -1,7 +1,7 @@
 import numpy as np
 
-from hybridmech.control import hold_and_excite
-from hybridmech.mechanism import build
+from hybridmech.sim.control import hold_and_excite
+from hybridmech.sim.mechanism import build
 
 FOUR_BAR = """
 <mujoco>

@@ -3,7 +3,7 @@
     python tools/chunk_cpu.py --dof 10                      # this checkout
     python tools/chunk_cpu.py --dof 10 --repo /tmp/base     # another one (git worktree add /tmp/base HEAD~1)
 
-Runs one chunk of 32 episodes × 4 s as a worker does (``generate._run_chunk``), each time into
+Runs one chunk of 32 episodes × 4 s as a worker does (``gen.workers.run_chunk``), each time into
 a freshly laid-out file, and prints the least process CPU time per step of ``--repeats`` runs.
 CPU time, not wall time, and the least of several, because single runs on a shared machine
 vary by ±15 % while the changes worth measuring are a few per cent: alternate the two
@@ -26,23 +26,23 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=3)
     args = parser.parse_args()
     sys.path.insert(0, str(args.repo))
-    from hybridmech import dataset
-    from hybridmech import generate as gen
-    from hybridmech.scenario import load
-    from hybridmech.simulate import tasks_for
+    from hybridmech.data import writer
+    from hybridmech.gen import workers
+    from hybridmech.gen.plan import configurations
+    from hybridmech.sim.episodes import tasks_for
+    from hybridmech.sim.scenario import load
 
     scenario = load().replace(episodes=32, duration_s=4.0, chunk_episodes=32)
-    configs = gen.configurations(args.dof, None, scenario)
+    configs = configurations(args.dof, None, scenario)
     tasks = tasks_for(scenario)
     best = float("inf")
     with tempfile.TemporaryDirectory() as tmp:
         for run in range(args.repeats):
             partial = Path(tmp) / f"chunk{run}.h5.partial"
-            layout = dataset.create(partial, mechanism=configs[0], configs=configs, scenario=scenario, episodes=len(tasks), command="chunk_cpu")
-            gen._WORKER.clear()
-            gen._worker_init(args.dof, None, scenario.to_json(), partial, layout, None)
+            layout = writer.create(partial, mechanism=configs[0], configs=configs, scenario=scenario, episodes=len(tasks), command="chunk_cpu")
+            workers.worker_init(args.dof, None, scenario.to_json(), partial, layout, None)
             started = time.process_time()
-            gen._run_chunk(0, tasks)
+            workers.run_chunk(0, tasks)
             best = min(best, time.process_time() - started)
             partial.unlink()
     print(f"{best / (len(tasks) * scenario.cycles) * 1e6:.3f} µs CPU per step ({args.repo}, dof{args.dof})")

@@ -11,13 +11,13 @@ import tempfile
 from pathlib import Path
 
 import hybridmech  # noqa: F401  (headless GL before mujoco loads)
-from hybridmech.dataset import open_dataset
-from hybridmech.family import DOFS
-from hybridmech.generate import generate
-from hybridmech.mechanism import build
-from hybridmech.render import picture
-from hybridmech.scenario import load, validate
-from hybridmech.video import replay
+from hybridmech.data import open_dataset
+from hybridmech.gen import generate
+from hybridmech.sim.family import DOFS
+from hybridmech.sim.mechanism import build
+from hybridmech.sim.scenario import load, validate
+from hybridmech.view.render import picture
+from hybridmech.view.video import replay
 
 OUT = Path(__file__).resolve().parents[1] / "docs" / "img"
 PICTURE = {"width": 480, "height": 360}

@@ -2,7 +2,7 @@
 
     python tools/profile_gen.py --dof 6 --episodes 64 --duration 4
 
-Runs one chunk in this process exactly as a worker does (``generate._run_chunk`` writing a
+Runs one chunk in this process exactly as a worker does (``gen.workers.run_chunk`` writing a
 real, throwaway file), once to warm up and once under cProfile, and prints µs per step by
 category beside a bare ``mj_step`` loop. A profile, not a benchmark: cProfile adds its own
 cost, and the ratio to report is ``hybridmech bench gen``'s.
@@ -19,22 +19,23 @@ from pathlib import Path
 
 import mujoco
 
-from hybridmech import dataset
-from hybridmech import generate as gen
-from hybridmech.scenario import load
-from hybridmech.simulate import tasks_for
+from hybridmech.data import writer
+from hybridmech.gen import workers
+from hybridmech.gen.plan import configurations
+from hybridmech.sim.episodes import tasks_for
+from hybridmech.sim.scenario import load
 
 # category -> (file suffix, function name) whose cumulative time it is; builtins by their name
 CATEGORIES = {
     "whole episodes in C: cycles, channels, checks, statistics, CRC-32, pwrite": ("fieldbus.py", "episode"),
     "the fieldbus cycles, compiled, block by block (body-form loops)": ("fieldbus.py", "run"),
-    "the fieldbus cycles, numpy (HYBRIDMECH_LOOP=numpy)": ("simulate.py", "run"),
+    "the fieldbus cycles, numpy (HYBRIDMECH_LOOP=numpy)": ("numpy_loop.py", "run"),
     "  of which MuJoCo (Batch.step)": ("", "<built-in method mujoco._batch.step>"),
-    "  of which logging the derived fields": ("simulate.py", "_log_derived"),
-    "feed-forward model terms": ("simulate.py", "basis"),
-    "feed-forward torque": ("simulate.py", "feedforward_torque"),
+    "  of which logging the derived fields": ("numpy_loop.py", "_log_derived"),
+    "feed-forward model terms": ("loop_kinematics.py", "basis"),
+    "feed-forward torque": ("numpy_loop.py", "feedforward_torque"),
     "reference motions": ("motion.py", "reference"),
-    "channels, checks, statistics": ("simulate.py", "process"),
+    "channels, checks, statistics": ("post.py", "process"),
     "CRC-32 and pwrite, in C (fieldbus.c)": ("fieldbus.py", "write_block"),
     "CRC-32, in Python": ("", "<built-in method zlib.crc32>"),
     "pwrite, in Python": ("", "<built-in method posix.pwrite>"),
@@ -48,17 +49,17 @@ def main() -> None:
     parser.add_argument("--duration", type=float, default=4.0)
     args = parser.parse_args()
     scenario = load().replace(episodes=args.episodes, duration_s=args.duration, chunk_episodes=args.episodes)
-    configs = gen.configurations(args.dof, None, scenario)
+    configs = configurations(args.dof, None, scenario)
     tasks = tasks_for(scenario)
     with tempfile.TemporaryDirectory() as tmp:
         partial = Path(tmp) / "profile.h5.partial"
-        layout = dataset.create(partial, mechanism=configs[0], configs=configs, scenario=scenario, episodes=len(tasks), command="profile")
-        gen._worker_init(args.dof, None, scenario.to_json(), partial, layout, None)
-        gen._run_chunk(0, tasks)  # warm: pooled buffers, page cache
+        layout = writer.create(partial, mechanism=configs[0], configs=configs, scenario=scenario, episodes=len(tasks), command="profile")
+        workers.worker_init(args.dof, None, scenario.to_json(), partial, layout, None)
+        workers.run_chunk(0, tasks)  # warm: pooled buffers, page cache
         profile = cProfile.Profile()
         started = time.perf_counter()
         profile.enable()
-        gen._run_chunk(0, tasks)
+        workers.run_chunk(0, tasks)
         profile.disable()
         total = time.perf_counter() - started
     stats = pstats.Stats(profile).stats

@@ -15,8 +15,8 @@ import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from hybridmech.errors import UserError
-from hybridmech.resources import named_file
+from hybridmech.core.errors import UserError
+from hybridmech.core.resources import named_file
 
 
 @dataclass

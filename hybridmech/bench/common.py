@@ -69,10 +69,10 @@ def dataset(
     name: str, *, dof: int = 6, episodes: int, duration_s: float, seed: int, configurations: int = 1, variants=(), workers: int | None = None
 ) -> Path:
     """A generated dataset in the work folder, made once per distinct content."""
-    from hybridmech.dataset import open_dataset
-    from hybridmech.errors import UserError
-    from hybridmech.generate import generate
-    from hybridmech.scenario import Structure, load
+    from hybridmech.core.errors import UserError
+    from hybridmech.data import open_dataset
+    from hybridmech.gen import generate
+    from hybridmech.sim.scenario import Structure, load
 
     variants = tuple(tuple(v) for v in variants) if configurations > 1 else "auto"
     scenario = load().replace(
@@ -94,7 +94,7 @@ def dataset(
 
 
 def config_ids(path: Path) -> list[str]:
-    from hybridmech.dataset import open_dataset
+    from hybridmech.data import open_dataset
 
     with open_dataset(path) as ds:
         return [str(ds.file["configs"][str(k)].attrs["config_id"]) for k in range(ds.configs)]

@@ -39,7 +39,7 @@ class LeakageError(AssertionError):
 def training_config_ids(run: Path) -> set[str]:
     """config_id of every structure in the train and val episodes the run was trained on (read
     from its checkpoint: its data files and its held-out configurations)."""
-    from hybridmech.dataset import open_dataset
+    from hybridmech.data import open_dataset
     from hybridmech.learn import checkpoint
     from hybridmech.learn.windows import Source
 
@@ -66,7 +66,7 @@ def assert_unseen(run: Path, test_file: Path, test_configs: list[int]) -> None:
 
 
 def moving_mass(dof: int) -> float:
-    from hybridmech.mechanism import build
+    from hybridmech.sim.mechanism import build
 
     m = build(dof=dof).model
     return float(sum(m.body_mass[b] for b in range(m.nbody) if m.body_jntnum[b] > 0))
@@ -74,7 +74,7 @@ def moving_mass(dof: int) -> float:
 
 def perturbations(dof: int, settings: dict, train_data: Path) -> tuple[list[dict], dict]:
     """The graded test structures: name, family, signed severity (%) and perturbation strings."""
-    from hybridmech.mechanism import build
+    from hybridmech.sim.mechanism import build
 
     base = build(dof=dof)
     m = base.model
@@ -133,7 +133,7 @@ def perturbations(dof: int, settings: dict, train_data: Path) -> tuple[list[dict
 
 def _most_used_passive(base, train_data: Path) -> str:
     """The passive joint whose nominal training motion uses the largest share of its range."""
-    from hybridmech.dataset import open_dataset
+    from hybridmech.data import open_dataset
 
     passive = [j for j in base.joints if not j.actuated and j.range is not None]
     with open_dataset(train_data) as ds:
@@ -204,7 +204,7 @@ def run(settings: dict, *, out: Path, quick: bool) -> Result:
     tasks = [(str(r), str(p), stride) for r in keys for p in (perturbed, twin)]
     results = dict(zip([(Path(t[0]), t[1]) for t in tasks], pool_map(_eval, tasks, workers), strict=True))
 
-    from hybridmech.dataset import open_dataset
+    from hybridmech.data import open_dataset
 
     with open_dataset(perturbed) as ds:
         episode_config = ds.episodes.config.copy()
@@ -318,8 +318,8 @@ def _true_shift(pert: dict, twin: dict, n_cfg: int) -> dict[int, float]:
 
 def _range_binding(perturbed: Path, twin: Path, tests: list[dict], joint: str, dof: int) -> dict[int, float]:
     """Share of frames at which the restricted passive joint is within 0.5 % of its new limits."""
-    from hybridmech.dataset import open_dataset
-    from hybridmech.mechanism import build
+    from hybridmech.data import open_dataset
+    from hybridmech.sim.mechanism import build
 
     out = {}
     with open_dataset(perturbed) as ds:

@@ -26,11 +26,11 @@ from pathlib import Path
 import mujoco
 import numpy as np
 
-from hybridmech import fieldbus
 from hybridmech.bench import Result
-from hybridmech.dataset import open_dataset
-from hybridmech.generate import generate
-from hybridmech.scenario import load
+from hybridmech.data import open_dataset
+from hybridmech.gen import generate
+from hybridmech.sim.native import fieldbus
+from hybridmech.sim.scenario import load
 
 
 def replay_inputs(path: Path) -> tuple[mujoco.MjModel, np.ndarray, np.ndarray, np.ndarray]:
@@ -38,9 +38,8 @@ def replay_inputs(path: Path) -> tuple[mujoco.MjModel, np.ndarray, np.ndarray, n
     with open_dataset(path) as ds:
         model = ds.config_model(0, source="mjb")
         ep = ds.episode(0, ["q_exact", "qd_exact", "ctrl_applied"])
-        from hybridmech.verify import _actuators
 
-        acts = _actuators(model, ds)
+        acts = ds.actuator_indices(model)
     ctrl = np.zeros((len(ep["ctrl_applied"]), model.nu))
     ctrl[:, acts] = ep["ctrl_applied"]
     return model, ep["q_exact"][0], ep["qd_exact"][0], ctrl

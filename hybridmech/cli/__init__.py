@@ -14,7 +14,7 @@ import typer
 
 from hybridmech import __version__
 from hybridmech.cli.common import console
-from hybridmech.errors import UserError
+from hybridmech.core.errors import UserError
 
 app = typer.Typer(
     no_args_is_help=True,

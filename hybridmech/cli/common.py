@@ -21,7 +21,7 @@ Perturb = Annotated[
 
 def pick_mechanism(dof, model):
     """--dof and --model are exclusive; neither means the built-in 6-joint mechanism."""
-    from hybridmech.errors import UserError
+    from hybridmech.core.errors import UserError
 
     if dof is not None and model is not None:
         raise UserError("give either --dof N or --model PATH.xml, not both")

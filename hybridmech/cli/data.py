@@ -13,7 +13,7 @@ from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 from rich.table import Table
 
 from hybridmech.cli.common import Dof, ModelPath, console, err_console, pick_mechanism
-from hybridmech.errors import UserError
+from hybridmech.core.errors import UserError
 
 Data = Annotated[Path, typer.Argument(help="A dataset written by hybridmech gen.")]
 
@@ -37,9 +37,9 @@ def gen(
     address: Annotated[str | None, typer.Option("--address", help="Ray cluster address HOST:PORT (default: a local Ray instance).")] = None,
 ):
     """Simulate episodes under the 1 kHz fieldbus loop and write one HDF5 dataset (resumable)."""
-    from hybridmech import fieldbus
-    from hybridmech import scenario as scenarios
-    from hybridmech.generate import generate
+    from hybridmech.gen import generate
+    from hybridmech.sim import scenario as scenarios
+    from hybridmech.sim.native import fieldbus
 
     dof, model = pick_mechanism(dof, model)
     if workers is not None and workers < 1:
@@ -98,7 +98,7 @@ def gen(
 
 def info(data: Data):
     """Schema, composition and statistics of a dataset (the paper's Tables 1 and 3)."""
-    from hybridmech.dataset import open_dataset
+    from hybridmech.data import open_dataset
 
     with open_dataset(data) as ds:
         a = ds.attrs
@@ -199,8 +199,8 @@ def verify(
 ):
     """Rebuild the models from the file, replay sampled frames and check kinematics, loop gap and
     the equation of motion of the logged data."""
-    from hybridmech.dataset import open_dataset
-    from hybridmech.verify import verify as run_checks
+    from hybridmech.data import open_dataset
+    from hybridmech.data.verify import verify as run_checks
 
     with open_dataset(data) as ds:
         checked = ds.check_data()  # every byte of /data against its CRC-32 (a one-line error if damaged)

@@ -11,7 +11,7 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 from rich.table import Table
 
 from hybridmech.cli.common import console, err_console
-from hybridmech.errors import UserError
+from hybridmech.core.errors import UserError
 
 
 def register(app: typer.Typer) -> None:

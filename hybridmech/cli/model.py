@@ -9,7 +9,7 @@ import typer
 from rich.table import Table
 
 from hybridmech.cli.common import Dof, ModelPath, Perturb, console, pick_mechanism
-from hybridmech.errors import UserError
+from hybridmech.core.errors import UserError
 
 model_app = typer.Typer(no_args_is_help=True, help="Inspect the mechanisms.")
 
@@ -27,8 +27,8 @@ def model_show(
     png: Annotated[Path | None, typer.Option("--png", help="Render the assembled mechanism to this PNG (headless).")] = None,
 ):
     """Joint table, link lengths, mobility and loop gap of a mechanism (after any perturbation)."""
-    from hybridmech.control import hold_and_excite
-    from hybridmech.mechanism import build, loop_gaps
+    from hybridmech.sim.control import hold_and_excite
+    from hybridmech.sim.mechanism import build, loop_gaps
 
     dof, model = pick_mechanism(dof, model)
     mech = build(dof=dof, path=model, perturbations=perturb or ())
@@ -60,7 +60,7 @@ def model_show(
             raise UserError(f"{xml}: cannot write: {exc.strerror}") from None
         console.print(f"wrote {xml}")
     if png:
-        from hybridmech.render import picture
+        from hybridmech.view.render import picture
 
         picture(mech, png)
         console.print(f"wrote {png}")

@@ -46,8 +46,8 @@ def render(
     height: Annotated[int, typer.Option("--height", help="Frame height in pixels.")] = 480,
 ):
     """Replay a logged episode headless, with the end-effector trace (and a run's predictions)."""
-    from hybridmech.dataset import open_dataset
-    from hybridmech.video import check_output, load_run_predictor, replay
+    from hybridmech.data import open_dataset
+    from hybridmech.view.video import check_output, load_run_predictor, replay
 
     out = check_output(out if out is not None else Path(f"episode{episode}.mp4"))
     predictor = load_run_predictor(run) if run is not None else None
@@ -71,7 +71,7 @@ def report(
     data: Annotated[Path | None, typer.Option("--data", help="Dataset for the replay clip (default: the run's config.json 'data').")] = None,
 ):
     """One self-contained HTML page: metric tables, plots and a short replay clip."""
-    from hybridmech.report import build_report
+    from hybridmech.view.report import build_report
 
     with _progress("clip") as progress:
         result = build_report(src, out, data=data, on_progress=progress)

@@ -12,7 +12,7 @@ from pathlib import Path
 
 import torch
 
-from hybridmech.errors import UserError
+from hybridmech.core.errors import UserError
 
 FORMAT = "hybridmech.checkpoint"
 VERSION = 1

@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from hybridmech.errors import UserError
+from hybridmech.core.errors import UserError
 from hybridmech.learn import checkpoint, physics
 from hybridmech.learn.kinematics import ForwardKinematics
 from hybridmech.learn.windows import Layout, Normalizer, Source, WindowSpec, WindowStream

@@ -16,7 +16,7 @@ import mujoco
 import numpy as np
 import torch
 
-from hybridmech.errors import UserError
+from hybridmech.core.errors import UserError
 from hybridmech.learn import checkpoint
 from hybridmech.learn.kinematics import ForwardKinematics
 from hybridmech.learn.windows import Normalizer, WindowSpec

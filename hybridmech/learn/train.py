@@ -25,11 +25,11 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from hybridmech.errors import UserError
+from hybridmech.core.errors import UserError
+from hybridmech.core.lifetime import exit_with_parent
 from hybridmech.learn import checkpoint, evaluate, physics
 from hybridmech.learn.models import build_model, check_name, count_parameters
 from hybridmech.learn.windows import Normalizer, WindowSpec, WindowStream, build_layout, loader
-from hybridmech.lifetime import exit_with_parent
 
 
 @dataclass
@@ -60,7 +60,7 @@ class TrainConfig:
 def load_recipe(name_or_path: str, model: str) -> TrainConfig:
     """A recipe of ``training/`` (or a TOML path) resolved for ``model``: [train] and [window]
     tables, then the model's [models.NAME] table (model arguments) and its [models.NAME.train]."""
-    from hybridmech.resources import named_file
+    from hybridmech.core.resources import named_file
 
     path = named_file("training", name_or_path, ".toml")
     try:

@@ -36,7 +36,7 @@ import h5py
 import numpy as np
 import torch
 
-from hybridmech.errors import UserError
+from hybridmech.core.errors import UserError
 
 MODALITIES = ("q", "qd", "tau")  # the paper's three input modes: angle, velocity, torque
 TRACKS = ("forecast", "commanded")
@@ -86,7 +86,7 @@ class Source:
 
     @classmethod
     def open(cls, path: str | Path) -> Source:
-        from hybridmech.dataset import open_dataset
+        from hybridmech.data import open_dataset
 
         with open_dataset(path) as ds:
             ok = ds.episodes.valid

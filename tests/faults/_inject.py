@@ -32,20 +32,22 @@ def fire(sig: int):
 
 
 def install(point: str, sig: int) -> None:
-    from hybridmech import dataset, generate
+    from hybridmech.data import writer
+    from hybridmech.gen import journal
+    from hybridmech.gen import run as generate
 
     kind, _, arg = point.partition(":")
     if kind == "none":
         return
     if kind == "after-create":
-        original = dataset.create
+        original = writer.create
 
         def create(path, **kw):
             layout = original(path, **kw)
             fire(sig)
             return layout
 
-        generate.dataset.create = create
+        writer.create = create
     elif kind == "empty-journal":
 
         def opener(path, mode="r", *a, **kw):
@@ -54,9 +56,9 @@ def install(point: str, sig: int) -> None:
                 fire(sig)
             return handle
 
-        generate.open = opener  # shadows the builtin in generate.py only
+        journal.open = opener  # shadows the builtin in gen/journal.py only
     elif kind in ("before-journal", "cut-journal"):
-        original, calls = generate._append, [0]
+        original, calls = journal.append, [0]
 
         def append(path, entry):
             calls[0] += 1
@@ -70,10 +72,10 @@ def install(point: str, sig: int) -> None:
                 fire(sig)
             return original(path, entry)
 
-        generate._append = append
+        journal.append = append
     elif kind in ("finalize", "compaction"):
-        array, episode, in_final = dataset.RawWriter.array, dataset.RawWriter.episode, [False, 0]
-        finalize = generate._finalize
+        array, episode, in_final = writer.RawWriter.array, writer.RawWriter.episode, [False, 0]
+        finalize = writer.finalize
 
         def wrapped_finalize(*a, **kw):
             in_final[0] = True
@@ -91,9 +93,9 @@ def install(point: str, sig: int) -> None:
                     fire(sig)
             return episode(self, slot, channels)
 
-        generate._finalize = wrapped_finalize
-        dataset.RawWriter.array = array_
-        dataset.RawWriter.episode = episode_
+        writer.finalize = wrapped_finalize
+        writer.RawWriter.array = array_
+        writer.RawWriter.episode = episode_
     elif kind in ("before-rename", "after-rename"):
         replace = os.replace
 

@@ -142,7 +142,7 @@ def contents(path: Path) -> dict:
 
 
 def assert_same_file(path: Path, reference: Path) -> None:
-    from hybridmech.dataset import open_dataset
+    from hybridmech.data import open_dataset
 
     with open_dataset(path) as ds:  # metadata checksum
         ds.check_data()  # data checksums

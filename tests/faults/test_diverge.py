@@ -14,7 +14,7 @@ import re
 import h5py
 import pytest
 
-from hybridmech.dataset import open_dataset
+from hybridmech.data import open_dataset
 from tests.faults.conftest import assert_clean_failure, assert_no_nonfinite, gen_args, run, snapshot, write_scenario
 
 UNSTABLE = {

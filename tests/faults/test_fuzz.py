@@ -19,10 +19,10 @@ from pathlib import Path
 from hypothesis import HealthCheck, event, given, settings
 from hypothesis import strategies as st
 
-from hybridmech import perturb, scenario
-from hybridmech.errors import UserError
-from hybridmech.generate import generate
-from hybridmech.mechanism import build
+from hybridmech.core.errors import UserError
+from hybridmech.gen import generate
+from hybridmech.sim import perturb, scenario
+from hybridmech.sim.mechanism import build
 from tests.faults.conftest import SCENARIOS, cli, toml_text
 
 # CI: a fixed, modest set of examples. A longer campaign: HYBRIDMECH_FUZZ=500 (random, examples per test).

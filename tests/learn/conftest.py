@@ -5,8 +5,8 @@ from pathlib import Path
 import pytest
 import torch
 
-from hybridmech.generate import generate
-from hybridmech.scenario import load
+from hybridmech.gen import generate
+from hybridmech.sim.scenario import load
 
 SMALL = {"episodes": 10, "duration_s": 3.0}
 

@@ -14,7 +14,7 @@ import pytest
 import torch
 
 import hybridmech
-from hybridmech.dataset import open_dataset
+from hybridmech.data import open_dataset
 from tests.conftest import assert_one_line_error, run_cli
 
 

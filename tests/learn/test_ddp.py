@@ -7,8 +7,8 @@ import sys
 import numpy as np
 import pytest
 
-from hybridmech.generate import generate
-from hybridmech.scenario import load
+from hybridmech.gen import generate
+from hybridmech.sim.scenario import load
 
 RECIPE = """
 description = "tiny DDP equivalence check"

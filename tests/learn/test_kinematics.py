@@ -5,9 +5,9 @@ import numpy as np
 import pytest
 import torch
 
-from hybridmech.dataset import open_dataset
+from hybridmech.data import open_dataset
 from hybridmech.learn.kinematics import ForwardKinematics
-from hybridmech.mechanism import build
+from hybridmech.sim.mechanism import build
 
 
 def _random_configurations(model, count, rng):

@@ -4,7 +4,7 @@ nothing is dropped, and batches do not depend on the number of workers."""
 import numpy as np
 import torch
 
-from hybridmech.dataset import open_dataset
+from hybridmech.data import open_dataset
 from hybridmech.learn.windows import WindowSpec, WindowStream, build_layout, loader
 
 SPEC = WindowSpec(t_in=20, horizon=10)

@@ -6,9 +6,9 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from hybridmech.family import DOFS
-from hybridmech.mechanism import build
-from hybridmech.render import picture
+from hybridmech.sim.family import DOFS
+from hybridmech.sim.mechanism import build
+from hybridmech.view.render import picture
 from tests.conftest import ROOT
 
 IMG = ROOT / "docs" / "img"

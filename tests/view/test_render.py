@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from hybridmech.dataset import open_dataset
-from hybridmech.video import replay
+from hybridmech.data import open_dataset
+from hybridmech.view.video import replay
 from tests.conftest import ROOT, assert_one_line_error, run_cli
 from tests.view.conftest import ConstantVelocity
 

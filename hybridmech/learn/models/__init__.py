@@ -10,7 +10,7 @@ strongest trivial baseline (benchmark pitfall 11). Models with ``uses_physics_lo
 
 from __future__ import annotations
 
-from hybridmech.errors import UserError
+from hybridmech.core.errors import UserError
 from hybridmech.learn.models.baselines import ConstantVelocity, Linear, ZeroVelocity
 from hybridmech.learn.models.sequence import LSTMForecaster, MambaForecaster, TransformerForecaster
 from hybridmech.learn.models.spatiotemporal import SpatioTemporal

@@ -15,7 +15,7 @@ from pathlib import Path
 import mujoco
 import numpy as np
 
-from hybridmech.errors import UserError
+from hybridmech.core.errors import UserError
 
 _IDENTITY = np.eye(3).ravel()
 

@@ -16,14 +16,14 @@ from pathlib import Path
 import mujoco
 import numpy as np
 
-from hybridmech import perturb as _perturb
-from hybridmech.errors import UserError
-from hybridmech.family import DOFS, FAMILY, Link, MechanismInfo
-from hybridmech.resources import data_dir
+from hybridmech.core.errors import UserError
+from hybridmech.core.resources import data_dir
+from hybridmech.sim import perturb as _perturb
+from hybridmech.sim.family import DOFS, FAMILY, Link, MechanismInfo
+from hybridmech.sim.perturb import PAYLOAD_GEOM, current_link_length
 
 ASSEMBLY_TOL = 1e-9  # m: kinematic loop gap an assembled pose must reach
 EE_SITE = "ee"
-PAYLOAD_GEOM = "payload"
 
 
 @dataclass(frozen=True)
@@ -332,19 +332,6 @@ def _loop_membership(model: mujoco.MjModel, data: mujoco.MjData) -> dict[int, st
             if model.jnt_bodyid[j] in path:
                 member.setdefault(j, name)
     return member
-
-
-def current_link_length(spec: mujoco.MjSpec, link: Link) -> float:
-    """Length of ``link`` in ``spec``: the farthest point of its body along its axis."""
-    body = spec.body(link.body)
-    axis = np.asarray(link.axis)
-    points = [np.asarray(child.pos) for child in body.bodies] + [np.asarray(s.pos) for s in body.sites]
-    for geom in body.geoms:
-        if geom.name == PAYLOAD_GEOM:
-            continue
-        ends = geom.fromto if not np.isnan(geom.fromto[0]) else np.r_[geom.pos, geom.pos]
-        points += [np.asarray(ends[:3]), np.asarray(ends[3:])]
-    return max((float(p @ axis) for p in points), default=0.0)
 
 
 # ---------------------------------------------------------------------------------------------

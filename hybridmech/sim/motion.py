@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from hybridmech.scenario import Motion
+from hybridmech.sim.scenario import Motion
 
 
 def _smoothstep(t: np.ndarray, ramp: float):

@@ -18,7 +18,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from hybridmech import __version__
-from hybridmech.errors import UserError
+from hybridmech.core.errors import UserError
 
 IMAGES = {".png": "image/png", ".jpg": "image/jpeg", ".jpeg": "image/jpeg", ".gif": "image/gif", ".svg": "image/svg+xml"}
 MAX_DEPTH = 2  # a run's own files and its eval/plot subfolders, not whole trees
@@ -135,8 +135,8 @@ def _data_from_config(src: Path) -> Path | None:
 
 def _clip(src: Path, data: Path | None, on_progress) -> tuple[str, str]:
     """The replay GIF section and a one-line account of it."""
-    from hybridmech.dataset import open_dataset
-    from hybridmech.video import load_run_predictor, replay
+    from hybridmech.data import open_dataset
+    from hybridmech.view.video import load_run_predictor, replay
 
     if data is None:
         named = _named_data(src)

@@ -4,7 +4,7 @@ With it an episode runs whole in one call (``CompiledCycles.episode``), block by
 1 kHz cycles — measurement, controller with the feed-forward's model terms, bus, ``mj_step``,
 logging — then the block's schema channels, checks and running statistics (``CompiledPost``),
 then each channel's CRC-32 and ``pwrite`` (``sink``) while the block is still in cache. The
-numpy loop on ``mujoco.batch`` and numpy's post-processing in ``simulate.py`` are its reference:
+numpy loop on ``mujoco.batch`` and numpy's post-processing (``numpy_loop.py``, ``post.py``) are its reference:
 the same channels bit for bit, the statistics to rounding (``tests/test_fieldbus.py``).
 
 It is compiled once per MuJoCo version and source with the system's C compiler (``cc``, or
@@ -19,6 +19,7 @@ from __future__ import annotations
 import contextlib
 import copy
 import ctypes
+import enum
 import functools
 import hashlib
 import os
@@ -29,6 +30,8 @@ from pathlib import Path
 
 import mujoco
 import numpy as np
+
+from hybridmech.sim.inputs import ChunkInput
 
 SOURCE = Path(__file__).with_name("fieldbus.c")
 # -O3 vectorizes the statistics across columns; with no fast-math and no contraction the bits are -O2's
@@ -120,11 +123,20 @@ class Sink(ctypes.Structure):
     ]
 
 
+class EpisodeOutcome(enum.IntEnum):
+    """``Outcome.status``: how ``hm_episode`` left an episode (fieldbus.c's numbers)."""
+
+    DONE = 0
+    DIVERGED = 1  # non-finite state, or faster than checks.max_speed
+    MUJOCO_ERROR = 2  # MuJoCo stopped the step: ``Outcome.error``
+    FAILED_CHECK = 3  # a logged channel failed a check: ``Outcome.verdict``
+    WRITE_FAILED = 4  # a pwrite failed: ``Outcome.errnum``
+
+
 class Outcome(ctypes.Structure):
-    """How ``hm_episode`` left an episode, after its last cycle ``cycle``: status 0 done, 1
-    diverged, 2 MuJoCo error (``error``), 3 failed a check (``verdict``: c + 1 for a non-finite
-    value in ``CompiledPost``'s ``checks[c]``, -1 for a loop gap beyond the limit, ``gap`` at
-    ``when``), 4 a write failed (``errnum``)."""
+    """How ``hm_episode`` left an episode, after its last cycle ``cycle``: ``status`` an
+    ``EpisodeOutcome``; for FAILED_CHECK ``verdict`` is c + 1 for a non-finite value in
+    ``CompiledPost``'s ``checks[c]``, -1 for a loop gap beyond the limit (``gap`` at ``when``)."""
 
     _fields_ = [
         *((name, ctypes.c_int) for name in ("status", "cycle", "verdict", "errnum")),
@@ -260,10 +272,9 @@ class CompiledCycles:
     kept alive here), ``logs`` the block logs by schema name, (n, B, ...) each.
     """
 
-    def __init__(self, models: list[mujoco.MjModel], home: np.ndarray, *, act, actuator, ee: int, window: int, latency: int, substeps: int,
-                 max_speed: float, check_cycles: int, feedforward: int, period: int, arrays: dict[str, np.ndarray],
-                 logs: dict[str, np.ndarray]):  # fmt: skip
+    def __init__(self, inp: ChunkInput, *, arrays: dict[str, np.ndarray], logs: dict[str, np.ndarray]):
         self.lib = library()
+        models, home = [mech.model for mech in inp.mechs], inp.home
         n, m = len(models), models[0]
         # a model and an mjData per configuration, private: the loop sets the model's timestep
         # before every step, and keeps each episode's state in a row of its own (as
@@ -291,13 +302,14 @@ class CompiledCycles:
         self.errors = np.zeros((n, ERROR_SIZE), np.uint8)
         pointer = functools.partial(_pinned, keep=self._keep)
 
-        ints = [np.ascontiguousarray(x, np.int32) for x in (act, actuator)]
+        ints = [np.ascontiguousarray(x, np.int32) for x in (inp.act, inp.actuator)]
         addresses = [(_p * n)(*(x._address for x in self.models)), (_p * n)(*(x._address for x in self.datas))]
         self._keep += ints + addresses
         c = Chunk(
-            n=n, na=len(act), nv=m.nv, nM=m.nM, nsite=m.nsite, nbody=m.nbody, njnt=m.njnt, ee=ee,
-            window=window, latency=latency, substeps=substeps, block=next(iter(logs.values())).shape[1], max_speed=max_speed,
-            cycles=arrays["ref"].shape[1], check_cycles=check_cycles, feedforward=feedforward, period=period, npassive=len(arrays["passive_dofs"]),
+            n=n, na=inp.na, nv=m.nv, nM=m.nM, nsite=m.nsite, nbody=m.nbody, njnt=m.njnt, ee=inp.ee,
+            window=inp.window, latency=inp.latency, substeps=inp.substeps, block=next(iter(logs.values())).shape[1], max_speed=inp.max_speed,
+            cycles=inp.cycles, check_cycles=inp.check_cycles, feedforward=int(inp.feedforward), period=inp.period,
+            npassive=len(arrays["passive_dofs"]),
             nend=len(arrays["end_site"]),
             nstate=self.states.shape[1], models=addresses[0], datas=addresses[1], states=pointer(self.states),
             act=ints[0].ctypes.data_as(ctypes.POINTER(ctypes.c_int)), actuator=ints[1].ctypes.data_as(ctypes.POINTER(ctypes.c_int)),
@@ -339,7 +351,7 @@ class CompiledCycles:
 
 class CompiledPost:
     """A chunk's block post-processing by ``fieldbus.c``, for ``CompiledCycles.episode``:
-    ``simulate._BlockPost``'s channels, checks and running statistics.
+    ``post.BlockPost``'s channels, checks and running statistics.
 
     ``sizes`` and ``arrays`` fill Post's fields by name (arrays C-contiguous, kept alive here);
     ``checks`` are the (n, B, ...) float channels checked for non-finite values, in schema
@@ -401,7 +413,7 @@ def sink(fd: int, columns: list[tuple[np.ndarray, int]], frames_per_episode: int
 
 def write_block(out: Sink, rows: np.ndarray, slots: np.ndarray, start: int, frames: int, crcs: np.ndarray) -> None:
     """Frames [start, start + frames) of the sink's rows 0 … r-1 into file rows ``slots`` (r),
-    each CRC-32'd onto ``crcs`` (n, columns) uint32 row ``rows[e]``: ``dataset.RawWriter.block``."""
+    each CRC-32'd onto ``crcs`` (n, columns) uint32 row ``rows[e]``: ``data.RawWriter.block``."""
     assert crcs.dtype == np.uint32 and crcs.flags.c_contiguous and crcs.shape[1] == out.ncol
     pos, slot = np.ascontiguousarray(rows, np.int64), np.ascontiguousarray(slots, np.int64)
     err = library().hm_write(ctypes.byref(out), len(pos), pos.ctypes.data, slot.ctypes.data, start, frames, crcs.ctypes.data)

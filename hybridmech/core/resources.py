@@ -6,7 +6,7 @@ package; an editable install (or a plain checkout) finds them at the repository 
 
 from pathlib import Path
 
-_PACKAGE = Path(__file__).resolve().parent
+_PACKAGE = Path(__file__).resolve().parents[1]  # hybridmech/
 
 
 def data_dir(name: str) -> Path:
@@ -19,7 +19,7 @@ def data_dir(name: str) -> Path:
 
 def named_file(folder: str, name_or_path: str, suffix: str) -> Path:
     """Resolve ``name_or_path`` as a path, or as the name of a file shipped in ``folder``."""
-    from hybridmech.errors import UserError
+    from hybridmech.core.errors import UserError
 
     path = Path(name_or_path)
     if path.suffix == suffix or path.exists():

@@ -18,7 +18,7 @@ from dm_control.rl import control
 from dm_control.suite import base
 from dm_control.utils import rewards
 
-from hybridmech.mechanism import Mechanism, build
+from hybridmech.sim.mechanism import Mechanism, build
 
 
 class Tracking(base.Task):

@@ -25,10 +25,13 @@ import tomllib
 from dataclasses import dataclass
 from pathlib import Path
 
+import mujoco
 import numpy as np
 
-from hybridmech.errors import UserError
+from hybridmech.core.errors import UserError
+from hybridmech.sim.family import Link
 
+PAYLOAD_GEOM = "payload"  # the geom at the end effector whose mass payload=KG sets (mechanism._add_payload_geom)
 KINDS = ("link", "range", "mass", "payload", "damping", "friction")
 
 
@@ -216,8 +219,6 @@ def _stretch_link(spec, link, p: Perturbation) -> None:
     Geom extents follow their end points, and with inertia from geometry the compiler
     recomputes mass and inertia from the new shapes.
     """
-    from hybridmech.mechanism import current_link_length
-
     nominal = current_link_length(spec, link)
     factor = p.value[0] if p.op == "scale" else p.value[0] / nominal
     axis = np.asarray(link.axis, dtype=float)
@@ -237,3 +238,16 @@ def _stretch_link(spec, link, p: Perturbation) -> None:
             geom.fromto = np.r_[moved(geom.fromto[:3]), moved(geom.fromto[3:])]
         else:
             geom.pos = moved(geom.pos)
+
+
+def current_link_length(spec: mujoco.MjSpec, link: Link) -> float:
+    """Length of ``link`` in ``spec``: the farthest point of its body along its axis."""
+    body = spec.body(link.body)
+    axis = np.asarray(link.axis)
+    points = [np.asarray(child.pos) for child in body.bodies] + [np.asarray(s.pos) for s in body.sites]
+    for geom in body.geoms:
+        if geom.name == PAYLOAD_GEOM:
+            continue
+        ends = geom.fromto if not np.isnan(geom.fromto[0]) else np.r_[geom.pos, geom.pos]
+        points += [np.asarray(ends[:3]), np.asarray(ends[3:])]
+    return max((float(p @ axis) for p in points), default=0.0)

@@ -8,6 +8,8 @@ the forces and accelerations MuJoCo computes at that state, and the command appl
 
 from dataclasses import dataclass
 
+import numpy as np
+
 
 @dataclass(frozen=True)
 class Channel:
@@ -45,3 +47,14 @@ BY_NAME = {c.name: c for c in CHANNELS}
 def frame_shape(channel: Channel, *, joints: int, actuators: int, loops: int) -> tuple[int, ...]:
     sizes = {"J": joints, "A": actuators, "L": loops}
     return tuple(sizes.get(s, s) for s in channel.shape)
+
+
+def dtype(channel: str) -> np.dtype:
+    """The stored type of a channel: a byte for the ``dropped`` flag, float64 for every other."""
+    return np.dtype("u1") if channel == "dropped" else np.dtype("<f8")
+
+
+def frame_bytes(mechanism) -> int:
+    """Bytes of one logged frame of ``mechanism``, every channel."""
+    sizes = {"joints": mechanism.model.njnt, "actuators": len(mechanism.actuated_dofs), "loops": len(mechanism.loops)}
+    return sum(int(np.prod(frame_shape(c, **sizes), dtype=np.int64)) * dtype(c.name).itemsize for c in CHANNELS)

@@ -20,8 +20,8 @@ from pathlib import Path
 import mujoco
 import numpy as np
 
-from hybridmech.errors import UserError
-from hybridmech.render import Frames, Marker, Path3, annotate
+from hybridmech.core.errors import UserError
+from hybridmech.view.render import Frames, Marker, Path3, annotate
 
 FORMATS = (".mp4", ".gif")
 TRACE = (1.0, 0.55, 0.0, 1.0)  # orange: where the end effector has been

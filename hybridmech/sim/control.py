@@ -10,19 +10,11 @@ gains of each motor, so light wrist joints and heavy shoulder joints get the sam
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import mujoco
 import numpy as np
 
-from hybridmech.mechanism import Mechanism, loop_gaps, loop_jacobian, nullspace_basis
-
-
-@dataclass(frozen=True)
-class ControllerConfig:
-    bandwidth_hz: float = 8.0  # closed-loop natural frequency of every motor
-    damping_ratio: float = 1.0
-    feedforward: str = "inverse_dynamics"  # "inverse_dynamics" | "gravity" | "none"
+from hybridmech.sim.mechanism import Mechanism, loop_gaps, loop_jacobian, nullspace_basis
+from hybridmech.sim.scenario import Controller
 
 
 def dense_inertia(model: mujoco.MjModel, data: mujoco.MjData) -> np.ndarray:
@@ -43,8 +35,9 @@ def reduced_inertia(mech: Mechanism, data: mujoco.MjData) -> np.ndarray:
     return basis.T @ dense_inertia(mech.model, data) @ basis
 
 
-def pd_gains(mech: Mechanism, config: ControllerConfig = ControllerConfig()) -> tuple[np.ndarray, np.ndarray]:
-    """(kp, kd), each (na,), scaled by the diagonal of the reduced inertia at home."""
+def pd_gains(mech: Mechanism, config: Controller) -> tuple[np.ndarray, np.ndarray]:
+    """(kp, kd), each (na,): ``config.bandwidth_hz`` and ``damping_ratio`` for every motor, scaled
+    by the diagonal of the reduced inertia at home."""
     data = mech.new_data()
     inertia = np.diag(reduced_inertia(mech, data))
     omega = 2 * np.pi * config.bandwidth_hz
@@ -63,12 +56,21 @@ def feedforward(mech: Mechanism, data: mujoco.MjData, qacc: np.ndarray | None = 
     return basis.T @ force
 
 
-def hold_and_excite(mech: Mechanism, *, seconds: float, amplitude: float = 0.0, frequency_hz: float = 0.5, seed: int = 0, return_qpos: bool = False):
-    """Track sinusoids of ``amplitude`` (fraction of each range) around home; return the loop
-    gap (steps, nloop) of every step, and with ``return_qpos`` the poses (steps, nq) too.
-    amplitude 0 holds the mechanism at rest under gravity."""
+def hold_and_excite(
+    mech: Mechanism,
+    *,
+    seconds: float,
+    amplitude: float = 0.0,
+    frequency_hz: float = 0.5,
+    seed: int = 0,
+    controller: Controller = Controller(bandwidth_hz=8.0),
+    return_qpos: bool = False,
+):
+    """Track sinusoids of ``amplitude`` (fraction of each range) around home with ``controller``'s
+    gains; return the loop gap (steps, nloop) of every step, and with ``return_qpos`` the poses
+    (steps, nq) too. amplitude 0 holds the mechanism at rest under gravity."""
     model, data = mech.model, mech.new_data()
-    kp, kd = pd_gains(mech)
+    kp, kd = pd_gains(mech, controller)
     act, acts = mech.actuated_dofs, mech.actuator_of_dof
     gear = model.actuator_gear[acts, 0]
     limit = mech.torque_limit

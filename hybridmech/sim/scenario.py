@@ -10,12 +10,12 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
-import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from hybridmech.errors import UserError
-from hybridmech.resources import named_file
+from hybridmech.core.config import from_table, load_toml
+from hybridmech.core.errors import UserError
+from hybridmech.core.resources import named_file
 
 MOTION_FAMILIES = ("smooth", "point_to_point", "scan")
 FEEDFORWARD = ("inverse_dynamics", "gravity", "none")
@@ -89,39 +89,6 @@ class Scenario:
         return validate(dataclasses.replace(self, **{k: v for k, v in changes.items() if v is not None}))
 
 
-_SECTIONS = {"structure": Structure, "motion": Motion, "controller": Controller, "fieldbus": Fieldbus, "checks": Checks}
-
-
-def _build(cls, table: dict, where: str):
-    fields = {f.name: f for f in dataclasses.fields(cls)}
-    unknown = sorted(set(table) - set(fields))
-    if unknown:
-        raise UserError(f"{where}: unknown key {unknown[0]!r}; known keys are {', '.join(fields)}")
-    values = {}
-    for name, value in table.items():
-        if name in _SECTIONS and cls is Scenario:
-            if not isinstance(value, dict):
-                raise UserError(f"{where}: [{name}] must be a table")
-            values[name] = _build(_SECTIONS[name], value, f"{where} [{name}]")
-            continue
-        default = fields[name].default
-        if isinstance(default, tuple) or (name == "variants" and isinstance(value, list)):
-            if not isinstance(value, list):
-                raise UserError(f"{where}: {name} must be a list")
-            value = tuple(tuple(v) if isinstance(v, list) else v for v in value)
-        elif (
-            isinstance(default, bool)
-            or isinstance(value, bool)  # TOML true is not the number 1
-            or not isinstance(value, type(default))
-            and not (isinstance(default, float) and isinstance(value, int))
-        ):
-            raise UserError(f"{where}: {name} must be a {type(default).__name__}, not {value!r}")
-        elif isinstance(default, float):
-            value = float(value)
-        values[name] = value
-    return cls(**values)
-
-
 def validate(s: Scenario, where: str = "scenario") -> Scenario:
     def need(ok: bool, what: str):
         if not ok:
@@ -175,12 +142,8 @@ def _numbers(obj, prefix: str = ""):
 def load(name_or_path: str | Path = "default") -> Scenario:
     """The scenario shipped under ``name`` in ``generators/``, or the TOML file at a path."""
     path = named_file("generators", str(name_or_path), ".toml")
-    try:
-        table = tomllib.loads(path.read_text())
-    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
-        raise UserError(f"{path}: not valid TOML: {exc}") from None
-    return validate(_build(Scenario, table, str(path)), str(path))
+    return validate(load_toml(path, Scenario), str(path))
 
 
 def from_json(text: str) -> Scenario:
-    return validate(_build(Scenario, json.loads(text), "stored scenario"))
+    return validate(from_table(Scenario, json.loads(text), "stored scenario"))

@@ -13,7 +13,7 @@ from dataclasses import dataclass
 import mujoco
 import numpy as np
 
-from hybridmech.dataset import Dataset
+from hybridmech.data.reader import Dataset
 
 
 @dataclass
@@ -51,7 +51,7 @@ def verify(ds: Dataset, *, episodes: int = 8, frames: int = 40, seed: int = 0) -
         data = mujoco.MjData(model)
         ep = ds.episode(row)
         ee = model.site("ee").id
-        acts = _actuators(model, ds)
+        acts = ds.actuator_indices(model)
         picks = _sample(np.arange(len(ep["time"]) - 1), frames, rng)
         for k in picks:
             data.qpos[:], data.qvel[:] = ep["q_exact"][k], ep["qd_exact"][k]
@@ -107,12 +107,6 @@ def verify(ds: Dataset, *, episodes: int = 8, frames: int = 40, seed: int = 0) -
         Check("measured angles on the encoder grid", grid_err, 1e-6, "of a count"),
         Check("loop gap, all frames", gap_max, 1e-4, "m"),
     ]
-
-
-def _actuators(model: mujoco.MjModel, ds: Dataset) -> np.ndarray:
-    names = _json(ds, "actuator_joints")
-    by_joint = {model.joint(model.actuator_trnid[a, 0]).name: a for a in range(model.nu)}
-    return np.array([by_joint[name] for name in names], dtype=int)
 
 
 def _json(ds: Dataset, key: str):

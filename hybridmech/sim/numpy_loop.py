@@ -1,0 +1,169 @@
+"""The fieldbus cycle in numpy on ``mujoco.batch``, all episodes of a chunk at once: the
+reference that ``native/fieldbus.c`` is held to, and the loop where no C compiler is at hand."""
+
+from __future__ import annotations
+
+import mujoco
+import numpy as np
+from mujoco import batch as mjbatch
+
+from hybridmech.sim.inputs import ChunkInput, Feedforward
+from hybridmech.sim.loop_kinematics import LoopKinematics
+from hybridmech.sim.measure import quantize
+from hybridmech.sim.native import fieldbus
+
+
+def _model_fields_differing(models: list[mujoco.MjModel]) -> list[str]:
+    base, out = models[0], []
+    for name in sorted(mjbatch.MODEL_FIELDS):
+        if name.startswith("opt."):
+            continue
+        ref = getattr(base, name, None)
+        if isinstance(ref, np.ndarray) and any(not np.array_equal(getattr(m, name), ref, equal_nan=True) for m in models[1:]):
+            out.append(name)
+    return out
+
+
+def feedforward_torque(bias: np.ndarray, reduced: np.ndarray | None, ddref: np.ndarray) -> np.ndarray:
+    """(S, n, na) feed-forward torque of S cycles: bias (n, na) plus, for inverse dynamics, the
+    reduced inertia NᵀMN (n, na, na) times each cycle's reference acceleration ddref (S, n, na),
+    summed in joint order (elementwise, so any loop over the same terms gets the same bits)."""
+    out = np.empty(ddref.shape)
+    out[:] = bias
+    if reduced is not None:
+        for b in range(ddref.shape[2]):
+            out += reduced[:, :, b] * ddref[:, :, b, None]
+    return out
+
+
+class NumpyCycles:
+    """The fieldbus cycle in numpy on ``mujoco.batch``, for all episodes at once — the reference
+    that ``fieldbus.c`` is held to, and the loop where no C compiler is at hand.
+
+    Takes the inputs, state and logs of ``fieldbus.CompiledCycles``; ``sample`` holds the
+    feed-forward's fields of the latest sample.
+    """
+
+    def __init__(self, inp: ChunkInput, kin: LoopKinematics, *, arrays: dict[str, np.ndarray], logs: dict[str, np.ndarray]):
+        self.kin, self.check_cycles, self.feedforward, self.period = kin, inp.check_cycles, inp.feedforward, inp.period
+        self.batch = batch = mjbatch.Batch(inp.model, nsim=inp.n, nthread=1)
+        distinct = list({id(m): m.model for m in inp.mechs}.values())
+        for name in _model_fields_differing(distinct):
+            per_sim = batch.expand(name)
+            for i, mech in enumerate(inp.mechs):
+                # bvh_aabb expands only its leading (body) rows; the mesh rows after them are shared
+                per_sim[i] = getattr(mech.model, name)[: per_sim.shape[1]]
+        self.timestep = batch.expand("opt.timestep")
+        self.time, self.qpos, self.qvel, self.ctrl = (batch.bind(name) for name in ("time", "qpos", "qvel", "ctrl"))
+        # derived fields bound before a call: a field bound after it reads zero until the next
+        self.sample = {name: batch.bind(name) for name in fieldbus.SAMPLED}
+        self.act, self.actuator, self.ee, self.substeps, self.max_speed = inp.act, inp.actuator, inp.ee, inp.substeps, inp.max_speed
+        self.W, self.L = inp.window, inp.latency
+        self.a, self.logs = arrays, logs
+        self.any_drop = arrays["drop"].view(bool).any(axis=0)  # (K,): a cycle with a dropped frame
+        self.quantized = bool(np.all(arrays["res"] > 0))  # encoder_resolution_deg = 0: exact readings
+        # frame-major views of the logs: log[j] is frame j of every episode, and where it comes from
+        self.logged = [
+            (logs[name].swapaxes(0, 1), batch.bind(name))
+            for name in ("qacc", "qfrc_bias", "qfrc_passive", "qfrc_constraint", "qfrc_actuator", "M", "site_xpos", "xanchor")
+        ]
+        self.site_xmat, self.log_xmat = batch.bind("site_xmat"), logs["ee_xmat"].swapaxes(0, 1)
+        self.qpos[:] = inp.home
+        self.qvel[:] = 0.0
+        batch.forward()
+
+    def run(self, k0, k1, b0, alive):
+        """As ``fieldbus.CompiledCycles.run``: in spans that end where the feed-forward's model
+        terms are refreshed (every ``period`` cycles, from the latest sample) or the state is
+        checked (every ``check_cycles``)."""
+        a, P, C = self.a, self.period, self.check_cycles
+        failed: dict[int, tuple[int, str | None]] = {}
+        alive = alive.copy()
+        k = k0
+        while k < k1 and alive.any():
+            if self.feedforward is not Feedforward.NONE and k % P == 0:
+                a["ff_bias"][:], reduced = self.kin.feedforward_terms(self.sample, self.feedforward is Feedforward.INVERSE_DYNAMICS)
+                if reduced is not None:
+                    a["reduced"][:] = reduced
+                if k == 0:  # before the first command arrives the drive holds the home pose
+                    a["applied"][:] = np.clip(a["ff_bias"], -a["limit"], a["limit"]) * a["inv_gear"]
+            end = min(k1, (k // C + 1) * C, (k // P + 1) * P if self.feedforward is not Feedforward.NONE else k1)
+            reduced = a["reduced"] if self.feedforward is Feedforward.INVERSE_DYNAMICS else None
+            tff = feedforward_torque(a["ff_bias"], reduced, a["ddref"][:, k:end].swapaxes(0, 1))
+            for i, why in self._cycles(k, end, b0, tff, end % C == 0, alive).items():
+                failed[i], alive[i] = why, False
+            k = end
+        return failed
+
+    def _cycles(self, k0, k1, b0, tff, check, alive):
+        """Cycles [k0, k1) with the feed-forward torque ``tff`` (k1 - k0, n, na); the state checked
+        after the last when ``check``."""
+        a, W, L, act = self.a, self.W, self.L, self.act
+        time, qpos, qvel, ctrl, timestep, batch = self.time, self.qpos, self.qvel, self.ctrl, self.timestep, self.batch
+        log_time, log_q, log_qd, log_cmd, log_applied = (
+            self.logs[name].swapaxes(0, 1) for name in ("time", "q_exact", "qd_exact", "ctrl_cmd", "ctrl_applied")
+        )
+        res, inv_res, kp, kd, limit, inv_gear, applied = (a[name] for name in ("res", "inv_res", "kp", "kd", "limit", "inv_gear", "applied"))
+        q_ring, t_ring, cmd_ring, drop, any_drop = a["q_ring"], a["t_ring"], a["cmd_ring"], a["drop"].view(bool), self.any_drop
+        ref, dref, substep = a["ref"], a["dref"], a["substep"]
+        low = -limit
+        ids = None if alive.all() else np.flatnonzero(alive)
+        failed: dict[int, tuple[int, str | None]] = {}
+        tau = np.empty(applied.shape)
+        # hot loop: locals only, one numpy call per line, nothing allocated that can be reused
+        for k in range(k0, k1):
+            j = k - b0
+            log_time[j] = time
+            log_q[j] = qpos
+            log_qd[j] = qvel
+            t_ring[k % (W + 1)] = time
+            # the drive's measurement
+            q_meas = q_ring[k % (W + 1)]
+            if self.quantized:
+                np.multiply(np.rint(qpos[:, act] * inv_res), res, out=q_meas)
+            else:
+                q_meas[:] = quantize(qpos[:, act], res)
+            if k:
+                past = max(k - W, 0) % (W + 1)
+                v_meas = (q_meas - q_ring[past]) / (time - t_ring[past])[:, None]
+            else:
+                v_meas = np.zeros_like(q_meas)
+            tau[:] = tff[k - k0]
+            tau += kp * (ref[:, k] - q_meas)
+            tau += kd * (dref[:, k] - v_meas)
+            np.maximum(tau, low, out=tau)  # clip, without np.clip's wrapper (4x the clipping itself)
+            np.minimum(tau, limit, out=tau)
+            cmd = cmd_ring[k % (L + 1)]
+            np.multiply(tau, inv_gear, out=cmd)
+            log_cmd[j] = cmd
+            # the bus: the command of cycle k - L arrives, unless this frame is dropped
+            fresh = cmd_ring[(k - L) % (L + 1)] if k >= L else applied
+            if any_drop[k]:
+                applied[:] = np.where(drop[:, k, None], applied, fresh)
+            else:
+                applied[:] = fresh
+            log_applied[j] = applied
+            ctrl[:, self.actuator] = applied
+            timestep[:] = substep[:, k]
+            try:
+                batch.step(ids)
+                if self.substeps > 1:
+                    self._log_derived(j)
+                    batch.step(ids, nstep=self.substeps - 1)
+            except mjbatch.SimulationError as err:
+                for i in err.ids:
+                    failed[int(i)] = (k, batch.error(i))
+                alive = alive.copy()
+                alive[err.ids] = False
+                ids = np.flatnonzero(alive)
+            if self.substeps == 1:
+                self._log_derived(j)
+        if check:
+            bad = alive & ~(np.isfinite(qpos).all(1) & np.isfinite(qvel).all(1) & (np.abs(qvel).max(1) < self.max_speed))
+            failed |= {int(i): (k1 - 1, None) for i in np.flatnonzero(bad)}
+        return failed
+
+    def _log_derived(self, j):
+        for dst, src in self.logged:
+            dst[j] = src
+        self.log_xmat[j] = self.site_xmat[:, self.ee]
