@@ -1,6 +1,13 @@
 """hybridmech: physically exact data of hybrid (serial + parallel) mechanisms, and a bench for
-the trajectory predictors trained on it."""
+the trajectory predictors trained on it.
 
+The public face, each loaded on first use (generating data needs no torch, reading it no
+MuJoCo): ``build`` a mechanism, ``load_scenario``, ``generate`` a dataset, ``open_dataset``,
+``load_predictor`` of a trained run. The layers behind them are the subpackages ``core``,
+``sim``, ``data``, ``gen``, ``learn``, ``bench``, ``view`` and ``cli`` (README, "The code").
+"""
+
+import importlib as _importlib
 import os as _os
 
 # Headless by default: MuJoCo picks its GL backend when it is first imported.
@@ -10,11 +17,18 @@ if not _os.environ.get("DISPLAY") and not _os.environ.get("MUJOCO_GL"):
 
 __version__ = "0.1.0"
 
+_PUBLIC = {
+    "build": ("hybridmech.sim.mechanism", "build"),
+    "load_scenario": ("hybridmech.sim.scenario", "load"),
+    "generate": ("hybridmech.gen.run", "generate"),
+    "open_dataset": ("hybridmech.data.reader", "open_dataset"),
+    "load_predictor": ("hybridmech.learn.predictor", "load_predictor"),
+}
+__all__ = ["__version__", *_PUBLIC]
+
 
 def __getattr__(name):
-    # hybridmech.load_predictor without importing torch for everyone who only generates data
-    if name == "load_predictor":
-        from hybridmech.learn.predictor import load_predictor
-
-        return load_predictor
+    if name in _PUBLIC:
+        module, attribute = _PUBLIC[name]
+        return getattr(_importlib.import_module(module), attribute)
     raise AttributeError(f"module 'hybridmech' has no attribute {name!r}")

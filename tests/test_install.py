@@ -6,7 +6,7 @@ import venv
 
 import pytest
 
-from tests.conftest import ROOT
+from tests.helpers.cli import ROOT
 
 
 @pytest.mark.slow

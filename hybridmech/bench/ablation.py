@@ -14,11 +14,9 @@ from pathlib import Path
 
 import numpy as np
 
-from hybridmech.bench import Result
 from hybridmech.bench.common import (
     PAPER_FIG3,
     TRIVIAL,
-    Budget,
     boot_stats,
     clean,
     dataset,
@@ -31,11 +29,13 @@ from hybridmech.bench.common import (
     significant_best,
     train_all,
 )
+from hybridmech.bench.result import Result
+from hybridmech.bench.settings import AblationSettings, Data
 
 
-def nominal_data(settings: dict) -> Path:
-    d = settings["data"]
-    return dataset("nominal", dof=d.get("dof", 6), episodes=d["episodes"], duration_s=d["duration_s"], seed=d["seed"])
+def nominal_data(data: Data) -> Path:
+    """The nominal-structure training dataset (the disturbance and physics suites train on it too)."""
+    return dataset("nominal", dof=data.dof, episodes=data.episodes, duration_s=data.duration_s, seed=data.seed)
 
 
 def _eval_one(task):
@@ -60,10 +60,10 @@ def _eval_one(task):
     }
 
 
-def run(settings: dict, *, out: Path, quick: bool) -> Result:
-    models, seeds, workers = settings["models"], settings["seeds"], settings.get("workers", 2)
-    budget = Budget.of(settings)
-    data = nominal_data(settings)
+def run(settings: AblationSettings, *, out: Path, quick: bool) -> Result:
+    models, seeds, workers = list(settings.models), list(settings.seeds), settings.workers
+    budget = settings.budget
+    data = nominal_data(settings.data)
     runs = train_all(models, seeds, budget, data, workers)
     tasks = [(str(runs[(m, s)]), str(data), "test", 1) for m in models for s in ([seeds[0]] if m in TRIVIAL else seeds)]
     evals = dict(zip([(Path(t[0]), t[1]) for t in tasks], pool_map(_eval_one, tasks, workers), strict=True))
@@ -73,7 +73,7 @@ def run(settings: dict, *, out: Path, quick: bool) -> Result:
     for m in models:  # every model is scored on the same test episodes
         for r in per[m]:
             assert np.array_equal(r["episodes"], ref["episodes"]), "models were evaluated on different test episodes"
-    draws = resamples(len(ref["episodes"]), settings.get("bootstrap", 2000), seed=settings.get("bootstrap_seed", 0))
+    draws = resamples(len(ref["episodes"]), settings.bootstrap, seed=settings.bootstrap_seed)
     stats = {m: boot_stats([r["sums"] for r in per[m]], draws) for m in models}
     best_rmse = significant_best({m: s["rmse"] for m, s in stats.items()}, {m: s["rmse_ci"] for m, s in stats.items()})
     best_mae = significant_best({m: s["mae"] for m, s in stats.items()}, {m: s["mae_ci"] for m, s in stats.items()})

@@ -116,11 +116,6 @@ class Budget:
     warmup_steps: int = 10
     threads: int = 1
 
-    @classmethod
-    def of(cls, settings: dict) -> Budget:
-        known = {f.name for f in dataclasses.fields(cls)}
-        return cls(**{k: v for k, v in settings.get("budget", {}).items() if k in known})
-
 
 def train_config(model: str, seed: int, budget: Budget):
     from hybridmech.learn.train import load_recipe
@@ -164,9 +159,7 @@ def _train_one(task) -> dict:
 
         shutil.rmtree(run)
     started = time.perf_counter()
-    quiet = type("Quiet", (), {"print": staticmethod(lambda *a, **k: None)})()
-    summary = train(train_config(model, seed, budget), [data], run, console=quiet)
-    summary["train_s"] = time.perf_counter() - started
+    summary = {**train(train_config(model, seed, budget), [data], run).summary(), "train_s": time.perf_counter() - started}
     summary_path.write_text(json.dumps(summary, indent=2))
     return {**summary, "cached": False}
 

@@ -1,7 +1,7 @@
 """Structural-disturbance robustness (seed-paper §V.C, Fig. 8; SPEC §8): train on the nominal
 structure only, test on structures the models never saw, at graded severities.
 
-Perturbations (``hybridmech/perturb.py``), each a structural configuration of one test file:
+Perturbations (``hybridmech/sim/perturb.py``), each a structural configuration of one test file:
 
 - a loop link's length ±1 %, ±2 %, ±5 % (``link:NAME=1.01`` …; the link closing the loop),
 - a passive joint's range −10 %, −25 %, −50 % of its width about its centre (``range:JOINT=0.9`` …),
@@ -27,9 +27,11 @@ from pathlib import Path
 
 import numpy as np
 
-from hybridmech.bench import Result
 from hybridmech.bench.ablation import nominal_data
-from hybridmech.bench.common import Budget, config_ids, dataset, evaluate_detail, pool_map, pyplot, rmse_mae, train_all
+from hybridmech.bench.common import config_ids, dataset, evaluate_detail, pool_map, pyplot, rmse_mae, train_all
+from hybridmech.bench.result import Result
+from hybridmech.bench.settings import DisturbanceSettings, DisturbanceTest, with_ablation_data
+from hybridmech.core.errors import UserError
 
 
 class LeakageError(AssertionError):
@@ -72,7 +74,7 @@ def moving_mass(dof: int) -> float:
     return float(sum(m.body_mass[b] for b in range(m.nbody) if m.body_jntnum[b] > 0))
 
 
-def perturbations(dof: int, settings: dict, train_data: Path) -> tuple[list[dict], dict]:
+def perturbations(dof: int, settings: DisturbanceSettings, train_data: Path | None) -> tuple[list[dict], dict]:
     """The graded test structures: name, family, signed severity (%) and perturbation strings."""
     from hybridmech.sim.mechanism import build
 
@@ -80,45 +82,42 @@ def perturbations(dof: int, settings: dict, train_data: Path) -> tuple[list[dict
     m = base.model
     in_loop = {m.body(m.jnt_bodyid[m.joint(j.name).id]).name for j in base.joints if j.loop}
     loop_links = [link.name for link in base.info.links if link.body in in_loop]
-    link = settings.get("link", "auto")
-    link = loop_links[-1] if link == "auto" else link  # the link that closes the loop (the coupler of the 6-dof arm)
-    joint = settings.get("passive_joint", "auto")
-    if joint == "auto":
-        joint = _most_used_passive(base, train_data)
+    link = loop_links[-1] if settings.link == "auto" else settings.link  # the link that closes the loop (the coupler of the 6-dof arm)
+    joint = _most_used_passive(base, train_data) if settings.passive_joint == "auto" else settings.passive_joint
     mass = moving_mass(dof)
     out = []
-    for pct in settings["link_pct"]:
+    for pct in settings.link_pct:
         for sign in (-1, 1):
             out.append(
                 {
                     "name": f"link {link} {sign * pct:+g}%",
                     "family": "link",
                     "severity": sign * pct,
-                    "grade": settings["link_pct"].index(pct) + 1,
+                    "grade": settings.link_pct.index(pct) + 1,
                     "perturb": [f"link:{link}={1 + sign * pct / 100:g}"],
                 }
             )
-    for pct in settings["range_pct"]:
+    for pct in settings.range_pct:
         out.append(
             {
                 "name": f"range {joint} −{pct:g}%",
                 "family": "range",
                 "severity": -pct,
-                "grade": settings["range_pct"].index(pct) + 1,
+                "grade": settings.range_pct.index(pct) + 1,
                 "perturb": [f"range:{joint}={1 - pct / 100:g}"],
             }
         )
-    for pct in settings["payload_pct"]:
+    for pct in settings.payload_pct:
         out.append(
             {
                 "name": f"payload +{pct:g}% ({mass * pct / 100:.2f} kg)",
                 "family": "payload",
                 "severity": pct,
-                "grade": settings["payload_pct"].index(pct) + 1,
+                "grade": settings.payload_pct.index(pct) + 1,
                 "perturb": [f"payload={mass * pct / 100:.4g}"],
             }
         )
-    for g, (lp, rp, pp) in enumerate(zip(settings["link_pct"], settings["range_pct"], settings["payload_pct"], strict=True)):
+    for g, (lp, rp, pp) in enumerate(zip(settings.link_pct, settings.range_pct, settings.payload_pct, strict=True)):
         out.append(
             {
                 "name": f"combined grade {g + 1} (link +{lp:g}%, range −{rp:g}%, payload +{pp:g}%)",
@@ -161,45 +160,39 @@ def _eval(task):
     }
 
 
-def run(settings: dict, *, out: Path, quick: bool) -> Result:
-    models, seeds, workers = settings["models"], settings["seeds"], settings.get("workers", 2)
-    if "data" not in settings or "budget" not in settings:  # by default: the ablation suite's data and budget, so its runs are reused
-        from hybridmech.bench import settings as suite_settings
-
-        settings = {**{k: v for k, v in suite_settings("ablation", quick).items() if k in ("data", "budget")}, **settings}
-    train_data = nominal_data(settings)
-    budget = Budget.of(settings)
-    dof = settings["data"].get("dof", 6)
-    tests, meta = perturbations(dof, settings, train_data)
-    test = settings["test"]
+def _test_files(dof: int, test: DisturbanceTest, tests: list[dict]) -> tuple[Path, Path, list[str]]:
+    """The perturbed test file (nominal + every structure of ``tests``), its nominal twin, and the
+    test file's config_ids."""
     n_cfg = 1 + len(tests)
-    variants = [tuple(t["perturb"]) for t in tests]
-    episodes = n_cfg * test["episodes_per_config"]
-    perturbed = dataset(
-        "disturbance", dof=dof, episodes=episodes, duration_s=test["duration_s"], seed=test["seed"], configurations=n_cfg, variants=variants
-    )
-    twin = dataset(
-        "disturbance-twin",
-        dof=dof,
-        episodes=episodes,
-        duration_s=test["duration_s"],
-        seed=test["seed"],
-        configurations=n_cfg,
-        variants=[("payload=0",)] * len(tests),
-    )
+    common = {"dof": dof, "episodes": n_cfg * test.episodes_per_config, "duration_s": test.duration_s, "seed": test.seed, "configurations": n_cfg}
+    perturbed = dataset("disturbance", **common, variants=[tuple(t["perturb"]) for t in tests])
+    twin = dataset("disturbance-twin", **common, variants=[("payload=0",)] * len(tests))
     ids, twin_ids = config_ids(perturbed), config_ids(twin)
     assert len(set(twin_ids)) == 1 and twin_ids[0] == ids[0], "the twin file must hold the nominal structure only"
     assert len(set(ids[1:])) == len(tests) and ids[0] not in ids[1:], "every perturbation must compile to a distinct, non-nominal structure"
+    return perturbed, twin, ids
+
+
+def run(settings: DisturbanceSettings, *, out: Path, quick: bool) -> Result:
+    models, seeds, workers = list(settings.models), list(settings.seeds), settings.workers
+    settings = with_ablation_data(settings, quick)  # by default the ablation suite's data and budget, so its runs are reused
+    train_data = nominal_data(settings.data)
+    budget = settings.budget
+    dof = settings.data.dof
+    tests, meta = perturbations(dof, settings, train_data)
+    test = settings.test
+    n_cfg = 1 + len(tests)
+    perturbed, twin, ids = _test_files(dof, test, tests)
 
     runs = train_all(models, seeds, budget, train_data, workers)
     test_configs = list(range(1, n_cfg))
     for run_path in set(runs.values()):  # the guard: no test structure in any run's training data
         assert_unseen(run_path, perturbed, test_configs)
 
-    stride = settings.get("window_stride", 1)
+    stride = settings.window_stride
     H = json.loads((runs[(models[0], seeds[0])] / "config.json").read_text())["spec"]["horizon"]
     if H % stride:
-        raise ValueError(f"disturbance window_stride {stride} must divide the horizon {H} (tiled trajectories)")
+        raise UserError(f"disturbance settings: `window_stride` {stride} must divide the horizon {H} (tiled trajectories)")
     keys = sorted({runs[(m, s)] for m in models for s in seeds})
     tasks = [(str(r), str(p), stride) for r in keys for p in (perturbed, twin)]
     results = dict(zip([(Path(t[0]), t[1]) for t in tasks], pool_map(_eval, tasks, workers), strict=True))
@@ -213,7 +206,7 @@ def run(settings: dict, *, out: Path, quick: bool) -> Result:
     binding = _range_binding(perturbed, twin, tests, meta["passive_joint"], dof)
     shift = _true_shift(results[(keys[0], str(perturbed))], results[(keys[0], str(twin))], n_cfg)
 
-    rng_seed = settings.get("bootstrap_seed", 0)
+    rng_seed = settings.bootstrap_seed
     table, curves = [], {}
     nominal = {}
     for m in models:
@@ -236,7 +229,7 @@ def run(settings: dict, *, out: Path, quick: bool) -> Result:
             rp = np.mean([rmse_mae(p)[0] for p in pert_sums])
             rt = np.mean([rmse_mae(p)[0] for p in twin_sums])
             ratio = rp / rt
-            lo, hi = _ratio_ci(pert_sums, twin_sums, settings.get("bootstrap", 2000), rng_seed)
+            lo, hi = _ratio_ci(pert_sums, twin_sums, settings.bootstrap, rng_seed)
             curves.setdefault(m, {})[t["name"]] = {
                 "family": t["family"],
                 "severity": t["severity"],
@@ -260,14 +253,14 @@ def run(settings: dict, *, out: Path, quick: bool) -> Result:
         "(asserted from each checkpoint's training data by compiled-model hash). RMSE: per-frame Euclidean end-effector error over every "
         f"{'' if stride == 1 else f'{stride}-th '}window and horizon steps 1..{H}, forward kinematics of each structure's own geometry, mean over {len(seeds)} seed(s). "
         "ratio = RMSE on the perturbed episodes / RMSE on their nominal twins (same reference motion, noise and controller, nominal structure), "
-        f"[95 % paired bootstrap CI over the {test['episodes_per_config']} episodes per structure]. Payload grades are fractions of the moving mass "
+        f"[95 % paired bootstrap CI over the {test.episodes_per_config} episodes per structure]. Payload grades are fractions of the moving mass "
         f"({meta['moving_mass_kg']:.2f} kg = the summed mass of every body that carries a joint). 'true EE shift' = mean distance between the perturbed and "
         "twin true end-effector paths (how much the structure change moves the mechanism); 'range binds' = share of frames the restricted joint sits at its new limit (±0.5 %)."
     )
     plots = _plots(out, models, tests, curves, results, runs, seeds, perturbed, twin, H, spec["rate_hz"], settings)
     worst = {m: max(curves[m].values(), key=lambda c: c["ratio"]) for m in models}
     summary = (
-        f"Trained on the nominal 6-dof structure, tested on {len(tests)} unseen structures ({test['episodes_per_config']} episodes × {test['duration_s']:g} s each, with nominal twins). "
+        f"Trained on the nominal 6-dof structure, tested on {len(tests)} unseen structures ({test.episodes_per_config} episodes × {test.duration_s:g} s each, with nominal twins). "
         + "Largest degradation per model: "
         + "; ".join(f"{m} ×{worst[m]['ratio']:.2f} ({[t['name'] for t in tests if curves[m][t['name']] is worst[m]][0]})" for m in models)
         + "."
@@ -360,7 +353,7 @@ def _plots(out, models, tests, curves, results, runs, seeds, perturbed, twin, H,
     plt.close(fig)
 
     # Fig. 8: one episode of the hardest combined structure, true / nominal prediction / perturbed prediction
-    focus = settings.get("trajectory_model", "full")
+    focus = settings.trajectory_model
     focus = focus if focus in models else models[-1]
     k = len(tests)  # the last structure: combined, highest grade
     P, T = results[(runs[(focus, seeds[0])], str(perturbed))], results[(runs[(focus, seeds[0])], str(twin))]

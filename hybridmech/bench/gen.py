@@ -26,7 +26,8 @@ from pathlib import Path
 import mujoco
 import numpy as np
 
-from hybridmech.bench import Result
+from hybridmech.bench.result import Result
+from hybridmech.bench.settings import GenSettings
 from hybridmech.data import open_dataset
 from hybridmech.gen import generate
 from hybridmech.sim.native import fieldbus
@@ -62,23 +63,23 @@ def bare_steps_per_second(
         return steps / (time.perf_counter() - started)
 
 
-def run(settings: dict, *, out: Path, quick: bool) -> Result:
+def run(settings: GenSettings, *, out: Path, quick: bool) -> Result:
     cores = os.cpu_count() or 1
     loop = "compiled (fieldbus.c)" if fieldbus.library() is not None else f"numpy ({fieldbus.unavailable()})"
     rows, data = [], {"fieldbus_loop": loop}
     with tempfile.TemporaryDirectory() as tmp:
-        for dof in settings["dofs"]:
-            scenario = load().replace(episodes=settings["episodes"], duration_s=settings["duration_s"], chunk_episodes=settings["chunk_episodes"])
+        for dof in settings.dofs:
+            scenario = load().replace(episodes=settings.episodes, duration_s=settings.duration_s, chunk_episodes=settings.chunk_episodes)
             path = Path(tmp) / f"dof{dof}.h5"
             gen_rates, bare_rates, quiet_rates = [], [], []
-            for _ in range(settings["repeats"]):  # gen, then five short bare runs of each kind; each the best of its runs
+            for _ in range(settings.repeats):  # gen, then five short bare runs of each kind; each the best of its runs
                 summary = generate(dof=dof, model=None, scenario=scenario, out=path, workers=cores, command="bench gen")
                 gen_rates.append(summary.sim_steps / summary.seconds)
                 inputs = replay_inputs(path)
                 path.unlink()  # before timing bare: the kernel drops a deleted file's dirty pages instead of writing them back meanwhile
                 for _ in range(5):
-                    bare_rates.append(bare_steps_per_second(*inputs, seconds=settings["bare_s"]))
-                    quiet_rates.append(bare_steps_per_second(*inputs, seconds=settings["bare_s"], profiler=False))
+                    bare_rates.append(bare_steps_per_second(*inputs, seconds=settings.bare_s))
+                    quiet_rates.append(bare_steps_per_second(*inputs, seconds=settings.bare_s, profiler=False))
             gen_rate, bare, quiet = max(gen_rates), max(bare_rates), max(quiet_rates)
             ratio = gen_rate / bare
             data[f"dof{dof}"] = {
@@ -97,7 +98,7 @@ def run(settings: dict, *, out: Path, quick: bool) -> Result:
             rows.append(
                 {
                     "mechanism": f"dof{dof}",
-                    "episodes × s": f"{settings['episodes']} × {settings['duration_s']:g}",
+                    "episodes × s": f"{settings.episodes} × {settings.duration_s:g}",
                     "bare mj_step [steps/s, 1 core]": f"{bare:,.0f}",
                     "end-to-end gen [steps/s, all cores]": f"{gen_rate:,.0f}",
                     "ratio": f"{ratio:.2f}",
@@ -107,7 +108,7 @@ def run(settings: dict, *, out: Path, quick: bool) -> Result:
                     "file [MB]": f"{summary.bytes / 1e6:.0f}",
                 }
             )
-        if settings.get("default_run"):
+        if settings.default_run:
             path = Path(tmp) / "default.h5"
             started = time.perf_counter()
             summary = generate(dof=6, model=None, scenario=load(), out=path, workers=cores, command="bench gen (default)")

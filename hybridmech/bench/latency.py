@@ -18,8 +18,9 @@ from pathlib import Path
 
 import numpy as np
 
-from hybridmech.bench import Result
 from hybridmech.bench.common import PAPER_FIG7_LATENCY_MS, PAPER_FIG10, dataset, pyplot
+from hybridmech.bench.result import Result
+from hybridmech.bench.settings import LatencySettings
 
 
 def _setup(model_name: str, recipe: str, t_in: int, data: Path):
@@ -95,34 +96,35 @@ def macs(model, batch) -> float:
     return total
 
 
-def run(settings: dict, *, out: Path, quick: bool) -> Result:
+def run(settings: LatencySettings, *, out: Path, quick: bool) -> Result:
     import torch
 
-    data = dataset("latency", dof=settings.get("dof", 6), episodes=4, duration_s=2.0, seed=31)
-    lengths, runs, warmup = settings["lengths"], settings["runs"], settings["warmup"]
+    data = dataset("latency", dof=settings.dof, episodes=4, duration_s=2.0, seed=31)
+    lengths, runs, warmup = list(settings.lengths), settings.runs, settings.warmup
+    threads_all = list(settings.threads)
+    paper_threads = settings.paper_threads if settings.paper_threads is not None else threads_all[-1]
+    paper_runs = settings.paper_runs if settings.paper_runs is not None else runs
     devices = ["cpu"] + (["cuda"] if torch.cuda.is_available() else [])
     threads_before = torch.get_num_threads()
     curves, complexity = {}, []
     try:
-        for threads in settings["threads"]:
+        for threads in threads_all:
             torch.set_num_threads(threads)
-            for m in settings["models"]:
+            for m in settings.models:
                 for device in devices:
                     for L in lengths:
                         model, batch, _ = _setup(m, "cpu-small", L, data)
                         curves.setdefault(f"{m}|cpu-small|{device}|{threads}", {})[L] = time_forward(model, batch, runs, warmup, device)
-            for m in settings.get("paper_models", []) if threads == settings.get("paper_threads", settings["threads"][-1]) else []:
+            for m in settings.paper_models if threads == paper_threads else ():
                 for device in devices:
-                    for L in settings.get("paper_lengths", []):
+                    for L in settings.paper_lengths:
                         model, batch, _ = _setup(m, "paper", L, data)
-                        curves.setdefault(f"{m}|paper|{device}|{threads}", {})[L] = time_forward(
-                            model, batch, settings.get("paper_runs", runs), warmup, device
-                        )
-        torch.set_num_threads(settings["threads"][-1])
-        for m in settings["models"]:
+                        curves.setdefault(f"{m}|paper|{device}|{threads}", {})[L] = time_forward(model, batch, paper_runs, warmup, device)
+        torch.set_num_threads(threads_all[-1])
+        for m in settings.models:
             row = {"model": m}
             for recipe in ("cpu-small", "paper"):
-                for L in settings["complexity_lengths"]:
+                for L in settings.complexity_lengths:
                     model, batch, params = _setup(m, recipe, L, data)
                     row[f"{recipe} params T={L}"] = f"{params:,}"  # time embeddings and heads grow with T_in
                     row[f"{recipe} MACs T={L}"] = f"{macs(model, batch) / 1e6:,.2f} M"
@@ -147,7 +149,7 @@ def run(settings: dict, *, out: Path, quick: bool) -> Result:
         "torch.no_grad, one real input window, the given torch thread count; input lengths in frames. "
         "Paper Fig. 7 at 100 frames: " + ", ".join(f"{k} {v} ms" for k, v in PAPER_FIG7_LATENCY_MS.items()) + " (their hardware)."
     )
-    caption_paper = f"Batch-1 latency, paper sizes (≈20M parameters for full): median / p95 of {settings.get('paper_runs', runs)} passes after {warmup} warm-up passes."
+    caption_paper = f"Batch-1 latency, paper sizes (≈20M parameters for full): median / p95 of {paper_runs} passes after {warmup} warm-up passes."
     caption_cx = (
         "Complexity (Fig. 10): trainable parameters and multiply-accumulates of one batch-1 forward pass at input lengths T (FlopCounterMode FLOPs / 2 in "
         "training mode, so fused attention kernels are counted: matrix products, convolutions and attention; nn.LSTM counted analytically; elementwise work "
@@ -158,16 +160,16 @@ def run(settings: dict, *, out: Path, quick: bool) -> Result:
         tables[caption_paper] = paper_rows
     tables[caption_cx] = complexity
     plots = _plot(out, curves, lengths)
-    target_key = f"full|cpu-small|cpu|{2 if 2 in settings['threads'] else settings['threads'][-1]}"
+    target_key = f"full|cpu-small|cpu|{2 if 2 in threads_all else threads_all[-1]}"
     verdict = ""
     if target_key in curves and t_max in curves[target_key]:
         v = curves[target_key][t_max]["median_ms"]
         verdict = f" SPEC §9 target: full (cpu-small) at {t_max} input frames, batch 1, {target_key.split('|')[-1]} CPU threads: median {v:.2f} ms vs the paper's 18.7 ms — {'met' if v < 18.7 else 'NOT met'}."
-    pk = f"full|paper|cpu|{settings.get('paper_threads', settings['threads'][-1])}"
+    pk = f"full|paper|cpu|{paper_threads}"
     if pk in curves and t_max in curves[pk]:
         verdict += f" At the paper's size (≈20M parameters) the same measurement gives {curves[pk][t_max]['median_ms']:.1f} ms."
     summary = (
-        f"Batch-1 latency over input lengths {min(lengths)}–{t_max} frames on {', '.join(devices)}, torch threads {settings['threads']}, and parameters/MACs at both sizes."
+        f"Batch-1 latency over input lengths {min(lengths)}–{t_max} frames on {', '.join(devices)}, torch threads {threads_all}, and parameters/MACs at both sizes."
         + verdict
     )
     return Result(

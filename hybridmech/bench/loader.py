@@ -1,7 +1,7 @@
-"""Data loading (SPEC §9): a training step fed by the lazy h5py loader against the same step on
+"""Data loading (SPEC §9): a training step fed by the lazy HDF5 loader against the same step on
 batches already in memory, and peak memory of training on datasets of growing size.
 
-Overhead: ``learn.loader_bench.measure_overhead`` — the same model, optimizer and batch size;
+Overhead: ``bench.loader_probe.measure_overhead`` — the same model, optimizer and batch size;
 ``steps`` steps from a fresh loader epoch (reading the file) alternate with the same number of
 steps on batches collected beforehand, for ``rounds`` rounds; the best round of each counts, so a
 burst of machine load hits neither. Memory: peak resident set of ``memory_steps`` training steps,
@@ -15,15 +15,16 @@ import subprocess
 import sys
 from pathlib import Path
 
-from hybridmech.bench import Result
 from hybridmech.bench.common import dataset
+from hybridmech.bench.result import Result
+from hybridmech.bench.settings import LoaderSettings
 
 TARGET = 1.1  # SPEC §9: a step with the loader ≤ 1.1 × the step on in-memory tensors
 
 
 def peak_memory(data: Path, model: str, steps: int) -> dict:
     proc = subprocess.run(
-        [sys.executable, "-m", "hybridmech.learn.loader_bench", str(data), "--memory", "--model", model, "--steps", str(steps)],
+        [sys.executable, "-m", "hybridmech.bench.loader_probe", str(data), "--memory", "--model", model, "--steps", str(steps)],
         capture_output=True,
         text=True,
         check=True,
@@ -31,17 +32,17 @@ def peak_memory(data: Path, model: str, steps: int) -> dict:
     return json.loads(proc.stdout.strip().splitlines()[-1])
 
 
-def run(settings: dict, *, out: Path, quick: bool) -> Result:
+def run(settings: LoaderSettings, *, out: Path, quick: bool) -> Result:
     import torch
 
-    from hybridmech.learn.loader_bench import measure_overhead
+    from hybridmech.bench.loader_probe import measure_overhead
 
-    torch.set_num_threads(settings.get("threads", 1))  # the loader's cost is relative: one thread keeps the step steady
-    base = settings["episodes"]
-    paths = {times: dataset(f"loader-{times}x", episodes=base * times, duration_s=settings["duration_s"], seed=0) for times in settings["sizes"]}
+    torch.set_num_threads(settings.threads)  # the loader's cost is relative: one thread keeps the step steady
+    base = settings.episodes
+    paths = {times: dataset(f"loader-{times}x", episodes=base * times, duration_s=settings.duration_s, seed=0) for times in settings.sizes}
     smallest = paths[min(paths)]
-    overhead = {m: measure_overhead(str(smallest), m, steps=settings["steps"], rounds=settings["rounds"]) for m in settings["models"]}
-    memory = {times: peak_memory(path, settings["memory_model"], settings["memory_steps"]) for times, path in paths.items()}
+    overhead = {m: measure_overhead(str(smallest), m, steps=settings.steps, rounds=settings.rounds) for m in settings.models}
+    memory = {times: peak_memory(path, settings.memory_model, settings.memory_steps) for times, path in paths.items()}
     overhead_rows = [
         {
             "model": m,
@@ -55,7 +56,7 @@ def run(settings: dict, *, out: Path, quick: bool) -> Result:
     ]
     memory_rows = [
         {
-            "dataset": f"{times}× default ({base * times} episodes × {settings['duration_s']:g} s)",
+            "dataset": f"{times}× default ({base * times} episodes × {settings.duration_s:g} s)",
             "file [MB]": f"{paths[times].stat().st_size / 1e6:.0f}",
             "training windows": f"{m['train_windows']:,}",
             f"peak RSS, {m['steps']} steps of {m['model']} [MB]": f"{m['peak_rss_mb']:.0f}",

@@ -23,9 +23,10 @@ from pathlib import Path
 
 import numpy as np
 
-from hybridmech.bench import Result
 from hybridmech.bench.ablation import nominal_data
-from hybridmech.bench.common import Budget, bootstrap_ci, evaluate_detail, pool_map, pyplot, train_all
+from hybridmech.bench.common import bootstrap_ci, evaluate_detail, pool_map, pyplot, train_all
+from hybridmech.bench.result import Result
+from hybridmech.bench.settings import PhysicsSettings, with_ablation_data
 
 
 def accelerations(q_anchor: np.ndarray, q: np.ndarray, rate_hz: float) -> np.ndarray:
@@ -76,18 +77,15 @@ def _eval(task):
     }
 
 
-def run(settings: dict, *, out: Path, quick: bool) -> Result:
-    models, seeds, workers = settings["models"], settings["seeds"], settings.get("workers", 2)
-    if "data" not in settings or "budget" not in settings:
-        from hybridmech.bench import settings as suite_settings
-
-        settings = {**{k: v for k, v in suite_settings("ablation", quick).items() if k in ("data", "budget")}, **settings}
-    data = nominal_data(settings)
-    budget = Budget.of(settings)
+def run(settings: PhysicsSettings, *, out: Path, quick: bool) -> Result:
+    models, seeds, workers = list(settings.models), list(settings.seeds), settings.workers
+    settings = with_ablation_data(settings, quick)  # by default the ablation suite's data and budget, so its runs are reused
+    data = nominal_data(settings.data)
+    budget = settings.budget
     runs = train_all(models, seeds, budget, data, workers)
     tasks = [(str(runs[(m, s)]), str(data)) for m in models for s in seeds]
     results = dict(zip([(m, s) for m in models for s in seeds], pool_map(_eval, tasks, workers), strict=True))
-    cutoff = settings.get("cutoff_hz", 10.0)
+    cutoff = settings.cutoff_hz
     rows, data_out, spectra = [], {"cutoff_hz": cutoff, "models": {}}, {}
     truth_spec = None
     for m in models:
@@ -108,7 +106,7 @@ def run(settings: dict, *, out: Path, quick: bool) -> Result:
         # CI of the HF ratio over test episodes (seed-mean; ratio of episode sums)
         num = np.mean([h[0] for h in hf_ep], 0)
         den = np.mean([h[1] for h in hf_ep], 0)
-        ci = bootstrap_ci(num / den, den, n_boot=settings.get("bootstrap", 2000))
+        ci = bootstrap_ci(num / den, den, n_boot=settings.bootstrap)
         met = [results[(m, s)]["metrics"] for s in seeds]
 
         def mean(key, met=met):

@@ -13,7 +13,7 @@ from typing import Annotated
 import typer
 
 from hybridmech import __version__
-from hybridmech.cli.common import console
+from hybridmech.cli.common import FLAGS, console
 from hybridmech.core.errors import UserError
 
 app = typer.Typer(
@@ -68,7 +68,7 @@ def main() -> None:
     except UserError as exc:
         if debug:
             raise
-        _fail(str(exc), 2)
+        _fail(exc.for_cli(FLAGS), 2)
     except NoArgsIsHelpError:
         sys.exit(2)  # the help has been printed
     except ClickException as exc:  # unknown command or option, a value of the wrong type, …

@@ -15,7 +15,7 @@ def register(app: typer.Typer) -> None:
 
 
 def bench(
-    suite: Annotated[str, typer.Argument(help="Suite name (a file of benchmarks/), or 'all'.")],
+    suite: Annotated[str, typer.Argument(help="Suite name (a file of benchmarks/), a settings file of the same form, or 'all'.")],
     quick: Annotated[bool, typer.Option("--quick", help="The few-minute form of the suite.")] = False,
     out: Annotated[Path | None, typer.Option("--out", help="Results folder (default runs/bench).")] = None,
 ):

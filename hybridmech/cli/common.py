@@ -9,6 +9,14 @@ import typer
 from rich.console import Console
 
 console = Console(width=max(100, Console().width))
+
+# the library's names of settings (in its messages, as `name`) → the flags that set them
+FLAGS = {
+    "dof": "--dof", "model": "--model", "out": "--out", "episodes": "--episodes", "duration_s": "--duration",
+    "seed": "--seed", "workers": "--workers", "backend": "--backend", "address": "--address", "data": "--data",
+    "episode": "--episode", "fps": "--fps", "seconds": "--seconds", "track": "--track", "device": "--device",
+    "max_minutes": "--max-minutes", "recipe": "--recipe", "resume": "--resume", "epochs": "--epochs", "horizon": "--horizon",
+}  # fmt: skip
 err_console = Console(stderr=True)
 
 Dof = Annotated[int | None, typer.Option("--dof", help="Built-in mechanism with N joints (6–10).")]

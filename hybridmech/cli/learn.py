@@ -34,6 +34,10 @@ def train(
         list[int] | None,
         typer.Option("--holdout-config", help="Keep structural configuration K out of training (evaluate it with --split ood). Repeatable."),
     ] = None,
+    max_minutes: Annotated[
+        float | None,
+        typer.Option("--max-minutes", help="Time budget: stop (validated and saved) once it is spent; 0 = none (default: the recipe's)."),
+    ] = None,
     out: Annotated[Path | None, typer.Option("--out", help="Run folder (default: runs/MODEL).")] = None,
     resume: Annotated[bool, typer.Option("--resume", help="Continue the run in --out from its last checkpoint.")] = False,
 ):
@@ -53,27 +57,70 @@ def train(
         holdout_configs=list(holdout_config or config.spec.holdout_configs),
     )
     config = dataclasses.replace(
-        config, spec=spec, epochs=epochs or config.epochs, device=device or config.device, seed=config.seed if seed is None else seed
+        config,
+        spec=spec,
+        epochs=epochs or config.epochs,
+        device=device or config.device,
+        seed=config.seed if seed is None else seed,
+        max_minutes=config.max_minutes if max_minutes is None else max_minutes,
     )
     resolve_device(config.device)  # fail before reading any data
     if epochs is not None and epochs < 1:
         raise UserError("--epochs must be ≥ 1")
-    out = out or Path("runs") / model
-    columns = (
-        TextColumn("[bold]{task.description}[/]"),
-        BarColumn(),
-        MofNCompleteColumn(),
-        TextColumn("{task.fields[loss]}"),
-        TextColumn("{task.fields[rate]}"),
-        TimeElapsedColumn(),
-    )
+    if max_minutes is not None and max_minutes < 0:
+        raise UserError("--max-minutes must be ≥ 0")
     lead = int(os.environ.get("RANK", "0")) == 0  # under torchrun only rank 0 reports
-    with Progress(*columns, console=err_console, transient=True, disable=not lead) as bar:
-        summary = run_training(config, data, out, resume=resume, console=console, progress=bar if lead else None)
+    with Progress(*_COLUMNS, console=err_console, transient=True, disable=not lead) as bar:
+        result = run_training(config, data, out or Path("runs") / model, resume=resume, callbacks=_progress_callbacks(bar))
     if lead:
         console.print(
-            f"best validation EE RMSE {summary['best_val_ee_rmse_mm']:.3f} mm at epoch {summary['best_epoch']}; run in {summary['run']} ({summary['minutes']:.1f} min)"
+            f"best validation EE RMSE {result.best_val_ee_rmse_mm:.3f} mm at epoch {result.best_epoch}; run in {result.run} ({result.minutes:.1f} min)"
         )
+
+
+_COLUMNS = (
+    TextColumn("[bold]{task.description}[/]"),
+    BarColumn(),
+    MofNCompleteColumn(),
+    TextColumn("{task.fields[loss]}"),
+    TextColumn("{task.fields[rate]}"),
+    TimeElapsedColumn(),
+)
+
+
+def _progress_callbacks(bar: Progress):
+    """The training callbacks that render a run: a bar per epoch on stderr, a line per epoch on stdout."""
+    from hybridmech.learn.train import Callbacks
+
+    task, total = None, 0
+
+    def on_start(info) -> None:
+        console.print(
+            f"{info.model}: {info.parameters:,} parameters, {info.train_windows:,} train / {info.val_windows:,} val windows, device {info.device}"
+        )
+
+    def on_epoch_start(epoch: int, epochs: int, batches: int, done: int) -> None:
+        nonlocal task, total
+        total = epochs
+        task = bar.add_task(f"epoch {epoch}/{epochs}", total=batches, completed=done, loss="", rate="")
+
+    def on_step(loss: float, rate: float) -> None:
+        bar.update(task, advance=1, loss=f"loss {loss:.4g}", rate=f"{rate:,.0f} samples/s")
+
+    def on_epoch(record: dict, improved: bool) -> None:
+        nonlocal task
+        if task is not None:
+            bar.remove_task(task)
+            task = None
+        console.print(
+            f"epoch {record['epoch']}/{total}  loss {record['train_loss']:.4g}  val EE RMSE {record['val_ee_rmse_mm']:.3f} mm (MAE {record['val_ee_mae_mm']:.3f})"
+            f"{'  *best*' if improved else ''}  {record['samples_per_s']:,.0f} samples/s  {record['epoch_s']:.0f} s"
+        )
+
+    def on_stop(epoch: int, reason: str) -> None:
+        console.print(f"stopping after epoch {epoch}: {reason}")
+
+    return Callbacks(on_start=on_start, on_epoch_start=on_epoch_start, on_step=on_step, on_epoch=on_epoch, on_stop=on_stop)
 
 
 def evaluate(

@@ -1,6 +1,6 @@
 """Writing a dataset: the layout laid out up front, then crash-safe pwrites into it.
 
-The full layout is in ``docs/format.md``. In short: every per-frame channel of ``schema.py`` is
+The full layout is in ``docs/format.md``. In short: every per-frame channel of ``sim/channels.py`` is
 one contiguous dataset ``/data/<channel>`` of shape (E·K, ...), episode e holding frames
 [e·K, (e+1)·K); ``/episodes/*`` is the episode table, ``/configs/<n>/`` the compiled model of
 each structural configuration, ``/stats/<channel>/{mean,std,min,max}`` exact statistics over all

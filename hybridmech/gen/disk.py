@@ -16,7 +16,7 @@ from hybridmech.sim.scenario import Scenario
 
 
 def no_space(exc: OSError) -> bool:
-    """ENOSPC or EDQUOT, from os or from h5py (which puts errno in the message)."""
+    """ENOSPC or EDQUOT, from os or from the HDF5 library (which puts errno in the message)."""
     text = str(exc)
     return exc.errno in (errno.ENOSPC, errno.EDQUOT) or "No space left" in text or "errno = 28," in text or "Disk quota exceeded" in text
 
@@ -31,7 +31,7 @@ def check_size(out: Path, scenario: Scenario, mech: Mechanism, workers: int | No
         need, free = scenario.episodes * K * frame, shutil.disk_usage(out.parent).free
         if need > free:
             raise UserError(
-                f"{out}: needs about {need / 1e6:,.1f} MB on disk, {free / 1e6:,.1f} MB are free in {out.parent.resolve()}; free space, or choose another --out, fewer --episodes or a shorter --duration"
+                f"{out}: needs about {need / 1e6:,.1f} MB on disk, {free / 1e6:,.1f} MB are free in {out.parent.resolve()}; free space, or choose another `out`, fewer `episodes` or a shorter `duration_s`"
             )
     available = _available_memory()
     episodes = min(chunk_size(scenario, mech), scenario.episodes)
@@ -40,7 +40,7 @@ def check_size(out: Path, scenario: Scenario, mech: Mechanism, workers: int | No
     if available and per_chunk * parallel > available:
         raise UserError(
             f"a chunk of {episodes} episodes × {scenario.duration_s:g} s needs about {per_chunk / 1e9:.1f} GB of memory "
-            f"per worker ({parallel} workers), {available / 1e9:.1f} GB are available; use a shorter --duration or fewer --workers"
+            f"per worker ({parallel} workers), {available / 1e9:.1f} GB are available; use a shorter `duration_s` or fewer `workers`"
         )
 
 

@@ -102,9 +102,9 @@ class _Run:
 def _generate(dof, model, scenario: Scenario, out: Path, workers, backend, address, command, on_progress) -> Summary:
     started = time.perf_counter()
     if out.is_dir() or not out.name:
-        raise UserError(f"--out {out} is a folder; give a file name such as {out / 'data.h5'}")
+        raise UserError(f"`out` {out} is a folder; give a file name such as {out / 'data.h5'}")
     if not out.parent.is_dir():
-        raise UserError(f"{out}: folder {out.parent} does not exist; create it or choose another --out")
+        raise UserError(f"{out}: folder {out.parent} does not exist; create it or choose another `out`")
     check_backend(backend, address)
     configs = configurations(dof, model, scenario)
     tasks = tasks_for(scenario)
@@ -159,10 +159,10 @@ def _already_done(run: _Run, started: float) -> Summary:
             valid = int(existing.episodes.valid.sum())
     except UserError as exc:
         raise UserError(
-            f"{out} already exists and is not a usable dataset ({str(exc).removeprefix(f'{out}: ')}); choose another --out or delete it"
+            f"{out} already exists and is not a usable dataset ({str(exc).removeprefix(f'{out}: ')}); choose another `out` or delete it"
         ) from None
     if not same:
-        raise UserError(f"{out} already exists and holds another dataset; choose another --out or delete it")
+        raise UserError(f"{out} already exists and holds another dataset; choose another `out` or delete it")
     # a run killed between its rename and its clean-up leaves these behind
     if run.journal.exists() and journal.read(run.journal, run.fingerprint, run.sizes) is not None:
         for leftover in (run.journal, run.partial, writer.compact_path(run.partial)):
@@ -186,7 +186,7 @@ def _start_or_resume(run: _Run) -> tuple[Layout, dict[int, list[dict]]]:
         return layout, done
     if started_before:
         raise UserError(
-            f"{run.partial} belongs to another run (different scenario, seed or model); delete it and {run.journal.name}, or choose another --out"
+            f"{run.partial} belongs to another run (different scenario, seed or model); delete it and {run.journal.name}, or choose another `out`"
         )
     configs = run.configs
     layout = writer.create(
@@ -202,7 +202,7 @@ def _start_or_resume(run: _Run) -> tuple[Layout, dict[int, list[dict]]]:
     if need > free:
         run.partial.unlink()
         raise UserError(
-            f"{run.out}: needs {need / 1e6:.1f} MB more on disk, {free / 1e6:.1f} MB are free in {run.out.parent.resolve()}; free space, or choose another --out, fewer --episodes or a shorter --duration"
+            f"{run.out}: needs {need / 1e6:.1f} MB more on disk, {free / 1e6:.1f} MB are free in {run.out.parent.resolve()}; free space, or choose another `out`, fewer `episodes` or a shorter `duration_s`"
         )
     journal.write_header(run.journal, {"fingerprint": run.fingerprint, "chunks": run.sizes, "layout": dataclasses.asdict(layout)})
     return layout, {}

@@ -69,16 +69,16 @@ def _ray_chunk(init, number, tasks):
 
 
 def check_backend(backend: str, address: str | None) -> None:
-    """Refuse a bad --backend / --address before anything is written."""
+    """Refuse a bad `backend` / `address` before anything is written."""
     if backend not in ("local", "ray"):
-        raise UserError(f"unknown --backend {backend!r}; choose local or ray")
+        raise UserError(f"unknown `backend` {backend!r}; choose local or ray")
     if backend == "local" and address:
-        raise UserError("--address needs --backend ray")
+        raise UserError("`address` needs `backend` ray")
     if backend == "ray":
         try:
             import ray  # noqa: F401
         except ImportError:
-            raise UserError("--backend ray needs Ray: pip install 'hybridmech[cluster]'") from None
+            raise UserError("`backend` ray needs Ray: pip install 'hybridmech[cluster]'") from None
         if address:
             _probe(address)
 
@@ -90,11 +90,11 @@ def _probe(address: str) -> None:
     text = address.removeprefix("ray://")
     host, _, port = text.rpartition(":")
     if not host or not port.isdigit():
-        raise UserError(f"--address {address!r}: expected HOST:PORT, e.g. 10.0.0.5:6379 (or 'auto' for a cluster started on this machine)")
+        raise UserError(f"`address` {address!r}: expected HOST:PORT, e.g. 10.0.0.5:6379 (or 'auto' for a cluster started on this machine)")
     try:
         with socket.create_connection((host, int(port)), timeout=5):
             pass
     except OSError as exc:
         raise UserError(
-            f"cannot reach a Ray cluster at {address} ({exc.strerror or exc}); start one with `ray start --head` or leave out --address"
+            f"cannot reach a Ray cluster at {address} ({exc.strerror or exc}); start one with 'ray start --head' or leave out `address`"
         ) from None

@@ -97,9 +97,7 @@ def run_model(model, stream: WindowStream, device: torch.device, rate_hz: float,
 
 def config_kinematics(layout: Layout) -> list[ForwardKinematics]:
     """Float64 forward kinematics of every structural configuration, in the stream's global config order."""
-    import mujoco
-
-    return [ForwardKinematics(mujoco.MjModel.from_xml_string(xml), torch.float64) for src in layout.sources for xml in src.config_mjcf]
+    return [ForwardKinematics.from_mjcf(xml, torch.float64) for src in layout.sources for xml in src.config_mjcf]
 
 
 def kinematics_of(pred: Predictions, fks: list[ForwardKinematics], q: np.ndarray) -> dict[str, np.ndarray]:

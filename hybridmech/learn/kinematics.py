@@ -14,6 +14,9 @@ It follows ``mj_kinematics`` step by step, with rotation matrices instead of qua
     site s of body b:       x_s = x_b + R_b · site_pos_s,  R_s = R_b · R(site_quat_s)
 
 so it agrees with MuJoCo to round-off (tests: 1e-10 m in float64, 1e-5 m in float32).
+
+``compile_mjcf`` is the one place in ``learn`` that compiles a configuration's MJCF text (stored
+in datasets and checkpoints); ``ForwardKinematics.from_mjcf`` builds the kinematics from it.
 """
 
 from __future__ import annotations
@@ -23,7 +26,18 @@ import numpy as np
 import torch
 from torch import nn
 
+from hybridmech.core.errors import UserError
+
 EE_SITE = "ee"
+
+
+def compile_mjcf(text: str) -> mujoco.MjModel:
+    """The compiled model of one configuration's MJCF text (as a dataset or checkpoint stores it)."""
+    try:
+        return mujoco.MjModel.from_xml_string(text)
+    except ValueError as exc:
+        reason = str(exc).strip().splitlines()[0][:160] if str(exc).strip() else "no reason given"
+        raise UserError(f"a configuration's MJCF does not compile ({reason}); regenerate the dataset or retrain") from None
 
 
 def _quat_to_mat(quat: np.ndarray) -> np.ndarray:
@@ -117,6 +131,11 @@ class ForwardKinematics(nn.Module):
         for e in range(model.neq):
             if int(model.eq_type[e]) == int(mujoco.mjtEq.mjEQ_CONNECT) and int(model.eq_objtype[e]) == int(mujoco.mjtObj.mjOBJ_SITE):
                 self.loop_pairs.append((int(model.eq_obj1id[e]), int(model.eq_obj2id[e])))
+
+    @classmethod
+    def from_mjcf(cls, text: str, dtype: torch.dtype = torch.float64) -> ForwardKinematics:
+        """The kinematics of one configuration's MJCF text (``compile_mjcf``)."""
+        return cls(compile_mjcf(text), dtype)
 
     def forward(self, q: torch.Tensor) -> dict[str, torch.Tensor]:
         """q (..., nq) -> {"body_pos" (..., nbody, 3), "body_rot" (..., nbody, 3, 3),

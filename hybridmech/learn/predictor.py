@@ -12,7 +12,6 @@ from __future__ import annotations
 
 from pathlib import Path
 
-import mujoco
 import numpy as np
 import torch
 
@@ -31,7 +30,7 @@ class Predictor:
         self.joint_names: list[str] = list(first["joint_names"])
         self.normalizer = Normalizer(**ckpt["data"]["normalizers"][0]).arrays()
         self.joints_padded = int(ckpt["model"]["args"]["joints"])
-        self.kinematics = ForwardKinematics(mujoco.MjModel.from_xml_string(first["config_mjcf"][0]), torch.float64)
+        self.kinematics = ForwardKinematics.from_mjcf(first["config_mjcf"][0], torch.float64)
 
     @property
     def horizon(self) -> int:

@@ -1,15 +1,22 @@
-"""The training loop: one readable function, a plain dataclass for its configuration.
+"""The training loop, nanoGPT-style: ``setup`` builds a ``Run`` (data, model, optimizer, run
+folder), ``train_step`` is one optimizer step, ``train_epoch`` the batches of one epoch,
+``validate`` the validation metrics in mm, ``end_epoch`` the bookkeeping and ``save_checkpoints``
+the files; ``train`` strings them together, reports through ``Callbacks`` and returns a
+``TrainResult``. Nothing here prints: the CLI renders the callbacks.
 
 A run folder holds ``config.json`` (the resolved configuration), ``last.pt`` and ``best.pt``
 (self-describing checkpoints, written atomically), ``metrics.jsonl`` (one line per epoch, rewritten
-from the checkpoint's history so it never disagrees with it) and TensorBoard events when
-tensorboard is installed.
+from the checkpoint's history so it never disagrees with it), ``steps.jsonl`` (the loss of every
+step), ``summary.json`` and TensorBoard events when tensorboard is installed.
 
 Determinism and resume: every source of randomness is either seeded from ``seed`` and the epoch
 (the data plan) or the torch RNG, whose state is saved in each checkpoint together with the
 optimizer, the LR schedule and the position in the epoch's batch plan. ``last.pt`` is also
-written every ``checkpoint_every_s`` seconds mid-epoch, so ``--resume`` after a kill -9 restarts at
+written every ``checkpoint_every_s`` seconds mid-epoch, so a resume after a kill -9 restarts at
 the batch after the last save and, on CPU, ends with the same weights as an uninterrupted run.
+
+Under torchrun every rank runs the same loop on its share of each global batch; only rank 0
+writes files and reports.
 """
 
 from __future__ import annotations
@@ -18,8 +25,8 @@ import json
 import math
 import os
 import time
-import tomllib
-from dataclasses import asdict, dataclass, field, fields
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -28,80 +35,248 @@ import torch
 from hybridmech.core.errors import UserError
 from hybridmech.core.lifetime import exit_with_parent
 from hybridmech.learn import checkpoint, evaluate, physics
-from hybridmech.learn.models import build_model, check_name, count_parameters
-from hybridmech.learn.windows import Normalizer, WindowSpec, WindowStream, build_layout, loader
+from hybridmech.learn.models import build_model, count_parameters
+from hybridmech.learn.recipe import TrainConfig, load_recipe, model_arguments, resolve_device
+from hybridmech.learn.windows import Layout, Normalizer, WindowSpec, WindowStream, build_layout, loader
+
+__all__ = ["Callbacks", "Run", "RunInfo", "TrainConfig", "TrainResult", "load_recipe", "model_arguments", "resolve_device", "train"]
+
+
+def _ignore(*_args) -> None:
+    return None
 
 
 @dataclass
-class TrainConfig:
-    model: str = "full"
-    model_args: dict = field(default_factory=dict)  # overrides of the model's defaults (recipe [models.NAME])
-    epochs: int = 20
-    batch_size: int = 256
-    lr: float = 1e-3
-    weight_decay: float = 1e-4
-    warmup_steps: int = 100
-    min_lr_fraction: float = 0.05  # cosine decay to this fraction of lr
-    grad_clip: float = 1.0
-    patience: int = 6  # early stopping: epochs without a better validation EE RMSE
-    lambda_mse: float = 1.0  # λ1 of eq. 15
-    lambda_phy: float = 0.5  # λ2 of eq. 15 (models with the physics loss only)
-    seed: int = 0
-    device: str = "auto"  # auto | cpu | cuda
-    threads: int = 0  # torch.set_num_threads; 0 = torch's default
-    workers: int = 0  # DataLoader worker processes
-    group_episodes: int = 8  # shuffle buffer, in episodes (bounds memory)
-    window_stride: int = 1  # train on every n-th window (val/test always use every window)
-    checkpoint_every_s: float = 60.0  # mid-epoch last.pt
-    max_minutes: float = 0.0  # time budget: the run stops (validated and saved) once it is spent (0 = none)
-    spec: WindowSpec = field(default_factory=WindowSpec)
+class RunInfo:
+    """What a run is about to train, for ``Callbacks.on_start``."""
+
+    model: str
+    parameters: int
+    train_windows: int
+    val_windows: int
+    device: str
 
 
-def load_recipe(name_or_path: str, model: str) -> TrainConfig:
-    """A recipe of ``training/`` (or a TOML path) resolved for ``model``: [train] and [window]
-    tables, then the model's [models.NAME] table (model arguments) and its [models.NAME.train]."""
-    from hybridmech.core.resources import named_file
+@dataclass
+class Callbacks:
+    """How ``train`` reports (on rank 0 only); each is optional.
 
-    path = named_file("training", name_or_path, ".toml")
+    ``on_start(RunInfo)``; ``on_epoch_start(epoch, epochs, batches, done)`` with the 1-based epoch
+    and the batches of the epoch (``done`` of them already, after a resume); ``on_step(loss,
+    samples_per_s)`` with the epoch's running mean loss; ``on_epoch(record, improved)`` with the
+    epoch's line of ``metrics.jsonl``; ``on_stop(epoch, reason)`` when early stopping or the time
+    budget ends the run."""
+
+    on_start: Callable[[RunInfo], None] = _ignore
+    on_epoch_start: Callable[[int, int, int, int], None] = _ignore
+    on_step: Callable[[float, float], None] = _ignore
+    on_epoch: Callable[[dict, bool], None] = _ignore
+    on_stop: Callable[[int, str], None] = _ignore
+
+
+@dataclass
+class TrainResult:
+    """The outcome of a run (also written to ``summary.json``)."""
+
+    run: Path
+    model: str
+    parameters: int
+    best_val_ee_rmse_mm: float
+    best_epoch: int
+    epochs: int
+    minutes: float
+    stopped: str | None = None  # why the run ended before its last epoch
+
+    def summary(self) -> dict:
+        return {**asdict(self), "run": str(self.run)}
+
+
+@dataclass
+class Run:
+    """Everything one training run holds; built by ``setup``."""
+
+    config: TrainConfig
+    data: list
+    out: Path
+    rank: int
+    world: int
+    device: torch.device
+    layout: Layout
+    args: dict  # the model's arguments (stored in the checkpoint)
+    model: torch.nn.Module
+    net: torch.nn.Module  # what the step calls: the model itself or its DDP wrapper (same parameters)
+    optimizer: torch.optim.Optimizer | None
+    train_stream: WindowStream
+    val_stream: WindowStream
+    fks: list  # float64 kinematics of every configuration (validation in mm)
+    epochs: int
+    progress: dict  # what a checkpoint resumes from: epoch, batch, step, best, history, elapsed
+    started: float = 0.0  # perf_counter at the start of the run's first session, resumes included
+    last_save: float = 0.0
+    writer: object = None  # TensorBoard
+    steps_log: object = None  # open steps.jsonl
+    callbacks: Callbacks = field(default_factory=Callbacks)
+
+    @property
+    def lead(self) -> bool:
+        return self.rank == 0  # only rank 0 writes checkpoints, metrics and logs
+
+    @property
+    def spec(self) -> WindowSpec:
+        return self.config.spec
+
+    @property
+    def trainable(self) -> bool:
+        return self.optimizer is not None
+
+    @property
+    def total_steps(self) -> int:
+        return self.epochs * len(self.train_stream)
+
+    @property
+    def last_path(self) -> Path:
+        return self.out / "last.pt"
+
+    @property
+    def best_path(self) -> Path:
+        return self.out / "best.pt"
+
+    def elapsed(self) -> float:
+        return time.perf_counter() - self.started
+
+
+@dataclass
+class EpochStats:
+    """The running sums of one epoch's training batches."""
+
+    started: float
+    seen: int = 0
+    loss_sum: float = 0.0
+    phy_sum: float = 0.0
+
+
+def train(config: TrainConfig, data: list[str | Path], out: Path, resume: bool = False, callbacks: Callbacks | None = None) -> TrainResult:
+    """Train ``config.model`` on ``data`` into run folder ``out`` (continue it with ``resume``)."""
+    run = setup(config, data, out, resume)
+    if run.lead and callbacks is not None:
+        run.callbacks = callbacks
     try:
-        recipe = tomllib.loads(path.read_text())
-    except tomllib.TOMLDecodeError as exc:
-        raise UserError(f"{path}: not valid TOML ({exc})") from None
-    check_name(model)
-    per_model = dict(recipe.get("models", {}).get(model, {}))
-    train = {**recipe.get("train", {}), **per_model.pop("train", {})}
-    window = {**recipe.get("window", {}), **per_model.pop("window", {})}
-    known = {f.name for f in fields(TrainConfig)} - {"spec", "model", "model_args"}
-    unknown = sorted(set(train) - known)
-    if unknown:
-        raise UserError(f"{path}: unknown [train] key {unknown[0]!r}; known keys are {', '.join(sorted(known))}")
-    window_known = {f.name for f in fields(WindowSpec)}
-    if set(window) - window_known:
-        raise UserError(f"{path}: unknown [window] key {sorted(set(window) - window_known)[0]!r}; known keys are {', '.join(sorted(window_known))}")
-    return TrainConfig(model=model, model_args=per_model, spec=WindowSpec(**window), **train)
+        run.callbacks.on_start(
+            RunInfo(run.config.model, count_parameters(run.model), run.train_stream.windows, run.val_stream.windows, str(run.device))
+        )
+        run.started = time.perf_counter() - run.progress["elapsed_s"]
+        run.last_save = time.perf_counter()
+        while run.progress["epoch"] < run.epochs:
+            stats = train_epoch(run)
+            record, improved, stopped = end_epoch(run, stats, validate(run))
+            save_checkpoints(run, improved)
+            _log_scalars(run, record)
+            run.callbacks.on_epoch(record, improved)
+            if stopped:
+                run.callbacks.on_stop(record["epoch"], run.progress.get("stopped", "stopped on rank 0"))
+                break
+    finally:
+        if run.writer is not None:
+            run.writer.close()
+        if run.steps_log is not None:
+            run.steps_log.close()
+    return finish(run)
 
 
-def resolve_device(name: str) -> torch.device:
-    if name == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    if name == "cuda" and not torch.cuda.is_available():
-        raise UserError("--device cuda: CUDA is not available on this machine (torch sees no GPU); use --device cpu or auto")
-    if name not in ("cpu", "cuda"):
-        raise UserError(f"unknown device {name!r}; choose one of: auto, cpu, cuda")
-    return torch.device(name)
+# ---------------------------------------------------------------------------------------------
+# setup
 
 
-def model_arguments(config: TrainConfig, layout) -> dict:
+def setup(config: TrainConfig, data: list[str | Path], out: Path, resume: bool) -> Run:
+    """The run: resumed state, process group and device, seeds, data, model, optimizer, streams;
+    then the run folder (created only once the data has been read and found usable)."""
+    out = Path(out)
+    config, data, state = _resumed(config, data, out, resume)
+    rank, world = _distributed()
+    device = resolve_device(config.device)
+    if world > 1 and device.type == "cuda":
+        device = torch.device("cuda", int(os.environ.get("LOCAL_RANK", 0)))
+    if config.threads:
+        torch.set_num_threads(config.threads)
+    if device.type == "cpu":
+        torch.use_deterministic_algorithms(True, warn_only=True)
+    torch.manual_seed(config.seed)
+    np.random.seed(config.seed)
+    layout = build_layout(data, config.spec)
+    if state is not None:  # the statistics this run was started with (identical unless the data changed)
+        layout.normalizers = [Normalizer(**n) for n in state["data"]["normalizers"]]
+    args = model_arguments(config, layout) if state is None else state["model"]["args"]
+    model = build_model(config.model, **args).to(device)
+    trainable = count_parameters(model) > 0
+    net = model
+    if world > 1 and trainable:
+        net = torch.nn.parallel.DistributedDataParallel(model, device_ids=[device.index] if device.type == "cuda" else None)
+    optimizer = torch.optim.AdamW(model.parameters(), lr=config.lr, weight_decay=config.weight_decay) if trainable else None
+    train_stream, val_stream = _streams(config, layout, data, model.uses_physics_loss)
+    progress = {"epoch": 0, "batch": 0, "step": 0, "best_val": float("inf"), "best_epoch": -1, "bad_epochs": 0, "history": [], "elapsed_s": 0.0}
+    if state is not None:
+        model.load_state_dict(state["state_dict"])
+        if optimizer is not None and state.get("optimizer"):
+            optimizer.load_state_dict(state["optimizer"])
+        torch.set_rng_state(state["rng"]["torch"])
+        progress = state["progress"]
+    fks = evaluate.config_kinematics(layout)
+    epochs = config.epochs if trainable else 1
+    run = Run(config, data, out, rank, world, device, layout, args, model, net, optimizer, train_stream, val_stream, fks, epochs, progress)
+    _open_run_folder(run)
+    return run
+
+
+def _resumed(config: TrainConfig, data: list, out: Path, resume: bool) -> tuple[TrainConfig, list, dict | None]:
+    """(config, data, checkpoint): a resumed run's own, from its ``last.pt``."""
+    last = out / "last.pt"
+    if not resume:
+        if last.exists():
+            raise UserError(f"{out} already holds a run; continue it with `resume`, or choose another `out`")
+        return config, data, None
+    if not last.exists():
+        raise UserError(f"{out}: nothing to resume (no last.pt); start the run without `resume`")
+    state = checkpoint.load(last)
+    return _config_from(state["config"]), [f["path"] for f in state["data"]["files"]], state
+
+
+def _streams(config: TrainConfig, layout: Layout, data: list, physics_fields: bool) -> tuple[WindowStream, WindowStream]:
     spec = config.spec
-    return {
-        "joints": layout.joints,
-        "t_in": spec.t_in,
-        "horizon": spec.horizon,
-        "rate_hz": spec.rate_hz,
-        "commanded": spec.track == "commanded",
-        "mjcf": [src.config_mjcf[0] for src in layout.sources],  # nominal geometry of each mechanism
-        **config.model_args,
-    }
+    train_stream = WindowStream(
+        layout,
+        spec,
+        "train",
+        batch_size=config.batch_size,
+        shuffle=True,
+        seed=config.seed,
+        group_episodes=config.group_episodes,
+        fields=("physics",) if physics_fields else (),
+        window_stride=config.window_stride,
+    )
+    val_stream = WindowStream(layout, spec, "val", batch_size=512, shuffle=False, group_episodes=config.group_episodes, fields=("kinematics",))
+    if train_stream.windows == 0 or val_stream.windows == 0:
+        raise UserError(
+            f"{', '.join(map(str, data))}: the train or val split has no windows of {spec.t_in}+{spec.horizon} frames at {spec.rate_hz:g} Hz; generate longer or more episodes"
+        )
+    return train_stream, val_stream
+
+
+def _open_run_folder(run: Run) -> None:
+    """config.json, TensorBoard and steps.jsonl on rank 0, once every rank has checked the folder."""
+    if run.world > 1:
+        torch.distributed.barrier()  # every rank has checked the run folder before rank 0 writes to it
+    if not run.lead:
+        return
+    run.out.mkdir(parents=True, exist_ok=True)
+    resolved = {k: v for k, v in run.args.items() if k != "mjcf"}
+    config = {"model": run.config.model, "model_args_resolved": resolved, "data": [str(d) for d in run.data], **_config_json(run.config)}
+    (run.out / "config.json").write_text(json.dumps(config, indent=2))
+    run.writer = _tensorboard(run.out)
+    run.steps_log = open(run.out / "steps.jsonl", "a")  # noqa: SIM115  per-step loss (DDP equivalence), closed by train()
+
+
+# ---------------------------------------------------------------------------------------------
+# one step, one epoch
 
 
 def lr_at(step: int, total: int, config: TrainConfig) -> float:
@@ -119,237 +294,166 @@ def masked_mse(q_pred: torch.Tensor, batch: dict) -> torch.Tensor:
     return (err[mask] ** 2).mean()
 
 
-def train(config: TrainConfig, data: list[str | Path], out: Path, resume: bool = False, console=None, progress=None) -> dict:
-    """Train ``config.model`` on ``data`` into run folder ``out``; returns the final summary."""
-    out = Path(out)
-    last_path, best_path = out / "last.pt", out / "best.pt"
-    state = None
-    if resume:
-        if not last_path.exists():
-            raise UserError(f"{out}: nothing to resume (no last.pt); start the run without --resume")
-        state = checkpoint.load(last_path)
-        config = _config_from(state["config"])
-        data = [f["path"] for f in state["data"]["files"]]
-    elif last_path.exists():
-        raise UserError(f"{out} already holds a run; pass --resume to continue it, or choose another --out")
-    rank, world = _distributed()
-    device = resolve_device(config.device)
-    if world > 1 and device.type == "cuda":
-        device = torch.device("cuda", int(os.environ.get("LOCAL_RANK", 0)))
-    lead = rank == 0  # only rank 0 writes checkpoints, metrics and logs
-    if config.threads:
-        torch.set_num_threads(config.threads)
-    if device.type == "cpu":
-        torch.use_deterministic_algorithms(True, warn_only=True)
-    torch.manual_seed(config.seed)
-    np.random.seed(config.seed)
-    spec = config.spec
-    layout = build_layout(data, spec)
-    if state is not None:  # the statistics this run was started with (identical unless the data changed)
-        layout.normalizers = [Normalizer(**n) for n in state["data"]["normalizers"]]
-    args = model_arguments(config, layout) if state is None else state["model"]["args"]
-    model = build_model(config.model, **args).to(device)
-    trainable = count_parameters(model) > 0
-    net = model  # what the step calls: model itself, or its DDP wrapper (same parameters)
-    if world > 1 and trainable:
-        net = torch.nn.parallel.DistributedDataParallel(model, device_ids=[device.index] if device.type == "cuda" else None)
-    optimizer = torch.optim.AdamW(model.parameters(), lr=config.lr, weight_decay=config.weight_decay) if trainable else None
-    fields_needed = ("physics",) if model.uses_physics_loss else ()
-    train_stream = WindowStream(
-        layout,
-        spec,
-        "train",
-        batch_size=config.batch_size,
-        shuffle=True,
-        seed=config.seed,
-        group_episodes=config.group_episodes,
-        fields=fields_needed,
-        window_stride=config.window_stride,
-    )
-    val_stream = WindowStream(layout, spec, "val", batch_size=512, shuffle=False, group_episodes=config.group_episodes, fields=("kinematics",))
-    if train_stream.windows == 0 or val_stream.windows == 0:
+def train_step(run: Run, batch: dict) -> tuple[float, float, int]:
+    """One optimizer step on this rank's share of a global batch: (loss, physics loss, rows)."""
+    config, progress, world = run.config, run.progress, run.world
+    batch = {k: v.to(run.device, non_blocking=True) for k, v in batch.items()}
+    global_rows = len(batch["q_last"])
+    if world > 1:  # this rank's share of the global batch: rows rank, rank + world, …
+        batch = {k: v[run.rank :: world] for k, v in batch.items()}
+    for group in run.optimizer.param_groups:
+        group["lr"] = lr_at(progress["step"], run.total_steps, config)
+    q_pred = batch["q_last"].unsqueeze(1) + run.net(batch)
+    loss = config.lambda_mse * masked_mse(q_pred, batch)
+    loss_phy = physics.physics_loss(q_pred, batch, run.spec.rate_hz) if run.model.uses_physics_loss else None
+    if loss_phy is not None:
+        loss = loss + config.lambda_phy * loss_phy
+    if not torch.isfinite(loss):
+        kept = f"{run.last_path} keeps the last good state" if run.last_path.exists() else "no checkpoint was written yet"
         raise UserError(
-            f"{', '.join(map(str, data))}: the train or val split has no windows of {spec.t_in}+{spec.horizon} frames at {spec.rate_hz:g} Hz; generate longer or more episodes"
+            f"training diverged: the loss became {loss.item()} at epoch {progress['epoch'] + 1}, batch {progress['batch'] + 1}; {kept} (lower lr in the recipe and retrain, or `resume`)"
         )
-    fks = evaluate.config_kinematics(layout)
-    epochs = config.epochs if trainable else 1
-    total_steps = epochs * len(train_stream)
-
-    progress_state = {"epoch": 0, "batch": 0, "step": 0, "best_val": float("inf"), "best_epoch": -1, "bad_epochs": 0, "history": [], "elapsed_s": 0.0}
-    if state is not None:
-        model.load_state_dict(state["state_dict"])
-        if optimizer is not None and state.get("optimizer"):
-            optimizer.load_state_dict(state["optimizer"])
-        torch.set_rng_state(state["rng"]["torch"])
-        progress_state = state["progress"]
-
-    def payload() -> dict:
-        return {
-            "model": {"name": config.model, "args": args},
-            "state_dict": model.state_dict(),
-            "spec": asdict(spec),
-            "data": {
-                "files": [
-                    {"path": s.path, "fingerprint": s.fingerprint, "joint_names": s.joint_names, "actuated": s.actuated, "config_mjcf": s.config_mjcf}
-                    for s in layout.sources
-                ],
-                "normalizers": [asdict(n) for n in layout.normalizers],
-            },
-            "config": _config_json(config),
-            "progress": progress_state,
-            "optimizer": optimizer.state_dict() if optimizer is not None else None,
-            "rng": {"torch": torch.get_rng_state()},
-        }
-
-    # the run folder appears only once the data has been read and found usable
+    run.optimizer.zero_grad(set_to_none=True)
+    # DDP averages gradients over ranks; weighting by this rank's share of the rows makes that
+    # average the gradient of the global batch's mean loss, as on one process
+    (loss * (len(q_pred) * world / global_rows)).backward()
+    if config.grad_clip:
+        torch.nn.utils.clip_grad_norm_(run.model.parameters(), config.grad_clip)
+    run.optimizer.step()
+    progress["step"] += 1
+    progress["batch"] += 1
+    step_loss = loss.detach() * (len(q_pred) / global_rows)
     if world > 1:
-        torch.distributed.barrier()  # every rank has checked the run folder before rank 0 writes to it
-    if lead:
-        out.mkdir(parents=True, exist_ok=True)
-        (out / "config.json").write_text(
-            json.dumps(
-                {
-                    "model": config.model,
-                    "model_args_resolved": {k: v for k, v in args.items() if k != "mjcf"},
-                    "data": [str(d) for d in data],
-                    **_config_json(config),
-                },
-                indent=2,
-            )
-        )
-    writer = _tensorboard(out) if lead else None
-    say = (console.print if console is not None else print) if lead else (lambda *a, **k: None)
-    steps_log = open(out / "steps.jsonl", "a") if lead else None  # noqa: SIM115  per-step loss (DDP equivalence), closed below
-    say(
-        f"{config.model}: {count_parameters(model):,} parameters, {train_stream.windows:,} train / {val_stream.windows:,} val windows, device {device}"
-    )
-    started = time.perf_counter() - progress_state["elapsed_s"]
-    last_save = time.perf_counter()
+        torch.distributed.all_reduce(step_loss)
+    if run.steps_log is not None:
+        run.steps_log.write(json.dumps({"step": progress["step"], "loss": step_loss.item()}) + "\n")
+    return loss.item(), loss_phy.item() if loss_phy is not None else 0.0, len(q_pred)
 
-    while progress_state["epoch"] < epochs:
-        epoch = progress_state["epoch"]
-        train_stream.epoch, train_stream.skip_batches = epoch, progress_state["batch"]
-        model.train()
-        seen, loss_sum, phy_sum, batches, epoch_start = 0, 0.0, 0.0, 0, time.perf_counter()
-        task = (
-            progress.add_task(f"epoch {epoch + 1}/{epochs}", total=len(train_stream), completed=progress_state["batch"], loss="", rate="")
-            if progress is not None
-            else None
-        )
-        for batch in loader(train_stream, config.workers) if trainable else []:
-            batch = {k: v.to(device, non_blocking=True) for k, v in batch.items()}
-            global_rows = len(batch["q_last"])
-            if world > 1:  # this rank's share of the global batch: rows rank, rank + world, …
-                batch = {k: v[rank::world] for k, v in batch.items()}
-            for group in optimizer.param_groups:
-                group["lr"] = lr_at(progress_state["step"], total_steps, config)
-            q_pred = batch["q_last"].unsqueeze(1) + net(batch)
-            loss_mse = masked_mse(q_pred, batch)
-            loss = config.lambda_mse * loss_mse
-            loss_phy = physics.physics_loss(q_pred, batch, spec.rate_hz) if model.uses_physics_loss else None
-            if loss_phy is not None:
-                loss = loss + config.lambda_phy * loss_phy
-            if not torch.isfinite(loss):
-                kept = f"{last_path} keeps the last good state" if last_path.exists() else "no checkpoint was written yet"
-                raise UserError(
-                    f"training diverged: the loss became {loss.item()} at epoch {epoch + 1}, batch {progress_state['batch'] + 1}; {kept} (lower lr in the recipe and retrain, or --resume)"
-                )
-            optimizer.zero_grad(set_to_none=True)
-            # DDP averages gradients over ranks; weighting by this rank's share of the rows makes
-            # that average the gradient of the global batch's mean loss, as on one process
-            (loss * (len(q_pred) * world / global_rows)).backward()
-            if config.grad_clip:
-                torch.nn.utils.clip_grad_norm_(model.parameters(), config.grad_clip)
-            optimizer.step()
-            progress_state["step"] += 1
-            progress_state["batch"] += 1
-            step_loss = loss.detach() * (len(q_pred) / global_rows)
-            if world > 1:
-                torch.distributed.all_reduce(step_loss)
-            if steps_log is not None:
-                steps_log.write(json.dumps({"step": progress_state["step"], "loss": step_loss.item()}) + "\n")
-            n = len(q_pred)
-            seen, batches = seen + n, batches + 1
-            loss_sum += loss.item() * n
-            phy_sum += (loss_phy.item() if loss_phy is not None else 0.0) * n
-            if task is not None:
-                rate = seen / max(time.perf_counter() - epoch_start, 1e-9)
-                progress.update(task, advance=1, loss=f"loss {loss_sum / seen:.4g}", rate=f"{rate:,.0f} samples/s")
-            if _agree(config.max_minutes and time.perf_counter() - started > 60 * config.max_minutes, world):
-                break  # the time budget ends the run mid-epoch: validate what we have and stop
-            if lead and time.perf_counter() - last_save > config.checkpoint_every_s:
-                progress_state["elapsed_s"] = time.perf_counter() - started
-                checkpoint.save(last_path, payload())
-                last_save = time.perf_counter()
-        if task is not None:
-            progress.remove_task(task)
-        # ---- end of epoch: validate in mm, keep the best, decide on early stopping
-        pred = evaluate.run_model(model, val_stream, device, spec.rate_hz)
-        val_e = evaluate.ee_error_mm(pred, fks)
-        val_rmse, val_mae = float(np.sqrt((val_e**2).mean())), float(val_e.mean())
-        val_mse = float(np.mean(((pred.q_pred - pred.q_true) ** 2)[np.broadcast_to(pred.mask[:, None], pred.q_pred.shape)]))
-        epoch_s = time.perf_counter() - epoch_start
-        record = {
-            "epoch": epoch + 1,
-            "step": progress_state["step"],
-            "train_loss": loss_sum / max(seen, 1),
-            "train_phy": phy_sum / max(seen, 1) if model.uses_physics_loss else None,
-            "val_ee_rmse_mm": val_rmse,
-            "val_ee_mae_mm": val_mae,
-            "val_angle_mse_rad2": val_mse,
-            "lr": lr_at(max(progress_state["step"] - 1, 0), total_steps, config),
-            "samples_per_s": seen / max(epoch_s, 1e-9),
-            "epoch_s": epoch_s,
-        }
-        improved = val_rmse < progress_state["best_val"]
-        if improved:
-            progress_state |= {"best_val": val_rmse, "best_epoch": epoch + 1, "bad_epochs": 0}
-        else:
-            progress_state["bad_epochs"] += 1
-        progress_state["history"].append(record)
-        progress_state["epoch"], progress_state["batch"] = epoch + 1, 0
-        progress_state["elapsed_s"] = time.perf_counter() - started
-        stop = progress_state["bad_epochs"] >= config.patience
-        over_budget = bool(config.max_minutes) and progress_state["elapsed_s"] > 60 * config.max_minutes
-        if stop or over_budget:
-            progress_state["stopped"] = "early stopping on validation" if stop else f"time budget of {config.max_minutes:g} min"
-        over_budget = _agree(over_budget, world)
-        if lead:
-            if improved:  # best before last: a kill between the two redoes this epoch from the previous last.pt
-                checkpoint.save(best_path, payload())
-            checkpoint.save(last_path, payload())
-            _write_jsonl(out / "metrics.jsonl", progress_state["history"])
-        last_save = time.perf_counter()
-        if writer is not None:
-            for key, value in record.items():
-                if isinstance(value, int | float) and key != "epoch":
-                    writer.add_scalar(key, value, epoch + 1)
-        say(
-            f"epoch {epoch + 1}/{epochs}  loss {record['train_loss']:.4g}  val EE RMSE {val_rmse:.3f} mm (MAE {val_mae:.3f})"
-            f"{'  *best*' if improved else ''}  {record['samples_per_s']:,.0f} samples/s  {epoch_s:.0f} s"
-        )
-        if stop or over_budget:
-            say(f"stopping after epoch {epoch + 1}: {progress_state['stopped']}")
-            break
-    if writer is not None:
-        writer.close()
-    if steps_log is not None:
-        steps_log.close()
-    summary = {
-        "run": str(out),
-        "model": config.model,
-        "parameters": count_parameters(model),
-        "best_val_ee_rmse_mm": progress_state["best_val"],
-        "best_epoch": progress_state["best_epoch"],
-        "epochs": progress_state["epoch"],
-        "minutes": progress_state["elapsed_s"] / 60,
+
+def train_epoch(run: Run) -> EpochStats:
+    """The epoch's remaining batches; stops early when the time budget is spent, and writes
+    ``last.pt`` every ``checkpoint_every_s`` seconds."""
+    config, progress = run.config, run.progress
+    epoch = progress["epoch"]
+    run.train_stream.epoch, run.train_stream.skip_batches = epoch, progress["batch"]
+    run.model.train()
+    stats = EpochStats(started=time.perf_counter())
+    run.callbacks.on_epoch_start(epoch + 1, run.epochs, len(run.train_stream), progress["batch"])
+    for batch in loader(run.train_stream, config.workers) if run.trainable else []:
+        loss, loss_phy, n = train_step(run, batch)
+        stats.seen += n
+        stats.loss_sum += loss * n
+        stats.phy_sum += loss_phy * n
+        run.callbacks.on_step(stats.loss_sum / stats.seen, stats.seen / max(time.perf_counter() - stats.started, 1e-9))
+        if _agree(config.max_minutes and run.elapsed() > 60 * config.max_minutes, run.world):
+            break  # the time budget ends the run mid-epoch: validate what we have and stop
+        if run.lead and time.perf_counter() - run.last_save > config.checkpoint_every_s:
+            progress["elapsed_s"] = run.elapsed()
+            checkpoint.save(run.last_path, payload(run))
+            run.last_save = time.perf_counter()
+    return stats
+
+
+# ---------------------------------------------------------------------------------------------
+# validation, bookkeeping, checkpoints
+
+
+def validate(run: Run) -> dict:
+    """Validation metrics: end-effector RMSE and MAE in mm, joint-angle MSE in rad²."""
+    pred = evaluate.run_model(run.model, run.val_stream, run.device, run.spec.rate_hz)
+    err = evaluate.ee_error_mm(pred, run.fks)
+    mask = np.broadcast_to(pred.mask[:, None], pred.q_pred.shape)
+    return {
+        "val_ee_rmse_mm": float(np.sqrt((err**2).mean())),
+        "val_ee_mae_mm": float(err.mean()),
+        "val_angle_mse_rad2": float(np.mean(((pred.q_pred - pred.q_true) ** 2)[mask])),
     }
-    if lead:
-        (out / "summary.json").write_text(json.dumps(summary, indent=2))
-    if world > 1:
+
+
+def end_epoch(run: Run, stats: EpochStats, val: dict) -> tuple[dict, bool, bool]:
+    """The epoch's metrics record, whether it improved on the best, and whether the run stops
+    (early stopping on validation, or the time budget; rank 0 decides for every rank)."""
+    config, progress = run.config, run.progress
+    epoch_s = time.perf_counter() - stats.started
+    record = {
+        "epoch": progress["epoch"] + 1,
+        "step": progress["step"],
+        "train_loss": stats.loss_sum / max(stats.seen, 1),
+        "train_phy": stats.phy_sum / max(stats.seen, 1) if run.model.uses_physics_loss else None,
+        **val,
+        "lr": lr_at(max(progress["step"] - 1, 0), run.total_steps, config),
+        "samples_per_s": stats.seen / max(epoch_s, 1e-9),
+        "epoch_s": epoch_s,
+    }
+    improved = val["val_ee_rmse_mm"] < progress["best_val"]
+    if improved:
+        progress |= {"best_val": val["val_ee_rmse_mm"], "best_epoch": record["epoch"], "bad_epochs": 0}
+    else:
+        progress["bad_epochs"] += 1
+    progress["history"].append(record)
+    progress["epoch"], progress["batch"] = record["epoch"], 0
+    progress["elapsed_s"] = run.elapsed()
+    stop = progress["bad_epochs"] >= config.patience
+    over_budget = bool(config.max_minutes) and progress["elapsed_s"] > 60 * config.max_minutes
+    if stop or over_budget:
+        progress["stopped"] = "early stopping on validation" if stop else f"time budget of {config.max_minutes:g} min"
+    over_budget = _agree(over_budget, run.world)
+    return record, improved, stop or over_budget
+
+
+def payload(run: Run) -> dict:
+    """A self-describing checkpoint of the run as it stands."""
+    return {
+        "model": {"name": run.config.model, "args": run.args},
+        "state_dict": run.model.state_dict(),
+        "spec": asdict(run.spec),
+        "data": {
+            "files": [
+                {"path": s.path, "fingerprint": s.fingerprint, "joint_names": s.joint_names, "actuated": s.actuated, "config_mjcf": s.config_mjcf}
+                for s in run.layout.sources
+            ],
+            "normalizers": [asdict(n) for n in run.layout.normalizers],
+        },
+        "config": _config_json(run.config),
+        "progress": run.progress,
+        "optimizer": run.optimizer.state_dict() if run.optimizer is not None else None,
+        "rng": {"torch": torch.get_rng_state()},
+    }
+
+
+def save_checkpoints(run: Run, improved: bool) -> None:
+    """End of an epoch on rank 0: best.pt (when it improved), last.pt, metrics.jsonl."""
+    if run.lead:
+        if improved:  # best before last: a kill between the two redoes this epoch from the previous last.pt
+            checkpoint.save(run.best_path, payload(run))
+        checkpoint.save(run.last_path, payload(run))
+        _write_jsonl(run.out / "metrics.jsonl", run.progress["history"])
+    run.last_save = time.perf_counter()
+
+
+def finish(run: Run) -> TrainResult:
+    """summary.json on rank 0; every rank leaves the process group together."""
+    progress = run.progress
+    result = TrainResult(
+        run=run.out,
+        model=run.config.model,
+        parameters=count_parameters(run.model),
+        best_val_ee_rmse_mm=progress["best_val"],
+        best_epoch=progress["best_epoch"],
+        epochs=progress["epoch"],
+        minutes=progress["elapsed_s"] / 60,
+        stopped=progress.get("stopped"),
+    )
+    if run.lead:
+        (run.out / "summary.json").write_text(json.dumps(result.summary(), indent=2))
+    if run.world > 1:
         torch.distributed.barrier()
         torch.distributed.destroy_process_group()
-    return summary
+    return result
+
+
+# ---------------------------------------------------------------------------------------------
+# helpers
 
 
 def _distributed() -> tuple[int, int]:
@@ -370,6 +474,13 @@ def _agree(flag: bool, world: int) -> bool:
     value = torch.tensor([1.0 if flag else 0.0])
     torch.distributed.broadcast(value, 0)
     return bool(value.item())
+
+
+def _log_scalars(run: Run, record: dict) -> None:
+    if run.writer is not None:
+        for key, value in record.items():
+            if isinstance(value, int | float) and key != "epoch":
+                run.writer.add_scalar(key, value, record["epoch"])
 
 
 def _config_json(config: TrainConfig) -> dict:

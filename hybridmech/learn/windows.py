@@ -1,4 +1,4 @@
-"""Windowed training data from hybridmech datasets, read lazily through h5py.
+"""Windowed training data from hybridmech datasets, read lazily through the dataset layer.
 
 A *window* ends at decimated frame ``t`` of one episode: the model sees the past ``t_in`` frames of
 measured (angle, velocity, torque) per joint, frames ``t - t_in + 1 .. t``, and predicts the exact
@@ -10,7 +10,8 @@ episode, so they never cross a split.
 How reading works, and why it stays fast and bounded in memory:
 
 - ``Source`` holds only a path and the file's metadata; every process (DataLoader workers
-  included) opens its own h5py handle on first use (h5py handles must not cross a fork).
+  included) opens its own read handle on first use (``hybridmech.data.reader.bulk``: a handle
+  must not cross a fork).
 - ``WindowStream`` is an ``IterableDataset`` of whole batches. Each epoch has a *plan*: episodes
   are shuffled (seeded by ``(seed, epoch)``), taken ``group_episodes`` at a time, and the windows of
   each group are shuffled and cut into batches (a shuffle buffer of a few episodes, as in
@@ -28,15 +29,15 @@ mechanism; mixed-dof training pads J to the largest mechanism and carries a join
 from __future__ import annotations
 
 import json
-import os
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
-import h5py
 import numpy as np
 import torch
 
 from hybridmech.core.errors import UserError
+from hybridmech.data.reader import bulk
+from hybridmech.learn.kinematics import compile_mjcf
 
 MODALITIES = ("q", "qd", "tau")  # the paper's three input modes: angle, velocity, torque
 TRACKS = ("forecast", "commanded")
@@ -108,9 +109,7 @@ class Source:
         """(timestep, joint damping) of configuration ``config``: what the physics loss needs of the simulator."""
         key = (self.path, config)
         if key not in _DYNAMICS:
-            import mujoco
-
-            model = mujoco.MjModel.from_xml_string(self.config_mjcf[config])
+            model = compile_mjcf(self.config_mjcf[config])
             _DYNAMICS[key] = (float(model.opt.timestep), model.dof_damping.copy())
         return _DYNAMICS[key]
 
@@ -138,17 +137,7 @@ class Source:
         return np.flatnonzero(mask)
 
 
-_HANDLES: dict[str, tuple[int, h5py.File]] = {}
 _DYNAMICS: dict[tuple[str, int], tuple[float, np.ndarray]] = {}
-
-
-def _handle(path: str) -> h5py.File:
-    """This process's read handle of ``path`` (reopened after a fork)."""
-    pid = os.getpid()
-    cached = _HANDLES.get(path)
-    if cached is None or cached[0] != pid:
-        _HANDLES[path] = (pid, h5py.File(path, "r"))
-    return _HANDLES[path][1]
 
 
 # ---------------------------------------------------------------------------------------------
@@ -159,7 +148,7 @@ def read_episode(src: Source, row: int, spec: WindowSpec, fields: set[str]) -> d
     """Decimated arrays of one episode: ``q, qd, tau, q_exact`` (n, J) always; ``cmd`` (n, J) on the
     commanded track; with "physics": ``time`` (n,), ``acc`` (n, J) and ``M`` (n, J, J); with
     "kinematics": ``ee`` (n, 3) and ``anchors`` (n, J, 3)."""
-    f = _handle(src.path)["data"]
+    f = bulk(src.path)
     s, length = int(src.episode_start[row]), int(src.episode_length[row])
     step = src.decimation(spec.rate_hz)
     n = (length - 1) // step + 1

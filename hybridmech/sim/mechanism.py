@@ -103,10 +103,10 @@ class Mechanism:
 
 def _load_spec(dof: int | None, path: str | Path | None) -> tuple[mujoco.MjSpec, MechanismInfo, str]:
     if (dof is None) == (path is None):
-        raise UserError("give either --dof N or --model PATH.xml, not both")
+        raise UserError("give either `dof` N or `model` PATH.xml, not both")
     if dof is not None:
         if dof not in FAMILY:
-            raise UserError(f"--dof {dof} is not built in; choose one of {', '.join(map(str, DOFS))}, or --model PATH.xml")
+            raise UserError(f"`dof` {dof} is not built in; choose one of {', '.join(map(str, DOFS))}, or `model` PATH.xml")
         info = FAMILY[dof]
         return mujoco.MjSpec.from_file(str(data_dir("models_xml") / info.xml_name)), info, f"dof{dof}"
     path = Path(path)

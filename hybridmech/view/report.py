@@ -60,7 +60,7 @@ def build_report(src: Path, out: Path, *, data: Path | None = None, on_progress=
     images = [p for p in files if p.suffix.lower() in IMAGES and p.resolve() != out.resolve()]
     data = data if data is not None else _data_from_config(src)
     if not tables and not images and data is None:
-        raise UserError(f"{src}: nothing to report (no .json, .md or image files); run hybridmech train/eval/bench into it first, or give --data")
+        raise UserError(f"{src}: nothing to report (no .json, .md or image files); run hybridmech train/eval/bench into it first, or give `data`")
     report = Report(out, sources=[str(p.relative_to(src)) for p in tables + images])
     body = [
         f"<h1>{_e(src.resolve().name)}</h1>",
@@ -85,7 +85,7 @@ def build_report(src: Path, out: Path, *, data: Path | None = None, on_progress=
         os.replace(tmp, out)
     except OSError as exc:
         tmp.unlink(missing_ok=True)
-        raise UserError(f"{out}: cannot write ({exc.strerror or exc}); choose another --out") from None
+        raise UserError(f"{out}: cannot write ({exc.strerror or exc}); choose another `out`") from None
     report.bytes = out.stat().st_size
     return report
 
@@ -105,9 +105,9 @@ def _check_writable(out: Path) -> None:
     if out.is_dir():
         raise UserError(f"{out} is a folder; give a file name such as {out / 'report.html'}")
     if not parent.is_dir():
-        raise UserError(f"{out}: folder {parent} does not exist; create it or choose another --out")
+        raise UserError(f"{out}: folder {parent} does not exist; create it or choose another `out`")
     if not os.access(parent, os.W_OK) or (out.exists() and not os.access(out, os.W_OK)):
-        raise UserError(f"{out}: not writable; choose another --out")
+        raise UserError(f"{out}: not writable; choose another `out`")
 
 
 def _named_data(src: Path) -> list[str]:

@@ -57,9 +57,9 @@ def check_output(out: Path) -> Path:
         raise UserError(f"{out} is a folder; give a file name such as {out / 'episode.mp4'}")
     parent = out.parent if str(out.parent) else Path(".")
     if not parent.is_dir():
-        raise UserError(f"{out}: folder {parent} does not exist; create it or choose another --out")
+        raise UserError(f"{out}: folder {parent} does not exist; create it or choose another `out`")
     if not os.access(parent, os.W_OK) or (out.exists() and not os.access(out, os.W_OK)):
-        raise UserError(f"{out}: not writable; choose another --out")
+        raise UserError(f"{out}: not writable; choose another `out`")
     return out
 
 
@@ -94,9 +94,9 @@ def replay(
     """Render episode-table row ``row`` of dataset ``ds`` to ``out`` (.mp4 or .gif)."""
     rows = len(ds.episodes.index)
     if not 0 <= row < rows:
-        raise UserError(f"--episode {row} is out of range: {ds.path} has {rows} episodes (0…{rows - 1})")
+        raise UserError(f"`episode` {row} is out of range: {ds.path} has {rows} episodes (0…{rows - 1})")
     if fps <= 0 or (seconds is not None and seconds <= 0):
-        raise UserError("--fps and --seconds must be positive")
+        raise UserError("`fps` and `seconds` must be positive")
     out = check_output(out)
     width, height = _even(width), _even(height)  # H.264 in yuv420p needs even sizes
     config = int(ds.episodes.config[row])
@@ -244,7 +244,7 @@ class _Forecast:
 
 
 def _commanded(predictor) -> bool:
-    """Whether ``predictor`` also takes the future commands (a run trained with --track commanded)."""
+    """Whether ``predictor`` also takes the future commands (a run trained with `track` commanded)."""
     return getattr(getattr(predictor, "spec", None), "track", "forecast") == "commanded"
 
 
@@ -321,7 +321,7 @@ class _Gif:
             first.save(self.tmp, format="GIF", save_all=True, append_images=rest, duration=round(1000 / self.fps), loop=0)
         except OSError as exc:
             self.abort()
-            raise UserError(f"{self.out}: cannot write ({exc.strerror or exc}); choose another --out") from None
+            raise UserError(f"{self.out}: cannot write ({exc.strerror or exc}); choose another `out`") from None
         os.replace(self.tmp, self.out)
         return self.out
 

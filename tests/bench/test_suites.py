@@ -1,12 +1,19 @@
-"""Suite mechanics on tiny settings: the leakage guard, the result-file header, a small ablation."""
+"""Suite mechanics on tiny settings: the leakage guard, the result-file header, a small ablation,
+the strict settings files."""
 
+import dataclasses
 import json
+import subprocess
+import sys
+from pathlib import Path
 
 import pytest
 
 from hybridmech.bench import Result, write
 from hybridmech.bench.common import Budget, dataset, train_all
 from hybridmech.bench.disturbance import LeakageError, assert_unseen, perturbations
+from hybridmech.bench.settings import SETTINGS, AblationSettings, Data, GenSettings, LoaderSettings, load
+from hybridmech.core.errors import UserError
 
 from .conftest import TINY_BUDGET, TINY_DATA
 
@@ -32,7 +39,10 @@ def test_leakage_guard_passes_for_nominal_training():
 
 
 def test_disturbance_grid_has_every_grade():
-    tests, meta = perturbations(6, {"link_pct": [1, 2, 5], "range_pct": [10, 25, 50], "payload_pct": [10, 25, 50], "passive_joint": "elbow_p"}, None)
+    grid = dataclasses.replace(
+        load("disturbance", quick=True), link_pct=(1, 2, 5), range_pct=(10, 25, 50), payload_pct=(10, 25, 50), passive_joint="elbow_p"
+    )
+    tests, meta = perturbations(6, grid, None)
     families = [t["family"] for t in tests]
     assert families.count("link") == 6 and families.count("range") == 3 and families.count("payload") == 3 and families.count("combined") == 3
     assert meta["link"] == "coupler" and meta["moving_mass_kg"] > 1
@@ -54,19 +64,19 @@ def test_result_files_start_with_command_versions_and_machine(tmp_path, monkeypa
 def test_tiny_ablation_end_to_end(tmp_path):
     from hybridmech.bench import ablation
 
-    settings = {
-        "models": ["zero-velocity", "constant-velocity", "linear"],
-        "seeds": [0, 1],
-        "workers": 1,
-        "bootstrap": 200,
-        "data": TINY_DATA,
-        "budget": TINY_BUDGET,
-    }
+    settings = AblationSettings(
+        models=("zero-velocity", "constant-velocity", "linear"),
+        seeds=(0, 1),
+        workers=1,
+        bootstrap=200,
+        data=Data(**TINY_DATA),
+        budget=Budget(**TINY_BUDGET),
+    )
     result = ablation.run(settings, out=tmp_path, quick=True)
     write(result, tmp_path, quick=True)
     caption, rows = next(iter(result.tables.items()))
     assert "per frame" in caption and "k = 1..10" in caption and "bootstrap over the" in caption
-    assert [r["model"] for r in rows] == settings["models"]
+    assert [r["model"] for r in rows] == list(settings.models)
     assert all(r["paper RMSE / MAE [mm]"] == "—" for r in rows)
     models = result.data["models"]
     assert models["zero-velocity"]["rmse"] > models["constant-velocity"]["rmse"]  # the task is not trivial
@@ -78,28 +88,62 @@ def test_tiny_ablation_end_to_end(tmp_path):
 
 
 def test_all_runs_every_suite_and_every_suite_has_both_forms():
-    from hybridmech.bench import _suites, settings
+    from hybridmech.bench import _suites
 
-    assert list(_suites()) == ["gen", "loader", "ablation", "disturbance", "physics", "latency"]
+    assert list(_suites()) == ["gen", "loader", "ablation", "disturbance", "physics", "latency"] == list(SETTINGS)
     for name in _suites():
-        assert settings(name, quick=True) and settings(name, quick=False)
-    ablation = settings("ablation", quick=True)
-    assert len(ablation["seeds"]) >= 3 and len(settings("ablation", quick=False)["seeds"]) == 5
+        assert isinstance(load(name, quick=True), SETTINGS[name]) and isinstance(load(name, quick=False), SETTINGS[name])
+    ablation = load("ablation", quick=True)
+    assert len(ablation.seeds) >= 3 and len(load("ablation", quick=False).seeds) == 5
+    assert ablation.budget == Budget(epochs=2) and ablation.data == Data(episodes=100, duration_s=3.0, seed=11, dof=6)
+
+
+def _misspelt(tmp_path: Path, suite: str, old: str, new: str) -> Path:
+    shipped = Path(__file__).resolve().parents[2] / "benchmarks" / f"{suite}.toml"
+    text = shipped.read_text()
+    assert old in text
+    path = tmp_path / f"my-{suite}.toml"
+    path.write_text(text.replace(old, new, 1))
+    return path
+
+
+def test_a_misspelt_key_in_a_settings_file_is_refused_in_one_line(tmp_path):
+    path = _misspelt(tmp_path, "gen", "\nrepeats = 3", "\nrepeatz = 3")  # the first table of gen.toml is [full]
+    with pytest.raises(UserError, match=r"\[full\]: unknown key 'repeatz'; known keys are dofs, episodes, duration_s"):
+        load(str(path), quick=False)
+    assert load(str(path), quick=True) == load("gen", quick=True)  # [quick] is untouched
+    nested = _misspelt(tmp_path, "ablation", "warmup_steps = 10", "warmup_stepz = 10")
+    with pytest.raises(UserError, match=r"\[quick\] \[budget\]: unknown key 'warmup_stepz'; known keys are recipe, epochs"):
+        load(str(nested), quick=True)
+    wrong_type = _misspelt(tmp_path, "loader", "\nsteps = 20", '\nsteps = "20"')
+    with pytest.raises(UserError, match="steps must be a int"):
+        load(str(wrong_type), quick=False)
+    top = _misspelt(tmp_path, "latency", "description =", "descripton =")
+    with pytest.raises(UserError, match="unknown key 'descripton'; known keys are name, description, quick, full"):
+        load(str(top), quick=True)
+
+
+def test_the_cli_refuses_a_misspelt_settings_file_in_one_line_before_running(tmp_path):
+    path = _misspelt(tmp_path, "gen", "\nrepeats = 3", "\nrepeatz = 3")
+    out = tmp_path / "out"
+    proc = subprocess.run([sys.executable, "-m", "hybridmech", "bench", str(path), "--out", str(out)], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 2 and "Traceback" not in proc.stderr
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1 and "unknown key 'repeatz'" in lines[0] and str(path) in lines[0]
+    assert not out.exists()  # refused before anything ran
+
+
+def test_an_unknown_suite_is_refused_with_the_choices():
+    from hybridmech.bench import run
+
+    with pytest.raises(UserError, match="unknown benchmark suite 'genn'; choose one of: gen, loader"):
+        run("genn", quick=True, out=Path("unused"))
 
 
 def test_tiny_loader_suite_measures_both_paths_and_memory_per_size(tmp_path):
     from hybridmech.bench import loader
 
-    settings = {
-        "episodes": 6,
-        "duration_s": 1.5,
-        "sizes": [1, 2],
-        "models": ["linear"],
-        "steps": 4,
-        "rounds": 1,
-        "memory_model": "linear",
-        "memory_steps": 5,
-    }
+    settings = LoaderSettings(episodes=6, duration_s=1.5, sizes=(1, 2), models=("linear",), steps=4, rounds=1, memory_model="linear", memory_steps=5)
     result = loader.run(settings, out=tmp_path, quick=True)
     r = result.data["overhead"]["linear"]
     assert r["step_s_loader"] > 0 and r["step_s_in_memory"] > 0 and r["ratio"] == r["step_s_loader"] / r["step_s_in_memory"]
@@ -112,7 +156,7 @@ def test_tiny_loader_suite_measures_both_paths_and_memory_per_size(tmp_path):
 def test_tiny_gen_suite_reports_both_baselines_from_the_runs_it_keeps(tmp_path):
     from hybridmech.bench import gen
 
-    settings = {"dofs": [6], "episodes": 4, "duration_s": 2.0, "chunk_episodes": 2, "repeats": 1, "bare_s": 0.05, "default_run": False}
+    settings = GenSettings(dofs=(6,), episodes=4, duration_s=2.0, chunk_episodes=2, repeats=1, bare_s=0.05, default_run=False)
     result = gen.run(settings, out=tmp_path, quick=True)
     r = result.data["dof6"]
     assert r["sim_steps"] == 4 * 2000 and r["gen_runs_steps_per_s"] == [r["gen_steps_per_s"]]

@@ -17,7 +17,7 @@ import h5py
 import numpy as np
 import pytest
 
-from tests.faults.conftest import assert_clean_failure, cli, contents, gen_args, run, snapshot, write_scenario
+from tests.helpers.faults import assert_clean_failure, cli, contents, gen_args, run, snapshot, write_scenario
 
 READERS = {
     "info": lambda f: ["info", f],

@@ -15,7 +15,7 @@ import h5py
 import pytest
 
 from hybridmech.data import open_dataset
-from tests.faults.conftest import assert_clean_failure, assert_no_nonfinite, gen_args, run, snapshot, write_scenario
+from tests.helpers.faults import assert_clean_failure, assert_no_nonfinite, gen_args, run, snapshot, write_scenario
 
 UNSTABLE = {
     # PD at 20 Hz with no damping behind 3 cycles of latency: most episodes blow up

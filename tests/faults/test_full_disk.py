@@ -18,7 +18,7 @@ from pathlib import Path
 import pytest
 
 from hybridmech.data import open_dataset
-from tests.faults.conftest import assert_clean_failure, assert_same_file, gen_args, journal_entries, reap_group, run, start, write_scenario
+from tests.helpers.faults import assert_clean_failure, assert_same_file, gen_args, journal_entries, reap_group, run, start, write_scenario
 
 
 @pytest.fixture

@@ -10,6 +10,7 @@ examples get past the first check.
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import math
 import os
 import signal
@@ -23,7 +24,7 @@ from hybridmech.core.errors import UserError
 from hybridmech.gen import generate
 from hybridmech.sim import perturb, scenario
 from hybridmech.sim.mechanism import build
-from tests.faults.conftest import SCENARIOS, cli, toml_text
+from tests.helpers.faults import SCENARIOS, cli, toml_text
 
 # CI: a fixed, modest set of examples. A longer campaign: HYBRIDMECH_FUZZ=500 (random, examples per test).
 CAMPAIGN = int(os.environ.get("HYBRIDMECH_FUZZ", "0"))
@@ -150,7 +151,11 @@ def test_perturbation_files(table):
 
 # --- scenario files: right keys with good, extreme and wrong values, plus unknown keys -------
 
-SECTIONS = {name: [f.name for f in cls.__dataclass_fields__.values()] for name, cls in scenario._SECTIONS.items()}
+SECTIONS = {
+    f.name: list(type(getattr(scenario.Scenario(), f.name)).__dataclass_fields__)
+    for f in dataclasses.fields(scenario.Scenario)
+    if dataclasses.is_dataclass(getattr(scenario.Scenario(), f.name))
+}
 TOP = [f for f in scenario.Scenario.__dataclass_fields__ if f not in SECTIONS]
 GOOD = {
     "episodes": st.integers(1, 3),

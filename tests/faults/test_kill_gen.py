@@ -23,7 +23,7 @@ from contextlib import chdir
 
 import pytest
 
-from tests.faults.conftest import (
+from tests.helpers.faults import (
     assert_clean_failure,
     assert_same_file,
     cli,

@@ -20,7 +20,7 @@ import h5py
 import numpy as np
 import pytest
 
-from tests.faults.conftest import assert_clean_failure, reap_group, run, snapshot, start, write_scenario
+from tests.helpers.faults import assert_clean_failure, reap_group, run, snapshot, start, write_scenario
 
 torch = pytest.importorskip("torch")
 

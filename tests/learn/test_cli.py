@@ -15,7 +15,7 @@ import torch
 
 import hybridmech
 from hybridmech.data import open_dataset
-from tests.conftest import assert_one_line_error, run_cli
+from tests.helpers.cli import assert_one_line_error, run_cli
 
 
 @pytest.fixture(scope="module")
@@ -114,6 +114,20 @@ def test_resume_after_kill_gives_the_same_result(data6, tiny_recipe, tmp_path):
     assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
     history = lambda run: [(h["epoch"], h["val_ee_rmse_mm"]) for h in map(json.loads, (run / "metrics.jsonl").read_text().splitlines())]  # noqa: E731
     assert history(tmp_path / "whole") == history(killed)
+
+
+def test_misspelt_model_argument_is_refused_in_one_line(data6, tiny_recipe, tmp_path):
+    recipe = tmp_path / "bad.toml"
+    recipe.write_text(tiny_recipe.read_text().replace("[models.transformer]\n", "[models.transformer]\nlayerz = 1\n"))
+    proc = run_cli("train", data6, "--model", "transformer", "--recipe", recipe, "--out", tmp_path / "r")
+    assert_one_line_error(proc, "layerz", "[models.transformer]", "layers, heads")
+    assert not (tmp_path / "r").exists()
+
+
+def test_wrong_type_in_a_recipe_is_refused_in_one_line(data6, tiny_recipe, tmp_path):
+    recipe = tmp_path / "bad.toml"
+    recipe.write_text(tiny_recipe.read_text().replace("epochs = 2", 'epochs = "two"'))
+    assert_one_line_error(run_cli("train", data6, "--model", "lstm", "--recipe", recipe, "--out", tmp_path / "r"), "epochs", "[train]")
 
 
 def test_unknown_model_lists_the_valid_ones(data6):

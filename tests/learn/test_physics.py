@@ -4,8 +4,9 @@ and it needs the Coriolis/gravity and closed-loop constraint terms to get there.
 import numpy as np
 import torch
 
+from hybridmech.data.reader import bulk
 from hybridmech.learn import physics
-from hybridmech.learn.windows import WindowSpec, WindowStream, _handle, build_layout
+from hybridmech.learn.windows import WindowSpec, WindowStream, build_layout
 
 
 def _batch(path, dof_fields=("physics",)):
@@ -33,7 +34,7 @@ def test_residual_needs_the_constraint_and_bias_forces(data6):
     really contains the closed-loop constraint forces and the Coriolis/centrifugal/gravity terms."""
     batch, layout = _batch(data6)
     src = layout.sources[0]
-    f = _handle(src.path)["data"]
+    f = bulk(src.path)
     n = int(src.episode_length[0])
     raw = {k: f[k][:n] for k in ("time", "M", "tau_exact", "qfrc_passive", "qfrc_constraint", "qfrc_bias")}
     timestep, damping = src.dynamics(int(src.episode_config[0]))

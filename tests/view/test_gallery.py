@@ -9,7 +9,7 @@ from PIL import Image
 from hybridmech.sim.family import DOFS
 from hybridmech.sim.mechanism import build
 from hybridmech.view.render import picture
-from tests.conftest import ROOT
+from tests.helpers.cli import ROOT
 
 IMG = ROOT / "docs" / "img"
 

@@ -11,8 +11,8 @@ from PIL import Image
 
 from hybridmech.data import open_dataset
 from hybridmech.view.video import replay
-from tests.conftest import ROOT, assert_one_line_error, run_cli
-from tests.view.conftest import ConstantVelocity
+from tests.helpers.cli import ROOT, assert_one_line_error, run_cli
+from tests.helpers.predictors import ConstantVelocity
 
 
 def gif_frames(path):

@@ -10,10 +10,14 @@ strongest trivial baseline (benchmark pitfall 11). Models with ``uses_physics_lo
 
 from __future__ import annotations
 
+import dataclasses
+import functools
+import inspect
+
 from hybridmech.core.errors import UserError
 from hybridmech.learn.models.baselines import ConstantVelocity, Linear, ZeroVelocity
 from hybridmech.learn.models.sequence import LSTMForecaster, MambaForecaster, TransformerForecaster
-from hybridmech.learn.models.spatiotemporal import SpatioTemporal
+from hybridmech.learn.models.spatiotemporal import SpatioTemporal, SpatioTemporalGraph, SpatioTemporalPhysics
 
 MODELS = {
     "zero-velocity": ZeroVelocity,
@@ -22,10 +26,14 @@ MODELS = {
     "lstm": LSTMForecaster,
     "mamba": MambaForecaster,
     "transformer": TransformerForecaster,
-    "st": lambda **args: SpatioTemporal(graph=False, physics=False, **args),
-    "st-dgcn": lambda **args: SpatioTemporal(graph=True, physics=False, **args),
-    "full": lambda **args: SpatioTemporal(graph=True, physics=True, **args),
+    "st": SpatioTemporal,
+    "st-dgcn": SpatioTemporalGraph,
+    "full": SpatioTemporalPhysics,
 }
+
+# what the data decides (``train.model_arguments``), offered to every model: each constructor
+# takes the ones it needs; a recipe sets only the others
+DATA_ARGUMENTS = ("joints", "t_in", "horizon", "rate_hz", "commanded", "mjcf")
 
 
 def check_name(name: str) -> str:
@@ -34,13 +42,39 @@ def check_name(name: str) -> str:
     return name
 
 
+def _parameters(name: str) -> dict[str, inspect.Parameter]:
+    return dict(inspect.signature(MODELS[check_name(name)], eval_str=True).parameters)
+
+
+def recipe_arguments(name: str) -> list[str]:
+    """The arguments of model ``name`` that a recipe's [models.NAME] table may set."""
+    return [p for p in _parameters(name) if p not in DATA_ARGUMENTS]
+
+
+@functools.cache
+def arguments_table(name: str) -> type:
+    """A dataclass of the recipe arguments of ``name`` (types and defaults from its constructor),
+    for the strict TOML loader."""
+    params = _parameters(name)
+    return dataclasses.make_dataclass(
+        "ModelArguments",
+        [(p, params[p].annotation, dataclasses.field(default=params[p].default)) for p in recipe_arguments(name)],
+        kw_only=True,
+        frozen=True,
+    )
+
+
 def build_model(name: str, **args):
-    """The model ``name`` built from its arguments (the ones a checkpoint stores)."""
-    check_name(name)
-    try:
-        return MODELS[name](**args)
-    except TypeError as exc:
-        raise UserError(f"model {name}: bad arguments ({exc}); check the recipe's [models.{name}] table") from None
+    """The model ``name`` built from its arguments (the ones a checkpoint stores): data-derived
+    arguments it does not take are left out; any other argument it does not take is refused."""
+    params = _parameters(name)
+    unknown = sorted(set(args) - set(params) - set(DATA_ARGUMENTS))
+    if unknown:
+        raise UserError(f"model {name}: unknown argument {unknown[0]!r}; valid ones are {', '.join(recipe_arguments(name)) or 'none'}")
+    missing = [p for p, v in params.items() if v.default is inspect.Parameter.empty and p not in args]
+    if missing:
+        raise UserError(f"model {name}: argument {missing[0]!r} is missing")
+    return MODELS[name](**{k: v for k, v in args.items() if k in params})
 
 
 def count_parameters(model) -> int:

@@ -11,7 +11,7 @@ class ZeroVelocity(nn.Module):
 
     uses_physics_loss = False
 
-    def __init__(self, *, joints: int, t_in: int, horizon: int, rate_hz: float, commanded: bool = False, **_):
+    def __init__(self, *, horizon: int):
         super().__init__()
         self.horizon = horizon
 
@@ -47,7 +47,7 @@ class ConstantVelocity(nn.Module):
 
     uses_physics_loss = False
 
-    def __init__(self, *, joints: int, t_in: int, horizon: int, rate_hz: float, commanded: bool = False, **_):
+    def __init__(self, *, horizon: int, rate_hz: float):
         super().__init__()
         self.register_buffer("steps", horizon_steps(horizon, rate_hz), persistent=False)
 
@@ -61,7 +61,7 @@ class Linear(nn.Module):
 
     uses_physics_loss = False
 
-    def __init__(self, *, joints: int, t_in: int, horizon: int, rate_hz: float, commanded: bool = False, **_):
+    def __init__(self, *, joints: int, t_in: int, horizon: int, rate_hz: float, commanded: bool = False):
         super().__init__()
         features = 3 * t_in + (horizon if commanded else 0)
         self.commanded = commanded

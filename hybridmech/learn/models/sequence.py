@@ -43,14 +43,12 @@ class LSTMForecaster(nn.Module):
         self,
         *,
         joints: int,
-        t_in: int,
         horizon: int,
         rate_hz: float,
         commanded: bool = False,
         d: int = 64,
         layers: int = 2,
         dropout: float = 0.0,
-        **_,
     ):
         super().__init__()
         self.lstm = nn.LSTM(3 * joints, d, num_layers=layers, batch_first=True, dropout=dropout if layers > 1 else 0.0)
@@ -84,7 +82,6 @@ class TransformerForecaster(nn.Module):
         heads: int = 4,
         ffn: int = 4,
         dropout: float = 0.0,
-        **_,
     ):
         super().__init__()
         self.embed = nn.Linear(3 * joints, d)
@@ -155,7 +152,6 @@ class MambaForecaster(nn.Module):
         layers: int = 2,
         state: int = 16,
         expand: int = 2,
-        **_,
     ):
         super().__init__()
         self.embed = nn.Linear(3 * joints, d)

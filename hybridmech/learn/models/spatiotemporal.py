@@ -15,7 +15,6 @@ self-loops and symmetric normalization D̃^{-½}(Ã + I)D̃^{-½} (eq. 5). ℓ a
 
 from __future__ import annotations
 
-import mujoco
 import torch
 import torch.nn.functional as F
 from torch import nn
@@ -80,8 +79,12 @@ class DynamicGraph(nn.Module):
 
 
 class SpatioTemporal(nn.Module):
-    """``st`` / ``st-dgcn`` / ``full``: the same network; ``graph`` adds the DGCN, ``physics``
-    marks the model for training with the physics loss."""
+    """``st``; its subclasses ``st-dgcn`` (``with_graph`` adds the DGCN, which needs the
+    mechanism's ``mjcf``) and ``full`` (``uses_physics_loss`` marks it for training with the
+    physics loss) are the same network."""
+
+    with_graph = False
+    uses_physics_loss = False
 
     def __init__(
         self,
@@ -90,8 +93,6 @@ class SpatioTemporal(nn.Module):
         t_in: int,
         horizon: int,
         rate_hz: float,
-        graph: bool,
-        physics: bool,
         commanded: bool = False,
         d: int = 32,
         layers: int = 2,
@@ -100,10 +101,9 @@ class SpatioTemporal(nn.Module):
         graph_layers: int = 2,
         dropout: float = 0.0,
         mjcf: list[str] | None = None,
-        **_,
     ):
         super().__init__()
-        self.uses_physics_loss = physics
+        graph = self.with_graph
         self.commanded, self.horizon = commanded, horizon
         self.embed = nn.Linear(3, d)  # shared over joints and modes (eq. 1 already harmonized the scales)
         self.joint_embedding = nn.Parameter(torch.randn(joints, d) * 0.02)
@@ -114,7 +114,7 @@ class SpatioTemporal(nn.Module):
             if not mjcf:
                 raise TypeError("st-dgcn and full need the mechanism's MJCF (mjcf=[...]) for the joint geometry")
             # one forward kinematics per training file (mechanism); its buffers are rebuilt from mjcf
-            self.kinematics = nn.ModuleList(ForwardKinematics(mujoco.MjModel.from_xml_string(x), torch.float32) for x in mjcf)
+            self.kinematics = nn.ModuleList(ForwardKinematics.from_mjcf(x, torch.float32) for x in mjcf)
             for fk in self.kinematics:
                 for name, buf in list(fk.named_buffers()):
                     fk.register_buffer(name, buf, persistent=False)  # derived from mjcf, not learned
@@ -146,3 +146,15 @@ class SpatioTemporal(nn.Module):
         if self.commanded:
             z = torch.cat([z, batch["cmd"].transpose(1, 2)], -1)
         return learned_output(batch, self.head(z).transpose(1, 2), self.steps)  # (B, H, J)
+
+
+class SpatioTemporalGraph(SpatioTemporal):
+    """``st-dgcn``: ``st`` plus the dynamic graph convolution over the joints (eq. 5–6)."""
+
+    with_graph = True
+
+
+class SpatioTemporalPhysics(SpatioTemporalGraph):
+    """``full``: ``st-dgcn`` trained with the Lagrangian physics loss (eq. 7–15)."""
+
+    uses_physics_loss = True

@@ -1,7 +1,8 @@
 // The 1 kHz fieldbus cycle of simulate.py, compiled: the same operations in the same order, so
-// it logs the very bits of the numpy loop (tests/test_fieldbus.py holds it to that). Built by
+// it logs the very bits of the numpy loop (tests/sim/test_fieldbus.py holds it to that). Built by
 // fieldbus.py against the MuJoCo that is installed, with -ffp-contract=off (no fused
-// multiply-adds: numpy rounds every product).
+// multiply-adds: numpy rounds every product). The structs the binding fills (Chunk, Post, Sink,
+// ...) are in fieldbus.h; hm_layout() at the end tells the binding how they were laid out.
 //
 // Arrays are C-contiguous doubles unless noted. n episodes, na actuated joints, K cycles,
 // B frames per log block; inputs are (n, K, ...), logs (n, B, ...): episode-major.
@@ -9,6 +10,7 @@
 #include <errno.h>
 #include <math.h>
 #include <setjmp.h>
+#include <stddef.h>
 #include <stdint.h>
 #include <stdio.h>
 #include <string.h>
@@ -16,46 +18,7 @@
 
 #include <mujoco/mujoco.h>
 
-#define ERROR_SIZE 200
-
-typedef struct {
-  int n, na, nv, nM, nsite, nbody, njnt, ee;  // sizes; ee: the end-effector site
-  int window, latency, substeps;              // drive velocity window, bus latency (cycles)
-  int block, cycles;                          // B, K
-  double max_speed;                           // a faster joint has diverged
-  int nstate;                                 // size of a state row (mjSTATE_INTEGRATION)
-  mjModel** models;                           // (n) each episode's model (its own timestep)
-  mjData** datas;                             // (n) the mjData each runs on: one per model
-  double* states;                             // (n, nstate) each episode's state between runs
-  const int* act;                             // (na) actuated dofs
-  const int* actuator;                        // (na) the actuator driving each
-  const double* res;                          // (na) encoder grid; 0: exact readings
-  const double* inv_res;                      // (na) 1 / res (1 where res is 0)
-  const double *kp, *kd, *limit, *inv_gear;   // (n, na)
-  const double* substep;                      // (n, K) physics step of each cycle
-  const double *ref, *dref;                   // (n, K, na)
-  const unsigned char* drop;                  // (n, K) frame dropped
-  double *q_ring, *t_ring, *cmd_ring;         // (W+1, n, na), (W+1, n), (L+1, n, na)
-  double* applied;                            // (n, na) what each drive holds
-  int* cycle;                                 // (n) the cycle each episode last began
-  int check_cycles;                           // the state is checked after every this many cycles
-  // the feed-forward: 0 none, 1 gravity (bias), 2 inverse dynamics; refreshed every period cycles
-  int feedforward, period;
-  int npassive, nend;                         // passive dofs; loop-closure ends (two per loop)
-  const int* passive_dofs;                    // (npassive)
-  const int *end_site, *end_body;             // (nend) the site of each end, or -1 and its body
-  const double* end_anchor;                   // (nend, 3) the point in the body's frame
-  const double* end_sign;                     // (nend, njnt) +1 / -1 on the joints above each end
-  const unsigned char* is_hinge;              // (njnt) else slide
-  const int* m_index;                         // (nv, nv) entry of MuJoCo's sparse M row; -1: zero
-  const double* ddref;                        // (n, K, na)
-  double *ff_bias, *reduced;                  // (n, na) N^T (c - passive), (n, na, na) N^T M N
-  // logs, (n, B, ...)
-  double *time, *q, *qd, *cmd, *applied_log, *qacc, *bias, *passive, *constraint, *actuation;
-  double *M, *site_xpos, *xanchor, *ee_xmat;
-  // the latest sample of the fields the feed-forward reads, (n, ...)
-  double *s_site_xpos, *s_xpos, *s_xmat, *s_xaxis, *s_xanchor, *s_bias, *s_passive, *s_M;
-} Chunk;
+#include "fieldbus.h"  // Chunk, Post, Sink, ...: the structs the binding mirrors
 
 static void copy(double* dst, const double* src, int count) {
   memcpy(dst, src, sizeof(double) * count);
@@ -340,36 +303,6 @@ void hm_run(const Chunk* c, int k0, int k1, int b0, const unsigned char* alive, 
 // A block's schema channels from its logs, their checks and running statistics: simulate.py's
 // _BlockPost for one episode (hm_episode), the channels bit for bit (same operations, same order).
 
-typedef struct {
-  const double* src;               // (n, B, width): a log or a computed channel
-  int width;                       // values per frame
-  double *mean, *m2, *min, *max;   // (n, width) over the frames so far
-} Stat;
-
-typedef struct {
-  int n, block, cycles, nv, na, nM, nloop, ee, nsite, window;
-  const int* act;                  // (na) dofs with a torque sensor
-  const double *res, *inv_res;     // (nv) encoder grid of every joint (0: exact), its inverse (1 where 0)
-  double torque_res, inv_torque_res;
-  const int* m_index;              // (nv, nv) entry of MuJoCo's sparse M row; -1: structural zero
-  const int* loop_sites;           // (nloop, 2) the two sites each loop closure joins
-  const double* noise;             // (n, K, na) torque-sensor noise
-  const double* dt;                // (n, K) duration of each cycle
-  const unsigned char* drop;       // (n, K)
-  double max_gap;                  // a larger loop gap fails the episode
-  // logs of the block, (n, B, ...)
-  const double *time, *q_exact, *tau_exact, *M_sparse, *site_xpos, *ee_xmat;
-  // channels computed here, (n, B, ...)
-  double *q, *qd, *tau, *M, *ee_pos, *ee_quat, *loop_gap, *dt_out;
-  unsigned char* dropped;
-  double *carry_q, *carry_t;       // (n, W, nv), (n, W): the last W frames of q and time, right-aligned
-  int ncheck;                      // float channels checked for non-finite values, in schema order
-  const double* const* check;      // (ncheck) each (n, B, check_width[c])
-  const int* check_width;
-  int nstat;
-  const Stat* stats;
-} Post;
-
 static double quantized(double x, double res, double inv_res) {
   return res > 0 ? rint(x * inv_res) * res : x;
 }
@@ -538,22 +471,6 @@ static int post_checks(const Post* p, int i, int b, double* gap, double* when) {
 typedef unsigned long (*ZlibCrc32)(unsigned long crc, const unsigned char* buf, unsigned int len);
 typedef unsigned int (*DeflateCrc32)(unsigned int crc, const void* buf, size_t len);
 
-typedef struct {
-  const unsigned char* base;       // frame 0 of row 0
-  long long episode_stride;        // bytes from one row to the next
-  long long frame_bytes;           // bytes of one frame
-  long long offset;                // file offset of the channel's first frame (or its address, fd -1)
-} Column;
-
-typedef struct {
-  int fd;                          // the file; -1: each column's offset is an address in memory
-  void* crc32;                     // a ZlibCrc32 (crc32_kind 0) or a DeflateCrc32 (1)
-  int crc32_kind;
-  int ncol;
-  const Column* cols;
-  long long frames_per_episode;
-} Sink;
-
 // Frames [start, start + b) of the columns' row r into file row slot: each column's bytes are
 // CRC-32'd onto its entry of crcs (ncol), then written. Returns 0, or the errno of a failed write.
 static int write_row(const Sink* s, int r, long long slot, long long start, long long b, unsigned int* crcs) {
@@ -596,15 +513,6 @@ int hm_write(const Sink* s, int nrows, const long long* pos, const long long* sl
 // A whole episode, block by block: the cycles, then the block's channels, statistics and
 // checks, then its CRC-32 and write, while the block is still in cache.
 
-typedef struct {
-  int status;                      // 0 done, 1 diverged, 2 MuJoCo error, 3 failed a check, 4 a write failed
-  int cycle;                       // the last cycle it ran
-  int verdict;                     // status 3: as post_checks
-  int errnum;                      // status 4
-  double gap, when;                // status 3, verdict -1
-  char error[ERROR_SIZE];          // status 2
-} Outcome;
-
 void hm_episode(const Chunk* c, const Post* p, const Sink* s, int i, long long slot, unsigned int* crcs, Outcome* out) {
   void (*previous)(const char*) = mju_user_error;
   mju_user_error = catch_error;
@@ -637,4 +545,41 @@ void hm_episode(const Chunk* c, const Post* p, const Sink* s, int i, long long s
   }
   out->cycle = c->cycle[i];
   mju_user_error = previous;
+}
+
+// ---------------------------------------------------------------------------------------------
+// The layout of the shared structs as this build compiled them, from the same field lists that
+// declare them (fieldbus.h): the binding checks its ctypes mirrors against it at load.
+
+#define HM_STRINGIFY(x) #x
+#define HM_NAME(x) HM_STRINGIFY(x)
+// each row names HM_STRUCT, defined to each struct in turn below
+#define HM_OWN_ROW {HM_NAME(HM_STRUCT), NULL, 0, sizeof(HM_STRUCT)},
+#define HM_ROW(type, name) {HM_NAME(HM_STRUCT), #name, offsetof(HM_STRUCT, name), sizeof(((HM_STRUCT*)0)->name)},
+#define HM_ARRAY_ROW(type, name, count) HM_ROW(type, name)
+
+static const HmLayout layout[] = {
+#define HM_STRUCT Chunk
+    HM_OWN_ROW HM_CHUNK_FIELDS(HM_ROW, HM_ARRAY_ROW)
+#undef HM_STRUCT
+#define HM_STRUCT Stat
+    HM_OWN_ROW HM_STAT_FIELDS(HM_ROW, HM_ARRAY_ROW)
+#undef HM_STRUCT
+#define HM_STRUCT Post
+    HM_OWN_ROW HM_POST_FIELDS(HM_ROW, HM_ARRAY_ROW)
+#undef HM_STRUCT
+#define HM_STRUCT Column
+    HM_OWN_ROW HM_COLUMN_FIELDS(HM_ROW, HM_ARRAY_ROW)
+#undef HM_STRUCT
+#define HM_STRUCT Sink
+    HM_OWN_ROW HM_SINK_FIELDS(HM_ROW, HM_ARRAY_ROW)
+#undef HM_STRUCT
+#define HM_STRUCT Outcome
+    HM_OWN_ROW HM_OUTCOME_FIELDS(HM_ROW, HM_ARRAY_ROW)
+#undef HM_STRUCT
+};
+
+const HmLayout* hm_layout(int* count) {
+  *count = (int)(sizeof(layout) / sizeof(layout[0]));
+  return layout;
 }

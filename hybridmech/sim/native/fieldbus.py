@@ -5,13 +5,17 @@ With it an episode runs whole in one call (``CompiledCycles.episode``), block by
 logging — then the block's schema channels, checks and running statistics (``CompiledPost``),
 then each channel's CRC-32 and ``pwrite`` (``sink``) while the block is still in cache. The
 numpy loop on ``mujoco.batch`` and numpy's post-processing (``numpy_loop.py``, ``post.py``) are its reference:
-the same channels bit for bit, the statistics to rounding (``tests/test_fieldbus.py``).
+the same channels bit for bit, the statistics to rounding (``tests/sim/test_fieldbus.py``).
 
 It is compiled once per MuJoCo version and source with the system's C compiler (``cc``, or
 ``$CC``) into ``$XDG_CACHE_HOME/hybridmech`` (``~/.cache/hybridmech``) and linked against the
 ``libmujoco`` that the ``mujoco`` package ships, so its struct layouts are always the running
 MuJoCo's. Without a compiler the generator keeps the numpy loop (~40 % slower end to end);
 ``HYBRIDMECH_LOOP=numpy`` asks for it.
+
+The structs it shares with this binding live in ``fieldbus.h``; the ctypes mirrors below are
+checked against the layout the build exports (``hm_layout()``) when it loads, and a library
+whose structs differ is refused in one line that names the field (``layout_mismatch``).
 """
 
 from __future__ import annotations
@@ -34,15 +38,17 @@ import numpy as np
 from hybridmech.sim.inputs import ChunkInput
 
 SOURCE = Path(__file__).with_name("fieldbus.c")
+HEADER = SOURCE.with_name("fieldbus.h")  # the structs mirrored below; fieldbus.c includes it
+BINDING = "hybridmech/sim/native/fieldbus.py"  # where a refusal sends the reader
 # -O3 vectorizes the statistics across columns; with no fast-math and no contraction the bits are -O2's
 FLAGS = ["-O3", "-fPIC", "-shared", "-ffp-contract=off", "-fno-fast-math"]
-ERROR_SIZE = 200  # as in fieldbus.c
+ERROR_SIZE = 200  # as in fieldbus.h
 
 _p = ctypes.c_void_p
 
 
 class Chunk(ctypes.Structure):
-    """fieldbus.c's Chunk, field for field."""
+    """fieldbus.h's Chunk, field for field (checked at load: ``layout_mismatch``)."""
 
     _fields_ = [
         *((name, ctypes.c_int) for name in ("n", "na", "nv", "nM", "nsite", "nbody", "njnt", "ee", "window", "latency", "substeps", "block", "cycles")),
@@ -78,7 +84,7 @@ class Stat(ctypes.Structure):
 
 
 class Post(ctypes.Structure):
-    """fieldbus.c's Post, field for field."""
+    """fieldbus.h's Post, field for field."""
 
     _fields_ = [
         *((name, ctypes.c_int) for name in ("n", "block", "cycles", "nv", "na", "nM", "nloop", "ee", "nsite", "window")),
@@ -191,7 +197,8 @@ def _cache_dir() -> Path:
 
 def library() -> ctypes.CDLL | None:
     """The compiled loop, built if this MuJoCo and source have not been built before; None when it
-    cannot be (no compiler, or ``HYBRIDMECH_LOOP=numpy``): see ``unavailable()``."""
+    cannot be (no compiler, ``HYBRIDMECH_LOOP=numpy``, or its structs are not the mirrors here):
+    see ``unavailable()``."""
     return _load()[0]
 
 
@@ -201,41 +208,21 @@ def unavailable() -> str:
 
 
 @functools.cache
-def _load() -> tuple[ctypes.CDLL | None, str]:
+def _load(extra_flags: tuple[str, ...] = ()) -> tuple[ctypes.CDLL | None, str]:
+    """The compiled loop and "", or None and why not. ``extra_flags``: more compiler flags, for a
+    test build (they are part of the cache key, so the variant is a library of its own)."""
     if os.environ.get("HYBRIDMECH_LOOP", "").lower() == "numpy":
         return None, "HYBRIDMECH_LOOP=numpy"
     try:
-        lib = _mujoco_library()
-        compiler = shlex.split(os.environ.get("CC") or "cc")
-        key = hashlib.sha256(SOURCE.read_bytes() + f"{mujoco.__version__} {lib} {compiler} {FLAGS}".encode()).hexdigest()[:16]
-        built = _cache_dir() / f"fieldbus-{key}.so"
-        if not built.exists():
-            built.parent.mkdir(parents=True, exist_ok=True)
-            include = Path(mujoco.__file__).parent / "include"
-            with tempfile.TemporaryDirectory(dir=built.parent) as tmp:  # then renamed: concurrent builds never see half a file
-                partial = Path(tmp) / built.name
-                command = [
-                    *compiler,
-                    *FLAGS,
-                    f"-I{include}",
-                    str(SOURCE),
-                    "-o",
-                    str(partial),
-                    f"-L{lib.parent}",
-                    f"-l:{lib.name}",
-                    f"-Wl,-rpath,{lib.parent}",
-                    "-lm",
-                ]
-                try:
-                    done = subprocess.run(command, capture_output=True, text=True)
-                except FileNotFoundError:
-                    return None, f"no C compiler: {compiler[0]} not found"
-                if done.returncode:
-                    return None, f"{compiler[0]} failed: {(done.stderr.strip().splitlines() or ['?'])[0]}"
-                os.replace(partial, built)
+        built, why = _build([*FLAGS, *extra_flags])
+        if built is None:
+            return None, why
         cdll = ctypes.CDLL(str(built))
     except (OSError, subprocess.SubprocessError) as exc:  # no compiler, no cache folder, no libmujoco
         return None, str(exc)
+    mismatch = layout_mismatch(cdll)
+    if mismatch:  # its structs are not the mirrors': calling in would read and write the wrong bytes
+        return None, mismatch
     cdll.hm_run.restype = None
     cdll.hm_run.argtypes = [ctypes.POINTER(Chunk), ctypes.c_int, ctypes.c_int, ctypes.c_int, _p, _p, _p]
     cdll.hm_write.restype = ctypes.c_int
@@ -246,6 +233,98 @@ def _load() -> tuple[ctypes.CDLL | None, str]:
     cdll.hm_any_nonfinite.restype = ctypes.c_int
     cdll.hm_any_nonfinite.argtypes = [_p, ctypes.c_size_t]
     return cdll, ""
+
+
+def _build(flags: list[str]) -> tuple[Path | None, str]:
+    """fieldbus.c compiled with ``flags``, from the cache where this MuJoCo, compiler, flags,
+    source and header have been built before; None and why where it cannot be."""
+    lib = _mujoco_library()
+    compiler = shlex.split(os.environ.get("CC") or "cc")
+    sources = b"".join(hashlib.sha256(path.read_bytes()).digest() for path in (SOURCE, HEADER))
+    key = hashlib.sha256(sources + f"{mujoco.__version__} {lib} {compiler} {flags}".encode()).hexdigest()[:16]
+    built = _cache_dir() / f"fieldbus-{key}.so"
+    if built.exists():
+        return built, ""
+    built.parent.mkdir(parents=True, exist_ok=True)
+    include = Path(mujoco.__file__).parent / "include"
+    with tempfile.TemporaryDirectory(dir=built.parent) as tmp:  # then renamed: concurrent builds never see half a file
+        partial = Path(tmp) / built.name
+        command = [
+            *compiler,
+            *flags,
+            f"-I{include}",
+            f"-I{HEADER.parent}",
+            str(SOURCE),
+            "-o",
+            str(partial),
+            f"-L{lib.parent}",
+            f"-l:{lib.name}",
+            f"-Wl,-rpath,{lib.parent}",
+            "-lm",
+        ]
+        try:
+            done = subprocess.run(command, capture_output=True, text=True)
+        except FileNotFoundError:
+            return None, f"no C compiler: {compiler[0]} not found"
+        if done.returncode:
+            return None, f"{compiler[0]} failed: {(done.stderr.strip().splitlines() or ['?'])[0]}"
+        os.replace(partial, built)
+    return built, ""
+
+
+class _LayoutRow(ctypes.Structure):
+    """fieldbus.h's HmLayout: a struct's own row (``field`` NULL, ``size`` its sizeof), then one
+    row per field in declaration order; bytes."""
+
+    _fields_ = [("type", ctypes.c_char_p), ("field", ctypes.c_char_p), ("offset", ctypes.c_longlong), ("size", ctypes.c_longlong)]
+
+
+MIRRORS = {mirror.__name__: mirror for mirror in (Chunk, Stat, Post, Column, Sink, Outcome)}
+
+
+def layout_mismatch(cdll: ctypes.CDLL) -> str:
+    """Empty where the structs ``cdll`` was compiled with (its ``hm_layout()`` table) are the
+    ctypes mirrors above, byte for byte; else one line naming the first struct and field that
+    differ: a field on one side only, its offset or size, the struct's sizeof. The same names at
+    the same offsets are the same order (offsets grow with declaration order on both sides)."""
+    stale = f"{BINDING}'s mirror is out of date"
+    try:
+        table = cdll.hm_layout
+    except AttributeError:
+        return f"the compiled fieldbus.c exports no hm_layout(), so its structs cannot be checked against {BINDING}'s mirrors"
+    table.restype, table.argtypes = ctypes.POINTER(_LayoutRow), [ctypes.POINTER(ctypes.c_int)]
+    count = ctypes.c_int()
+    rows = table(ctypes.byref(count))[: count.value]
+    sizes: dict[str, int] = {}
+    fields: dict[str, dict[str, tuple[int, int]]] = {}  # struct: {field: (offset, size)}, in order
+    for row in rows:
+        struct = row.type.decode()
+        if row.field is None:
+            sizes[struct], fields[struct] = row.size, {}
+        else:
+            fields[struct][row.field.decode()] = row.offset, row.size
+    unknown = [struct for struct in MIRRORS if struct not in sizes]
+    if unknown:
+        return f"the binding's {unknown[0]} is not among fieldbus.h's structs: {stale}"
+    for struct, c_fields in fields.items():
+        mirror = MIRRORS.get(struct)
+        if mirror is None:
+            return f"fieldbus.h's {struct} has no mirror in the binding: {stale}"
+        ours = {name: (getattr(mirror, name).offset, getattr(mirror, name).size) for name, *_ in mirror._fields_}
+        for name, (offset, size) in c_fields.items():
+            where = f"fieldbus.h's {struct}.{name}"
+            if name not in ours:
+                return f"{where} ({size} bytes at byte {offset}) is not in the binding's {struct}: {stale}"
+            if ours[name][0] != offset:
+                return f"{where} is at byte {offset}, the binding's at {ours[name][0]}: {stale}"
+            if ours[name][1] != size:
+                return f"{where} is {size} bytes, the binding's {ours[name][1]}: {stale}"
+        extra = [name for name in ours if name not in c_fields]
+        if extra:
+            return f"the binding's {struct}.{extra[0]} is not in fieldbus.h's {struct}: {stale}"
+        if ctypes.sizeof(mirror) != sizes[struct]:
+            return f"fieldbus.h's {struct} is {sizes[struct]} bytes, the binding's {ctypes.sizeof(mirror)}: {stale}"
+    return ""
 
 
 # the fields the feed-forward reads from the latest sample, as Batch.bind gives them: (n, ...)

@@ -9,16 +9,14 @@ import time
 import numpy as np
 import pytest
 
-from tests.conftest import assert_one_line_error, run_cli
-from tests.test_generate import SMALL, arrays
+from tests.helpers.cli import assert_one_line_error, run_cli
+from tests.helpers.gen import arrays, small_toml
 
 pytest.importorskip("ray", reason="the cluster extra is not installed: pip install -e '.[cluster]'")
 
 
 def _scenario(tmp_path):
-    path = tmp_path / "small.toml"
-    path.write_text(f"episodes = {SMALL['episodes']}\nduration_s = {SMALL['duration_s']}\nchunk_episodes = {SMALL['chunk_episodes']}\n")
-    return path
+    return small_toml(tmp_path / "small.toml")
 
 
 def test_ray_local_cluster_of_two_matches_local_generation(tmp_path):

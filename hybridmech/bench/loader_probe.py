@@ -1,11 +1,13 @@
-"""Loader overhead and memory (SPEC §9): a training step fed by the lazy h5py loader against the
-same step on batches already in memory, and peak memory on datasets of different sizes.
+"""The measurements of the ``loader`` suite (SPEC §9): a training step fed by the lazy HDF5 loader
+against the same step on batches already in memory, and peak memory on datasets of different sizes.
 
-    python -m hybridmech.learn.loader_bench DATA.h5 [--model full] [--steps 30] [--workers 0]
-    python -m hybridmech.learn.loader_bench DATA.h5 --memory        # peak RSS of a short training run
+    python -m hybridmech.bench.loader_probe DATA.h5 [--model full] [--steps 30] [--workers 0]
+    python -m hybridmech.bench.loader_probe DATA.h5 --memory        # peak RSS of a short training run
 
-``measure_overhead`` is what ``hybridmech bench`` can reuse: it returns both step times and their
-ratio, measured in the same process, alternating, so machine load affects both alike.
+``measure_overhead`` returns both step times and their ratio, measured in the same process,
+alternating, so machine load affects both alike. ``peak_memory_mb`` is meant for a fresh process
+per dataset (``bench.loader`` runs this module for it), so one measurement cannot inherit
+another's pages.
 """
 
 from __future__ import annotations

@@ -23,7 +23,7 @@ from hybridmech.sim.episodes import tasks_for
 from hybridmech.sim.loop_kinematics import LoopKinematics
 from hybridmech.sim.native import fieldbus
 from hybridmech.sim.scenario import load
-from tests.test_user_model import FOUR_BAR
+from tests.helpers.models import FOUR_BAR
 
 pytestmark = pytest.mark.skipif(fieldbus.library() is None, reason=f"no compiled loop: {fieldbus.unavailable()}")
 
@@ -142,7 +142,7 @@ def test_mujoco_errors_fail_the_episode_alike():
 
 def test_without_a_compiler_gen_runs_the_numpy_loop(tmp_path):
     env = {**os.environ, "CC": "/bin/false", "XDG_CACHE_HOME": str(tmp_path / "cache")}
-    probe = "from hybridmech import fieldbus; print(fieldbus.library() is None, fieldbus.unavailable())"
+    probe = "from hybridmech.sim.native import fieldbus; print(fieldbus.library() is None, fieldbus.unavailable())"
     done = subprocess.run([sys.executable, "-c", probe], env=env, capture_output=True, text=True, check=True)
     assert done.stdout.startswith("True /bin/false failed"), done.stdout
     out = tmp_path / "numpy.h5"

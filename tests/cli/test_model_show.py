@@ -1,6 +1,6 @@
 import pytest
 
-from tests.conftest import assert_one_line_error, run_cli
+from tests.helpers.cli import assert_one_line_error, run_cli
 
 
 def test_help_everywhere_and_version():
