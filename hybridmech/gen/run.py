@@ -27,7 +27,7 @@ from hybridmech.gen import journal
 from hybridmech.gen.disk import check_size, no_space, writable_bytes
 from hybridmech.gen.plan import chunk_size, chunk_sizes, configurations, fingerprint
 from hybridmech.gen.runners import check_backend, run_local, run_ray
-from hybridmech.gen.workers import WORKER, pooled_stats
+from hybridmech.gen.workers import adopt, pooled_stats
 from hybridmech.sim.episodes import tasks_for
 from hybridmech.sim.native import fieldbus
 from hybridmech.sim.scenario import Scenario
@@ -132,8 +132,7 @@ def _generate(dof, model, scenario: Scenario, out: Path, workers, backend, addre
     episodes_done = sum(len(run.chunks[k]) for k in done)
     steps_done = 0
     init = (dof, str(model) if model else None, scenario.to_json(), run.partial, layout)
-    # what a worker builds from init, built already: workers that fork from here start with it
-    WORKER.update(scenario=scenario, configs=configs, partial=run.partial, layout=layout, init=init)
+    adopt(init, scenario, configs)  # workers that fork from here start with it
     for k, results, steps in RUNNERS[backend](pending, init, workers=workers, address=address):
         if k is not None:  # (None, None, steps) is a progress heartbeat
             journal.append(run.journal, {"chunk": k, "results": results})

@@ -24,10 +24,16 @@ WORKER: dict = {}
 
 def worker_init(dof, model, scenario_json, partial, layout, counter):
     init = (dof, model, scenario_json, partial, layout)
-    if WORKER.get("init") != init:  # a forked worker inherits the generator's (see gen.run)
+    if WORKER.get("init") != init:  # a forked worker inherits the generator's (``adopt``)
         scenario = from_json(scenario_json)
-        WORKER.update(scenario=scenario, configs=configurations(dof, model, scenario), partial=partial, layout=layout, init=init)
+        adopt(init, scenario, configurations(dof, model, scenario))
     WORKER["counter"] = counter
+
+
+def adopt(init: tuple, scenario, configs) -> None:
+    """Take the state ``worker_init`` would build from ``init`` as already built (the parent's):
+    workers that fork from this process then start with it."""
+    WORKER.update(scenario=scenario, configs=configs, partial=init[3], layout=init[4], init=init)
 
 
 def local_worker_init(parent: int, *args):
