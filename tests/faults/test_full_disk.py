@@ -7,6 +7,7 @@ is intact; and once space is freed the same command resumes and finishes the fil
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import os
 import shutil
@@ -77,7 +78,9 @@ def test_running_out_of_space_mid_run_then_resuming(small_disk, small_data, refe
         os.killpg(proc.pid, signal.SIGSTOP)  # hold the whole run while the disk fills up
         filler = small_disk / "filler.bin"
         free = shutil.disk_usage(small_disk).free
-        with open(filler, "wb") as f:
+        # a worker's pwrite handed to the kernel just before the stop may still take blocks: the
+        # filler then meets a full disk itself, which is the state it is there to make
+        with contextlib.suppress(OSError), open(filler, "wb") as f:
             f.write(b"\0" * max(0, free - 64 * 1024))
         os.killpg(proc.pid, signal.SIGCONT)
         proc.wait(timeout=120)
