@@ -17,11 +17,12 @@ __all__ = ["Result", "machine", "run", "write"]
 
 def _suites() -> dict:
     """Every suite, in the order ``all`` runs them (ablation first: disturbance and physics reuse its runs)."""
-    from hybridmech.bench import ablation, disturbance, gen, latency, loader, physics
+    from hybridmech.bench import ablation, disturbance, gen, latency, loader, physics, train_speed
 
     return {
         "gen": gen.run,
         "loader": loader.run,
+        "train": train_speed.run,
         "ablation": ablation.run,
         "disturbance": disturbance.run,
         "physics": physics.run,

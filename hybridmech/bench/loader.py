@@ -1,5 +1,7 @@
-"""Data loading (SPEC §9): a training step fed by the lazy HDF5 loader against the same step on
-batches already in memory, and peak memory of training on datasets of growing size.
+"""The lazy data path (SPEC §9): a training step fed by the lazy HDF5 loader (``in_memory =
+"never"``, the path for data larger than memory) against the same step on batches already in
+memory, and peak memory of training on datasets of growing size. The default in-memory path is
+measured by the ``train`` suite.
 
 Overhead: ``bench.loader_probe.measure_overhead`` — the same model, optimizer and batch size;
 ``steps`` steps from a fresh loader epoch (reading the file) alternate with the same number of
@@ -22,14 +24,17 @@ from hybridmech.bench.settings import LoaderSettings
 TARGET = 1.1  # SPEC §9: a step with the loader ≤ 1.1 × the step on in-memory tensors
 
 
-def peak_memory(data: Path, model: str, steps: int) -> dict:
+def probe(data: Path, model: str, *args: str) -> dict:
+    """``loader_probe`` in a fresh process (so its peak memory is its own): its JSON line."""
     proc = subprocess.run(
-        [sys.executable, "-m", "hybridmech.bench.loader_probe", str(data), "--memory", "--model", model, "--steps", str(steps)],
-        capture_output=True,
-        text=True,
-        check=True,
+        [sys.executable, "-m", "hybridmech.bench.loader_probe", str(data), "--model", model, *args], capture_output=True, text=True, check=True
     )
     return json.loads(proc.stdout.strip().splitlines()[-1])
+
+
+def peak_memory(data: Path, model: str, steps: int) -> dict:
+    """Peak RSS of ``steps`` training steps on the lazy path (memory bounded by the shuffle buffer)."""
+    return probe(data, model, "--steps", str(steps), "--rounds", "1", "--in-memory", "never", "--threads", "1")
 
 
 def run(settings: LoaderSettings, *, out: Path, quick: bool) -> Result:
@@ -41,7 +46,7 @@ def run(settings: LoaderSettings, *, out: Path, quick: bool) -> Result:
     base = settings.episodes
     paths = {times: dataset(f"loader-{times}x", episodes=base * times, duration_s=settings.duration_s, seed=0) for times in settings.sizes}
     smallest = paths[min(paths)]
-    overhead = {m: measure_overhead(str(smallest), m, steps=settings.steps, rounds=settings.rounds) for m in settings.models}
+    overhead = {m: measure_overhead(str(smallest), m, steps=settings.steps, rounds=settings.rounds, in_memory="never") for m in settings.models}
     memory = {times: peak_memory(path, settings.memory_model, settings.memory_steps) for times, path in paths.items()}
     overhead_rows = [
         {

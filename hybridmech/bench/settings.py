@@ -47,6 +47,22 @@ class LoaderSettings:
 
 
 @dataclass(frozen=True)
+class TrainSpeedSettings:
+    """``train``: windows/s of the training step per model, and what the data path costs."""
+
+    episodes: int  # the dataset (the nominal structure)
+    duration_s: float
+    models: tuple[str, ...]  # at cpu-small sizes
+    paper_models: tuple[str, ...]  # at the paper's sizes
+    steps: int
+    rounds: int
+    batch_size: int = 256
+    paper_batch_size: int = 128
+    paper_steps: int = 3  # a paper-sized step takes seconds on a CPU
+    threads: int = 2
+
+
+@dataclass(frozen=True)
 class Data:
     """The nominal training dataset of the learning suites."""
 
@@ -134,6 +150,7 @@ class LatencySettings:
 SETTINGS = {
     "gen": GenSettings,
     "loader": LoaderSettings,
+    "train": TrainSpeedSettings,
     "ablation": AblationSettings,
     "disturbance": DisturbanceSettings,
     "physics": PhysicsSettings,

@@ -17,8 +17,8 @@ import numpy as np
 import torch
 
 from hybridmech.core.errors import UserError
-from hybridmech.learn import checkpoint, physics
-from hybridmech.learn.kinematics import ForwardKinematics
+from hybridmech.learn import checkpoint
+from hybridmech.learn.kinematics import ForwardKinematics, matrix_to_quat
 from hybridmech.learn.windows import Layout, Normalizer, Source, WindowSpec, WindowStream
 
 DEFINITIONS = {
@@ -34,8 +34,10 @@ DEFINITIONS = {
     "loop_violation_max_mm": "largest loop gap at the predicted angles",
     "loop_violation_true_mm": "the same mean gap at the true angles (the simulator's own, µm level)",
     "smoothness_hf_ratio": "high-frequency energy of the predicted acceleration (second difference over the horizon, anchored at q(t); spectral bins above 1/4 of the sample rate) divided by that of the true acceleration; 1 = as smooth as the truth",
-    "physics_residual": "L_phy of the predictions (physics.py: mean squared Lagrange residual in normalized position units)",
-    "physics_residual_true": "L_phy of the true future (the finite-difference floor)",
+    "ee_orient_rmse_deg": "end-effector orientation error: geodesic angle 2·acos|⟨q̂, q⟩| between the predicted (forward kinematics) and logged orientation; RMSE over all windows and steps",
+    "ee_orient_mae_deg": "mean of the same angle",
+    "physics_residual": "label-free equation-of-motion residual L_eom of the predictions (prior.py): the Lagrange equation at the predicted angles with the applied torque, projected on the loop-consistent directions, mean squared in the MSE term's units; needs no future state",
+    "physics_residual_true": "the same residual of the true future (its finite-difference floor)",
     "parameters": "trainable parameters",
     "latency_ms": "median wall time of one prediction at batch 1 (input window to future angles), current torch threads",
     "windows": "windows evaluated (every window of the split; none dropped)",
@@ -54,28 +56,36 @@ class Predictions:
     anchors_true: np.ndarray | None  # (N, H, J, 3)
     physics_pred: float = float("nan")
     physics_true: float = float("nan")
+    ee_quat_true: np.ndarray | None = None  # (N, H, 4)
 
 
 @torch.no_grad()
-def run_model(model, stream: WindowStream, device: torch.device, rate_hz: float, with_physics: bool = False) -> Predictions:
+def run_model(model, stream, device: torch.device, rate_hz: float, with_physics: bool = False) -> Predictions:
+    """Every window of ``stream`` through ``model``; with ``with_physics`` (a stream with the
+    "physics" fields) also the label-free residual of the predictions and of the truth."""
     model.eval()
-    parts: dict[str, list] = {k: [] for k in ("q_pred", "q_true", "q_last", "q_anchor", "mask", "meta", "ee", "anchors")}
+    parts: dict[str, list] = {k: [] for k in ("q_pred", "q_true", "q_last", "q_anchor", "mask", "meta", "ee", "ee_quat", "anchors")}
     phy_pred = phy_true = 0.0
     count = 0
+    prior = None
+    if with_physics:
+        from hybridmech.learn.prior import PhysicsPrior
+
+        prior = PhysicsPrior(stream.layout, stream.spec, torch.float64).to(device)
     for batch in stream:
         batch = {k: v.to(device) for k, v in batch.items()}
         q_pred = batch["q_last"].unsqueeze(1) + model(batch)
-        if with_physics and "acc" in batch:
+        if prior is not None and "tau_bar" in batch:
             n = len(q_pred)
-            phy_pred += physics.physics_loss(q_pred, batch, rate_hz).item() * n
-            phy_true += physics.physics_loss(batch["y"], batch, rate_hz).item() * n
+            phy_pred += prior.terms(q_pred.double(), batch)[0].item() * n
+            phy_true += prior.terms(batch["y"].double(), batch)[0].item() * n
             count += n
         parts["q_pred"].append(q_pred.double().cpu().numpy())
         parts["q_true"].append(batch["y"].double().cpu().numpy())
         parts["q_last"].append(batch["q_last"].double().cpu().numpy())
         parts["mask"].append(batch["mask"].cpu().numpy())
         parts["meta"].append(batch["meta"].cpu().numpy())
-        for key in ("q_anchor", "ee", "anchors"):
+        for key in ("q_anchor", "ee", "ee_quat", "anchors"):
             if key in batch:
                 parts[key].append(batch[key].double().cpu().numpy())
     if not parts["q_pred"]:
@@ -92,6 +102,7 @@ def run_model(model, stream: WindowStream, device: torch.device, rate_hz: float,
         cat["anchors"],
         phy_pred / max(count, 1) if count else float("nan"),
         phy_true / max(count, 1) if count else float("nan"),
+        cat["ee_quat"],
     )
 
 
@@ -101,9 +112,11 @@ def config_kinematics(layout: Layout) -> list[ForwardKinematics]:
 
 
 def kinematics_of(pred: Predictions, fks: list[ForwardKinematics], q: np.ndarray) -> dict[str, np.ndarray]:
-    """FK of angles q (N, H, J) per window's configuration: ee (N, H, 3), anchors (N, H, J, 3), gaps (N, H, L)."""
+    """FK of angles q (N, H, J) per window's configuration: ee (N, H, 3), ee_quat (N, H, 4),
+    anchors (N, H, J, 3), gaps (N, H, L)."""
     N, H, J = q.shape
     ee = np.zeros((N, H, 3))
+    ee_quat = np.zeros((N, H, 4))
     anchors = np.zeros((N, H, J, 3))
     loops = max(len(fk.loop_pairs) for fk in fks)
     gaps = np.full((N, H, loops), np.nan)
@@ -113,10 +126,17 @@ def kinematics_of(pred: Predictions, fks: list[ForwardKinematics], q: np.ndarray
         qt = torch.from_numpy(q[rows][..., : fk.nq])
         out = fk(qt)
         ee[rows] = out["sites"][..., fk.ee_site, :].numpy()
+        ee_quat[rows] = matrix_to_quat(out["site_rot"][..., fk.ee_site, :, :]).numpy()
         anchors[rows, :, : fk.njnt] = out["anchors"].numpy()
         if fk.loop_pairs:
             gaps[rows, :, : len(fk.loop_pairs)] = fk.loop_gaps(qt, out).numpy()
-    return {"ee": ee, "anchors": anchors, "gaps": gaps}
+    return {"ee": ee, "ee_quat": ee_quat, "anchors": anchors, "gaps": gaps}
+
+
+def orientation_error_deg(quat_pred: np.ndarray, quat_true: np.ndarray) -> np.ndarray:
+    """Geodesic angle (..., ) in degrees between unit quaternions (..., 4), sign-invariant."""
+    dot = np.abs(np.sum(quat_pred * quat_true, -1) / (np.linalg.norm(quat_pred, axis=-1) * np.linalg.norm(quat_true, axis=-1)))
+    return np.rad2deg(2 * np.arccos(np.clip(dot, 0.0, 1.0)))
 
 
 def ee_error_mm(pred: Predictions, fks) -> np.ndarray:
@@ -161,6 +181,7 @@ def compute_metrics(pred: Predictions, fks, joint_names: list[str], model=None, 
         "loop_violation_max_mm": float(np.nanmax(kin["gaps"]) * 1e3) if np.isfinite(kin["gaps"]).any() else 0.0,
         "loop_violation_true_mm": float(np.nanmean(kin_true_gaps) * 1e3) if np.isfinite(kin_true_gaps).any() else 0.0,
         "smoothness_hf_ratio": float(hf_pred.sum() / max(hf_true.sum(), 1e-300)),
+        **_orientation_metrics(kin["ee_quat"], pred.ee_quat_true),
         "physics_residual": pred.physics_pred,
         "physics_residual_true": pred.physics_true,
     }
@@ -171,6 +192,13 @@ def compute_metrics(pred: Predictions, fks, joint_names: list[str], model=None, 
         if latency_batch is not None:
             metrics["latency_ms"] = latency_ms(model, latency_batch)
     return metrics, {"ee_error": e, "joint_error": joint_e, "ee_pred": kin["ee"]}
+
+
+def _orientation_metrics(quat_pred: np.ndarray, quat_true: np.ndarray | None) -> dict:
+    if quat_true is None:
+        return {}
+    angle = orientation_error_deg(quat_pred, quat_true)  # (N, H)
+    return {"ee_orient_rmse_deg": float(np.sqrt(np.mean(angle**2))), "ee_orient_mae_deg": float(angle.mean())}
 
 
 @torch.no_grad()

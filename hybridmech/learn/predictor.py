@@ -2,14 +2,24 @@
 
     predictor = hybridmech.load_predictor("runs/full")
     q_future = predictor.predict(q, qd, tau)        # (T_in, J) rad, rad/s, N·m -> (H, J) rad
-    ee_future = predictor.fk(q_future)               # (H, 3) m, nominal kinematics
+    q_future = predictor.predict(Q, QD, TAU)        # a batch: (B, T_in, J) -> (B, H, J)
+    q_future = predictor.predict(batch)             # a batch of hybridmech.WindowDataset -> (B, H, J) tensor
+    ee_future = predictor.fk(q_future, config=k)    # (H, 3) m, with configuration k's own kinematics
+    errors = predictor.episode_errors("data/dof6.h5", row)  # an episode's EE error in mm, as eval computes it
 
 The window is normalized with the training statistics stored in the checkpoint, so callers pass
 what the drives measured at the training rate (``predictor.rate_hz``), oldest frame first.
+
+Forward kinematics takes the structural configuration the motion ran on: an index into the
+configurations of the training file (stored in the checkpoint) or any configuration's MJCF text
+(``Dataset.config_mjcf(k)`` of the file being predicted). A perturbed configuration's end
+effector sits millimetres away from the nominal one at the same angles, so measuring errors with
+the nominal kinematics (``config=None`` falls back to configuration 0) would mostly measure that.
 """
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from pathlib import Path
 
 import numpy as np
@@ -20,17 +30,21 @@ from hybridmech.learn import checkpoint
 from hybridmech.learn.kinematics import ForwardKinematics
 from hybridmech.learn.windows import Normalizer, WindowSpec
 
+EPISODE_BATCH = 512  # windows per forward pass in ``episode_errors`` (eval's batch size)
+
 
 class Predictor:
     def __init__(self, ckpt: dict, device: str = "cpu"):
+        self.ckpt = ckpt
         self.spec = WindowSpec(**ckpt["spec"])
         self.model = checkpoint.rebuild_model(ckpt).to(device)
         self.device = torch.device(device)
         first = ckpt["data"]["files"][0]
         self.joint_names: list[str] = list(first["joint_names"])
+        self.config_mjcf: list[str] = list(first["config_mjcf"])  # the training file's configurations
         self.normalizer = Normalizer(**ckpt["data"]["normalizers"][0]).arrays()
         self.joints_padded = int(ckpt["model"]["args"]["joints"])
-        self.kinematics = ForwardKinematics.from_mjcf(first["config_mjcf"][0], torch.float64)
+        self._kinematics: dict[str, ForwardKinematics] = {}
 
     @property
     def horizon(self) -> int:
@@ -44,39 +58,106 @@ class Predictor:
     def rate_hz(self) -> float:
         return self.spec.rate_hz
 
+    @property
+    def kinematics(self) -> ForwardKinematics:
+        """The nominal configuration's kinematics (configuration 0 of the training file)."""
+        return self.kinematics_of(0)
+
+    def kinematics_of(self, config: int | str) -> ForwardKinematics:
+        """Float64 forward kinematics of a configuration: an index into the training file's
+        configurations, or a configuration's MJCF text."""
+        if isinstance(config, str):
+            mjcf = config
+        else:
+            if not 0 <= int(config) < len(self.config_mjcf):
+                raise UserError(
+                    f"configuration {config} is out of range: the run's training file has {len(self.config_mjcf)} (0…{len(self.config_mjcf) - 1}); pass the configuration's MJCF text for another file"
+                )
+            mjcf = self.config_mjcf[int(config)]
+        if mjcf not in self._kinematics:
+            self._kinematics[mjcf] = ForwardKinematics.from_mjcf(mjcf, torch.float64)
+        return self._kinematics[mjcf]
+
     @torch.no_grad()
-    def predict(self, q, qd, tau, future_cmd=None) -> np.ndarray:
-        """Raw windows (T_in, J) of measured angle [rad], velocity [rad/s] and torque [N·m] -> the
-        next H joint angles (H, J) [rad]. ``future_cmd`` (H, J) joint-space motor commands [N·m] is
-        required on the commanded track (0 on passive joints)."""
+    def predict(self, q, qd=None, tau=None, future_cmd=None):
+        """Raw windows of measured angle [rad], velocity [rad/s] and torque [N·m], (T_in, J) or a
+        batch (B, T_in, J) -> the next H joint angles, (H, J) or (B, H, J) [rad]. ``future_cmd``
+        (H, J) or (B, H, J) joint-space motor commands [N·m] is required on the commanded track
+        (0 on passive joints). A batch of ``hybridmech.WindowDataset`` (a dict of tensors, already
+        normalized) may be passed alone: it returns the (B, H, J) tensor of predicted angles."""
+        if isinstance(q, Mapping):
+            batch = {k: v.to(self.device) for k, v in q.items()}
+            return batch["q_last"].unsqueeze(1) + self.model(batch)
+        single = np.ndim(q) == 2
+        hist = np.stack([np.asarray(a, np.float64) for a in (q, qd, tau)], -1)  # (B, T, J, 3)
+        if single:
+            hist = hist[None]
         T, J = self.spec.t_in, len(self.joint_names)
-        hist = np.stack([np.asarray(a, np.float64) for a in (q, qd, tau)], -1)  # (T, J, 3)
-        if hist.shape != (T, J, 3):
-            raise UserError(f"predict expects q, qd, tau of shape ({T}, {J}) (T_in frames of {', '.join(self.joint_names)}), got {np.shape(q)}")
-        Jp = self.joints_padded
-        x = np.zeros((1, T, Jp, 3), np.float32)
-        x[0, :, :J] = (hist - self.normalizer["mean"].T) / self.normalizer["std"].T
+        if hist.ndim != 4 or hist.shape[1:] != (T, J, 3):
+            raise UserError(
+                f"predict expects q, qd, tau of shape ({T}, {J}) or (B, {T}, {J}) (T_in frames of {', '.join(self.joint_names)}), got {np.shape(q)}"
+            )
+        B, Jp = len(hist), self.joints_padded
+        pad = ((0, 0), (0, Jp - J))
+        x = np.zeros((B, T, Jp, 3), np.float32)
+        x[:, :, :J] = (hist - self.normalizer["mean"].T) / self.normalizer["std"].T
         batch = {
             "x": torch.from_numpy(x),
-            "q_hist": torch.from_numpy(np.pad(hist[..., 0], ((0, 0), (0, Jp - J)))[None].astype(np.float32)),
-            "q_last": torch.from_numpy(np.pad(hist[-1, :, 0], (0, Jp - J))[None].astype(np.float32)),
-            "qd_last": torch.from_numpy(np.pad(hist[-1, :, 1], (0, Jp - J))[None].astype(np.float32)),
-            "mask": torch.from_numpy(np.arange(Jp)[None] < J),
-            "dq_scale": torch.from_numpy(np.pad(self.normalizer["dq_scale"], (0, Jp - J), constant_values=1)[None]),
-            "meta": torch.zeros(1, 4, dtype=torch.int64),
+            "q_hist": torch.from_numpy(np.pad(hist[..., 0], ((0, 0), *pad)).astype(np.float32)),
+            "q_last": torch.from_numpy(np.pad(hist[:, -1, :, 0], pad).astype(np.float32)),
+            "qd_last": torch.from_numpy(np.pad(hist[:, -1, :, 1], pad).astype(np.float32)),
+            "mask": torch.from_numpy(np.broadcast_to(np.arange(Jp) < J, (B, Jp)).copy()),
+            "dq_scale": torch.from_numpy(np.tile(np.pad(self.normalizer["dq_scale"], (0, Jp - J), constant_values=1), (B, 1))),
+            "meta": torch.zeros(B, 4, dtype=torch.int64),
         }
         if self.spec.track == "commanded":
-            if future_cmd is None or np.shape(future_cmd) != (self.horizon, J):
-                raise UserError(f"this predictor is on the commanded track: pass future_cmd of shape ({self.horizon}, {J})")
-            cmd = (np.asarray(future_cmd, np.float64) - self.normalizer["cmd_mean"]) / self.normalizer["cmd_std"]
-            batch["cmd"] = torch.from_numpy(np.pad(cmd, ((0, 0), (0, Jp - J)))[None].astype(np.float32))
+            want = (self.horizon, J) if single else (B, self.horizon, J)
+            if future_cmd is None or np.shape(future_cmd) != want:
+                raise UserError(f"this predictor is on the commanded track: pass future_cmd of shape {want}")
+            cmd = (np.asarray(future_cmd, np.float64).reshape(B, self.horizon, J) - self.normalizer["cmd_mean"]) / self.normalizer["cmd_std"]
+            batch["cmd"] = torch.from_numpy(np.pad(cmd, ((0, 0), (0, 0), (0, Jp - J))).astype(np.float32))
         batch = {k: v.to(self.device) for k, v in batch.items()}
-        dq = self.model(batch)[0, :, :J].double().cpu().numpy()
-        return hist[-1, :, 0] + dq
+        dq = self.model(batch)[:, :, :J].double().cpu().numpy()
+        out = hist[:, -1, None, :, 0] + dq
+        return out[0] if single else out
 
-    def fk(self, q) -> np.ndarray:
-        """End-effector positions (..., 3) [m] of joint angles (..., J), nominal kinematics."""
-        return self.kinematics.ee_pos(torch.as_tensor(np.asarray(q, np.float64))).numpy()
+    def fk(self, q, config: int | str | None = None) -> np.ndarray:
+        """End-effector positions (..., 3) [m] of joint angles (..., J), with the kinematics of
+        ``config`` (a training-file configuration index or MJCF text; None: the nominal one)."""
+        fk = self.kinematics_of(0 if config is None else config)
+        return fk.ee_pos(torch.as_tensor(np.asarray(q, np.float64))).numpy()
+
+    @torch.no_grad()
+    def episode_errors(self, data: str | Path, row: int) -> dict:
+        """The end-effector error of episode-table row ``row`` of dataset ``data`` exactly as
+        ``hybridmech eval`` computes it: every window of the episode at the training rate, each
+        predicted angle put through the forward kinematics of the episode's own configuration,
+        against the logged end-effector position. Returns ``windows``, ``config``, ``ee_mae_mm``
+        and ``ee_rmse_mm`` (None for an episode shorter than one window)."""
+        from hybridmech.learn.evaluate import Predictions, config_kinematics, ee_error_mm, eval_layout
+        from hybridmech.learn.windows import collate, read_episode
+
+        layout = eval_layout(self.ckpt, [str(data)], self.spec)
+        src = layout.sources[0]
+        if not 0 <= row < len(src.episode_start):
+            raise UserError(f"episode row {row} is out of range: {data} has {len(src.episode_start)} episodes")
+        config = int(src.episode_config[row])
+        ep = read_episode(src, row, self.spec, {"kinematics"})
+        ends = np.arange(self.spec.t_in - 1, len(ep["q"]) - self.spec.horizon)
+        if len(ends) == 0 or src.episode_length[row] == 0:
+            return {"windows": 0, "config": config, "ee_mae_mm": None, "ee_rmse_mm": None}
+        self.model.eval()
+        parts = []
+        for start in range(0, len(ends), EPISODE_BATCH):
+            chunk = ends[start : start + EPISODE_BATCH]
+            meta = np.tile(np.array([[layout.slot(0), config, 0]], np.int64), (len(chunk), 1))
+            batch = collate([ep], np.zeros(len(chunk), int), chunk, [0], layout, self.spec, meta)
+            q_pred = self.predict(batch)
+            parts.append({"q": q_pred.double().cpu().numpy(), "meta": batch["meta"].numpy(), "ee": batch["ee"].double().numpy()})
+        cat = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
+        pred = Predictions(cat["q"], cat["q"], cat["q"][:, 0], None, np.ones((len(cat["q"]), cat["q"].shape[2]), bool), cat["meta"], cat["ee"], None)
+        e = ee_error_mm(pred, config_kinematics(layout))
+        return {"windows": int(len(e)), "config": config, "ee_mae_mm": float(e.mean()), "ee_rmse_mm": float(np.sqrt(np.mean(e**2)))}
 
 
 def load_predictor(run: str | Path, device: str = "cpu") -> Predictor:

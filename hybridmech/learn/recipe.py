@@ -11,6 +11,7 @@ different model without a word.
 from __future__ import annotations
 
 import dataclasses
+import math
 from dataclasses import dataclass, field
 
 import torch
@@ -37,15 +38,70 @@ class TrainConfig:
     lambda_mse: float = 1.0  # λ1 of eq. 15
     lambda_phy: float = 0.5  # λ2 of eq. 15 (models with the physics loss only)
     seed: int = 0
+    lambda_loop: float = 1.0  # weight of the loop-closure term of the physics loss (physics.py)
     device: str = "auto"  # auto | cpu | cuda
-    threads: int = 0  # torch.set_num_threads; 0 = torch's default
-    workers: int = 0  # DataLoader worker processes
-    group_episodes: int = 8  # shuffle buffer, in episodes (bounds memory)
+    precision: str = "fp32"  # fp32 | bf16 (bf16 autocast on CUDA only)
+    compile: bool = False  # torch.compile the model's forward
+    logger: str = "auto"  # auto (TensorBoard where installed) | tensorboard | none
+    threads: int = 0  # torch intra-op threads; 0 = every core this process may run on
+    workers: int = 0  # DataLoader worker processes (lazy data path only)
+    in_memory: str = "auto"  # auto | always | never: hold the decimated splits as tensors (cache.py); auto when they fit
+    group_episodes: int = 8  # shuffle buffer of the lazy path, in episodes (bounds memory)
     window_stride: int = 1  # train on every n-th window (val/test always use every window)
     checkpoint_every_s: float = 60.0  # mid-epoch last.pt
     max_minutes: float = 0.0  # time budget: the run stops (validated and saved) once it is spent (0 = none)
     spec: WindowSpec = field(default_factory=WindowSpec)
 
+    def __post_init__(self):
+        """Every number in range and every choice known, before any work starts (types are the
+        TOML loader's job)."""
+        at_least = {
+            "epochs": 1,
+            "batch_size": 1,
+            "window_stride": 1,
+            "group_episodes": 1,
+            "patience": 1,
+            "warmup_steps": 0,
+            "threads": 0,
+            "workers": 0,
+        }
+        for name, low in at_least.items():
+            value = getattr(self, name)
+            if not isinstance(value, int) or isinstance(value, bool) or value < low:
+                raise UserError(f"`{name}` must be an integer ≥ {low}, not {value!r}")
+        positive = ("lr",)
+        non_negative = (
+            "checkpoint_every_s",
+            "weight_decay",
+            "grad_clip",
+            "lambda_mse",
+            "lambda_phy",
+            "lambda_loop",
+            "max_minutes",
+            "min_lr_fraction",
+        )
+        for name in positive + non_negative:
+            value = getattr(self, name)
+            if (
+                not isinstance(value, int | float)
+                or isinstance(value, bool)
+                or not math.isfinite(value)
+                or value < 0
+                or (name in positive and value == 0)
+            ):
+                bound = "> 0" if name in positive else "≥ 0"
+                raise UserError(f"`{name}` must be a finite number {bound}, not {value!r}")
+        for name, choices in {"precision": PRECISIONS, "in_memory": IN_MEMORY, "device": DEVICES}.items():
+            if getattr(self, name) not in choices:
+                raise UserError(f"unknown `{name}` {getattr(self, name)!r}; choose one of: {', '.join(choices)}")
+        from hybridmech.learn.logging_choice import check
+
+        check(self.logger)
+
+
+PRECISIONS = ("fp32", "bf16")
+IN_MEMORY = ("auto", "always", "never")
+DEVICES = ("auto", "cpu", "cuda")
 
 RECIPE_KEYS = ("description", "window", "train", "models")
 NOT_IN_TRAIN = ("model", "model_args", "spec")  # TrainConfig fields a [train] table does not set
@@ -114,8 +170,8 @@ def resolve_device(name: str) -> torch.device:
         return torch.device("cuda" if torch.cuda.is_available() else "cpu")
     if name == "cuda" and not torch.cuda.is_available():
         raise UserError("`device` cuda: CUDA is not available on this machine (torch sees no GPU); set `device` to cpu or auto")
-    if name not in ("cpu", "cuda"):
-        raise UserError(f"unknown `device` {name!r}; choose one of: auto, cpu, cuda")
+    if name not in DEVICES:
+        raise UserError(f"unknown `device` {name!r}; choose one of: {', '.join(DEVICES)}")
     return torch.device(name)
 
 

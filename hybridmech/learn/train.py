@@ -21,6 +21,7 @@ writes files and reports.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import os
@@ -34,10 +35,12 @@ import torch
 
 from hybridmech.core.errors import UserError
 from hybridmech.core.lifetime import exit_with_parent
-from hybridmech.learn import checkpoint, evaluate, physics
+from hybridmech.learn import checkpoint, evaluate, logging_choice
+from hybridmech.learn.cache import windows_for
 from hybridmech.learn.models import build_model, count_parameters
+from hybridmech.learn.prior import PhysicsPrior
 from hybridmech.learn.recipe import TrainConfig, load_recipe, model_arguments, resolve_device
-from hybridmech.learn.windows import Layout, Normalizer, WindowSpec, WindowStream, build_layout, loader
+from hybridmech.learn.windows import Layout, Normalizer, WindowSpec, build_layout, loader
 
 __all__ = ["Callbacks", "Run", "RunInfo", "TrainConfig", "TrainResult", "load_recipe", "model_arguments", "resolve_device", "train"]
 
@@ -106,13 +109,14 @@ class Run:
     model: torch.nn.Module
     net: torch.nn.Module  # what the step calls: the model itself or its DDP wrapper (same parameters)
     optimizer: torch.optim.Optimizer | None
-    train_stream: WindowStream
-    val_stream: WindowStream
+    train_stream: object  # cache.WindowCache (in memory) or windows.WindowStream (lazy)
+    val_stream: object
     fks: list  # float64 kinematics of every configuration (validation in mm)
     epochs: int
     progress: dict  # what a checkpoint resumes from: epoch, batch, step, best, history, elapsed
     started: float = 0.0  # perf_counter at the start of the run's first session, resumes included
     last_save: float = 0.0
+    prior: object = None  # physics.PhysicsPrior of models trained with the physics loss
     writer: object = None  # TensorBoard
     steps_log: object = None  # open steps.jsonl
     callbacks: Callbacks = field(default_factory=Callbacks)
@@ -192,12 +196,12 @@ def setup(config: TrainConfig, data: list[str | Path], out: Path, resume: bool) 
     then the run folder (created only once the data has been read and found usable)."""
     out = Path(out)
     config, data, state = _resumed(config, data, out, resume)
-    rank, world = _distributed()
     device = resolve_device(config.device)
-    if world > 1 and device.type == "cuda":
+    if device.type == "cuda":  # before the process group: NCCL binds each rank to the current device
         device = torch.device("cuda", int(os.environ.get("LOCAL_RANK", 0)))
-    if config.threads:
-        torch.set_num_threads(config.threads)
+        torch.cuda.set_device(device)
+    rank, world = _distributed()
+    torch.set_num_threads(config.threads or len(os.sched_getaffinity(0)))
     if device.type == "cpu":
         torch.use_deterministic_algorithms(True, warn_only=True)
     torch.manual_seed(config.seed)
@@ -212,7 +216,7 @@ def setup(config: TrainConfig, data: list[str | Path], out: Path, resume: bool) 
     if world > 1 and trainable:
         net = torch.nn.parallel.DistributedDataParallel(model, device_ids=[device.index] if device.type == "cuda" else None)
     optimizer = torch.optim.AdamW(model.parameters(), lr=config.lr, weight_decay=config.weight_decay) if trainable else None
-    train_stream, val_stream = _streams(config, layout, data, model.uses_physics_loss)
+    train_stream, val_stream = _streams(config, layout, data, model.uses_physics_loss, device)
     progress = {"epoch": 0, "batch": 0, "step": 0, "best_val": float("inf"), "best_epoch": -1, "bad_epochs": 0, "history": [], "elapsed_s": 0.0}
     if state is not None:
         model.load_state_dict(state["state_dict"])
@@ -222,13 +226,23 @@ def setup(config: TrainConfig, data: list[str | Path], out: Path, resume: bool) 
         progress = state["progress"]
     fks = evaluate.config_kinematics(layout)
     epochs = config.epochs if trainable else 1
+    if config.compile:
+        net = torch.compile(net)
     run = Run(config, data, out, rank, world, device, layout, args, model, net, optimizer, train_stream, val_stream, fks, epochs, progress)
+    if model.uses_physics_loss:
+        run.prior = PhysicsPrior(layout, config.spec).to(device)
     _open_run_folder(run)
     return run
 
 
-def _resumed(config: TrainConfig, data: list, out: Path, resume: bool) -> tuple[TrainConfig, list, dict | None]:
-    """(config, data, checkpoint): a resumed run's own, from its ``last.pt``."""
+# what may change between a run and its resume: where and how it runs, not what it computes
+RESUME_MAY_DIFFER = ("device", "threads", "workers", "logger", "in_memory", "compile", "checkpoint_every_s")
+
+
+def _resumed(config: TrainConfig | None, data: list, out: Path, resume: bool) -> tuple[TrainConfig, list, dict | None]:
+    """(config, data, checkpoint): a resumed run's own, from its ``last.pt``, once what the caller
+    gives (``config``, ``data``; None and [] mean "the run's own") is checked against it and the
+    data files are found unchanged (their fingerprints)."""
     last = out / "last.pt"
     if not resume:
         if last.exists():
@@ -237,23 +251,56 @@ def _resumed(config: TrainConfig, data: list, out: Path, resume: bool) -> tuple[
     if not last.exists():
         raise UserError(f"{out}: nothing to resume (no last.pt); start the run without `resume`")
     state = checkpoint.load(last)
-    return _config_from(state["config"]), [f["path"] for f in state["data"]["files"]], state
+    saved, files = _config_from(state["config"]), state["data"]["files"]
+    paths = [f["path"] for f in files]
+    if data and [str(Path(d).resolve()) for d in data] != paths:
+        raise UserError(f"`resume`: {out} was trained on {', '.join(paths)}, not {', '.join(map(str, data))}; give the same data or start a new run")
+    if config is not None:
+        mine, theirs = asdict(config), asdict(saved) | {"model": state["model"]["name"]}
+        for key in mine:
+            if key not in RESUME_MAY_DIFFER and mine[key] != theirs.get(key):
+                raise UserError(
+                    f"`resume`: {out} was started with {key} = {theirs.get(key)!r}, this run gives {mine[key]!r}; leave it out to continue, or start a new run"
+                )
+        saved = dataclasses.replace(saved, **{k: getattr(config, k) for k in RESUME_MAY_DIFFER})
+    from hybridmech.learn.windows import Source
+
+    for f in files:
+        now = Source.open(f["path"]).fingerprint if Path(f["path"]).exists() else None
+        if now != f["fingerprint"]:
+            what = "is gone" if now is None else "has changed (another fingerprint: regenerated or replaced)"
+            raise UserError(f"`resume`: {f['path']}, the data {out} was trained on, {what}; restore it or start a new run")
+    return saved, paths, state
 
 
-def _streams(config: TrainConfig, layout: Layout, data: list, physics_fields: bool) -> tuple[WindowStream, WindowStream]:
+def resume_config(out: Path, **given) -> TrainConfig:
+    """The configuration the run in ``out`` was started with, with ``given`` settings on top (the
+    CLI's flags given next to ``--resume``; ``train`` then refuses those that change the run)."""
+    last = Path(out) / "last.pt"
+    if not last.exists():
+        raise UserError(f"{out}: nothing to resume (no last.pt); start the run without `resume`")
+    state = checkpoint.load(last)
+    saved = dataclasses.replace(_config_from(state["config"]), model=state["model"]["name"])
+    spec = {k: given.pop(k) for k in ("track", "horizon", "holdout_configs") if k in given}
+    return dataclasses.replace(saved, spec=dataclasses.replace(saved.spec, **spec), **given)
+
+
+def _streams(config: TrainConfig, layout: Layout, data: list, physics_fields: bool, device: torch.device):
+    """The train and val batches, in memory on ``device`` when they fit (``cache.windows_for``)."""
     spec = config.spec
-    train_stream = WindowStream(
+    common = {"in_memory": config.in_memory, "device": device, "group_episodes": config.group_episodes}
+    train_stream = windows_for(
         layout,
         spec,
         "train",
         batch_size=config.batch_size,
         shuffle=True,
         seed=config.seed,
-        group_episodes=config.group_episodes,
         fields=("physics",) if physics_fields else (),
         window_stride=config.window_stride,
+        **common,
     )
-    val_stream = WindowStream(layout, spec, "val", batch_size=512, shuffle=False, group_episodes=config.group_episodes, fields=("kinematics",))
+    val_stream = windows_for(layout, spec, "val", batch_size=512, shuffle=False, fields=("kinematics",), **common)
     if train_stream.windows == 0 or val_stream.windows == 0:
         raise UserError(
             f"{', '.join(map(str, data))}: the train or val split has no windows of {spec.t_in}+{spec.horizon} frames at {spec.rate_hz:g} Hz; generate longer or more episodes"
@@ -271,7 +318,7 @@ def _open_run_folder(run: Run) -> None:
     resolved = {k: v for k, v in run.args.items() if k != "mjcf"}
     config = {"model": run.config.model, "model_args_resolved": resolved, "data": [str(d) for d in run.data], **_config_json(run.config)}
     (run.out / "config.json").write_text(json.dumps(config, indent=2))
-    run.writer = _tensorboard(run.out)
+    run.writer = logging_choice.writer(run.out, run.config.logger)
     run.steps_log = open(run.out / "steps.jsonl", "a")  # noqa: SIM115  per-step loss (DDP equivalence), closed by train()
 
 
@@ -280,10 +327,11 @@ def _open_run_folder(run: Run) -> None:
 
 
 def lr_at(step: int, total: int, config: TrainConfig) -> float:
-    """Linear warmup, then cosine decay to ``min_lr_fraction``."""
-    if step < config.warmup_steps:
-        return config.lr * (step + 1) / config.warmup_steps
-    progress = min(1.0, (step - config.warmup_steps) / max(1, total - config.warmup_steps))
+    """Linear warmup over ``warmup_steps``, then cosine decay to ``min_lr_fraction``."""
+    warmup = config.warmup_steps
+    if step < warmup:
+        return config.lr * (step + 1) / warmup
+    progress = min(1.0, (step - warmup) / max(1, total - warmup))
     return config.lr * (config.min_lr_fraction + (1 - config.min_lr_fraction) * 0.5 * (1 + math.cos(math.pi * progress)))
 
 
@@ -297,16 +345,20 @@ def masked_mse(q_pred: torch.Tensor, batch: dict) -> torch.Tensor:
 def train_step(run: Run, batch: dict) -> tuple[float, float, int]:
     """One optimizer step on this rank's share of a global batch: (loss, physics loss, rows)."""
     config, progress, world = run.config, run.progress, run.world
-    batch = {k: v.to(run.device, non_blocking=True) for k, v in batch.items()}
+    batch = {k: v.to(run.device, non_blocking=True) for k, v in batch.items()}  # a no-op for the in-memory path
     global_rows = len(batch["q_last"])
     if world > 1:  # this rank's share of the global batch: rows rank, rank + world, …
         batch = {k: v[run.rank :: world] for k, v in batch.items()}
     for group in run.optimizer.param_groups:
         group["lr"] = lr_at(progress["step"], run.total_steps, config)
-    q_pred = batch["q_last"].unsqueeze(1) + run.net(batch)
+    with _autocast(run):
+        correction = run.net(batch)
+    q_pred = batch["q_last"].unsqueeze(1) + correction.float()  # the losses in float32 whatever the precision
     loss = config.lambda_mse * masked_mse(q_pred, batch)
-    loss_phy = physics.physics_loss(q_pred, batch, run.spec.rate_hz) if run.model.uses_physics_loss else None
-    if loss_phy is not None:
+    loss_phy = None
+    if run.prior is not None:
+        residual, loop = run.prior.terms(q_pred, batch, one_config=True)
+        loss_phy = residual + config.lambda_loop * loop
         loss = loss + config.lambda_phy * loss_phy
     if not torch.isfinite(loss):
         kept = f"{run.last_path} keeps the last good state" if run.last_path.exists() else "no checkpoint was written yet"
@@ -325,8 +377,9 @@ def train_step(run: Run, batch: dict) -> tuple[float, float, int]:
     step_loss = loss.detach() * (len(q_pred) / global_rows)
     if world > 1:
         torch.distributed.all_reduce(step_loss)
-    if run.steps_log is not None:
+    if run.steps_log is not None:  # flushed per step: a kill loses at most the step in flight
         run.steps_log.write(json.dumps({"step": progress["step"], "loss": step_loss.item()}) + "\n")
+        run.steps_log.flush()
     return loss.item(), loss_phy.item() if loss_phy is not None else 0.0, len(q_pred)
 
 
@@ -339,13 +392,13 @@ def train_epoch(run: Run) -> EpochStats:
     run.model.train()
     stats = EpochStats(started=time.perf_counter())
     run.callbacks.on_epoch_start(epoch + 1, run.epochs, len(run.train_stream), progress["batch"])
-    for batch in loader(run.train_stream, config.workers) if run.trainable else []:
+    for batch in loader(run.train_stream, config.workers, pin_memory=run.device.type == "cuda") if run.trainable else []:
         loss, loss_phy, n = train_step(run, batch)
         stats.seen += n
         stats.loss_sum += loss * n
         stats.phy_sum += loss_phy * n
         run.callbacks.on_step(stats.loss_sum / stats.seen, stats.seen / max(time.perf_counter() - stats.started, 1e-9))
-        if _agree(config.max_minutes and run.elapsed() > 60 * config.max_minutes, run.world):
+        if _agree(config.max_minutes and run.elapsed() > 60 * config.max_minutes, run.world, run.device):
             break  # the time budget ends the run mid-epoch: validate what we have and stop
         if run.lead and time.perf_counter() - run.last_save > config.checkpoint_every_s:
             progress["elapsed_s"] = run.elapsed()
@@ -397,7 +450,7 @@ def end_epoch(run: Run, stats: EpochStats, val: dict) -> tuple[dict, bool, bool]
     over_budget = bool(config.max_minutes) and progress["elapsed_s"] > 60 * config.max_minutes
     if stop or over_budget:
         progress["stopped"] = "early stopping on validation" if stop else f"time budget of {config.max_minutes:g} min"
-    over_budget = _agree(over_budget, run.world)
+    over_budget = _agree(over_budget, run.world, run.device)
     return record, improved, stop or over_budget
 
 
@@ -467,13 +520,20 @@ def _distributed() -> tuple[int, int]:
     return torch.distributed.get_rank(), world
 
 
-def _agree(flag: bool, world: int) -> bool:
-    """Rank 0's decision on every rank (time budgets differ by a few ms between processes)."""
+def _agree(flag: bool, world: int, device: torch.device | str = "cpu") -> bool:
+    """Rank 0's decision on every rank (time budgets differ by a few ms between processes). The
+    tensor lives on the training device: NCCL broadcasts CUDA tensors only."""
     if world <= 1:
         return bool(flag)
-    value = torch.tensor([1.0 if flag else 0.0])
+    value = torch.tensor([1.0 if flag else 0.0], device=device)
     torch.distributed.broadcast(value, 0)
     return bool(value.item())
+
+
+def _autocast(run: Run):
+    """bf16 autocast of the forward on CUDA with ``precision = "bf16"``; otherwise nothing."""
+    enabled = run.config.precision == "bf16" and run.device.type == "cuda"
+    return torch.autocast(device_type=run.device.type, dtype=torch.bfloat16, enabled=enabled)
 
 
 def _log_scalars(run: Run, record: dict) -> None:
@@ -497,11 +557,3 @@ def _write_jsonl(path: Path, history: list[dict]) -> None:
     tmp = path.with_name(path.name + ".tmp")
     tmp.write_text("".join(json.dumps(r) + "\n" for r in history))
     os.replace(tmp, path)
-
-
-def _tensorboard(out: Path):
-    try:
-        from torch.utils.tensorboard import SummaryWriter
-    except ImportError:  # tensorboard is optional
-        return None
-    return SummaryWriter(str(out / "tensorboard"))

@@ -37,7 +37,6 @@ import torch
 
 from hybridmech.core.errors import UserError
 from hybridmech.data.reader import bulk
-from hybridmech.learn.kinematics import compile_mjcf
 
 MODALITIES = ("q", "qd", "tau")  # the paper's three input modes: angle, velocity, torque
 TRACKS = ("forecast", "commanded")
@@ -57,8 +56,12 @@ class WindowSpec:
     def __post_init__(self):
         if self.track not in TRACKS:
             raise UserError(f"unknown track {self.track!r}; choose one of: {', '.join(TRACKS)}")
-        if self.t_in < 2 or self.horizon < 2:
-            raise UserError("t_in and horizon must be at least 2 frames")
+        for name, low in (("t_in", 2), ("horizon", 3)):  # the physics residual differences 3 predicted frames
+            value = getattr(self, name)
+            if not isinstance(value, int) or isinstance(value, bool) or value < low:
+                raise UserError(f"`{name}` must be an integer ≥ {low} frames, not {value!r}")
+        if not isinstance(self.rate_hz, int | float) or not 0 < self.rate_hz < float("inf"):
+            raise UserError(f"`rate_hz` must be a finite number > 0, not {self.rate_hz!r}")
 
 
 # ---------------------------------------------------------------------------------------------
@@ -105,14 +108,6 @@ class Source:
                 fingerprint=str(ds.attrs.get("fingerprint", "")),
             )
 
-    def dynamics(self, config: int) -> tuple[float, np.ndarray]:
-        """(timestep, joint damping) of configuration ``config``: what the physics loss needs of the simulator."""
-        key = (self.path, config)
-        if key not in _DYNAMICS:
-            model = compile_mjcf(self.config_mjcf[config])
-            _DYNAMICS[key] = (float(model.opt.timestep), model.dof_damping.copy())
-        return _DYNAMICS[key]
-
     def decimation(self, rate_hz: float) -> int:
         factor = round(1.0 / (self.cycle_s * rate_hz))
         if factor < 1 or abs(factor * self.cycle_s * rate_hz - 1) > 1e-6:
@@ -137,17 +132,16 @@ class Source:
         return np.flatnonzero(mask)
 
 
-_DYNAMICS: dict[tuple[str, int], tuple[float, np.ndarray]] = {}
-
-
 # ---------------------------------------------------------------------------------------------
 # one episode, decimated
 
 
 def read_episode(src: Source, row: int, spec: WindowSpec, fields: set[str]) -> dict[str, np.ndarray]:
     """Decimated arrays of one episode: ``q, qd, tau, q_exact`` (n, J) always; ``cmd`` (n, J) on the
-    commanded track; with "physics": ``time`` (n,), ``acc`` (n, J) and ``M`` (n, J, J); with
-    "kinematics": ``ee`` (n, 3) and ``anchors`` (n, J, 3)."""
+    commanded track; with "physics": ``time`` (n,), ``tau_bar`` (n, J), the applied torque
+    averaged over each frame's difference stencil, and ``stencil_weight`` (n,), the stencil's
+    weight sum (``consistency.coarse_torque``, ``coarse_weight``); with "kinematics":
+    ``ee`` (n, 3), ``ee_quat`` (n, 4) and ``anchors`` (n, J, 3)."""
     f = bulk(src.path)
     s, length = int(src.episode_start[row]), int(src.episode_length[row])
     step = src.decimation(spec.rate_hz)
@@ -163,16 +157,15 @@ def read_episode(src: Source, row: int, spec: WindowSpec, fields: set[str]) -> d
         cmd[:, [src.joint_names.index(name) for name in src.actuator_joints]] = blocks
         out["cmd"] = cmd
     if "physics" in fields:
-        from hybridmech.learn.physics import coarse_acceleration
+        from hybridmech.learn.consistency import coarse_torque, coarse_weight
 
-        raw = {name: f[name][s : s + length] for name in ("time", "M", "tau_exact", "qfrc_passive", "qfrc_constraint", "qfrc_bias")}
+        raw = {name: f[name][s : s + length] for name in ("time", "tau_exact")}
         out["time"] = raw["time"][::step][:n].astype(np.float64)
-        timestep, damping = src.dynamics(int(src.episode_config[row]))
-        out["acc"] = coarse_acceleration(raw, step, n, timestep, damping).astype(np.float32)
-        out["damping"] = damping.astype(np.float32)
-        out["M"] = raw["M"][::step][:n].astype(np.float32)
+        out["tau_bar"] = coarse_torque(raw, step, n).astype(np.float32)
+        out["stencil_weight"] = coarse_weight(raw, step, n).astype(np.float32)
     if "kinematics" in fields:
         out["ee"] = f["ee_pos"][pick].astype(np.float32)
+        out["ee_quat"] = f["ee_quat"][pick].astype(np.float32)
         out["anchors"] = f["joint_pos"][pick].astype(np.float32)
     return out
 
@@ -266,16 +259,16 @@ def collate(
     mask = np.zeros((B, J), bool)
     dq_scale = np.ones((B, J), np.float32)
     cmd = np.zeros((B, H, J), np.float32) if spec.track == "commanded" else None
-    physics = "acc" in episodes[0]
+    physics = "tau_bar" in episodes[0]
     kinematic = "ee" in episodes[0]
     if physics:
         times = np.zeros((B, H + 1), np.float32)
-        acc = np.zeros((B, H - 1, J), np.float32)
-        M = np.tile(np.eye(J, dtype=np.float32), (B, H - 1, 1, 1))
+        tau_bar = np.zeros((B, H, J), np.float32)
+        stencil_weight = np.zeros((B, H), np.float32)
         q_anchor = np.zeros((B, J), np.float32)
-        damping = np.zeros((B, J), np.float32)
     if kinematic:
         ee = np.zeros((B, H, 3), np.float32)
+        ee_quat = np.zeros((B, H, 4), np.float32)
         anchors = np.zeros((B, H, J, 3), np.float32)
     for e in np.unique(which):
         rows = np.flatnonzero(which == e)
@@ -295,12 +288,12 @@ def collate(
         if physics:
             t0 = ep["time"][ends[rows]]
             times[rows] = (ep["time"][np.concatenate([ends[rows, None], fu], 1)] - t0[:, None]).astype(np.float32)
-            acc[rows, :, :n_j] = ep["acc"][fu[:, :-1]]
-            M[np.ix_(rows, np.arange(H - 1), np.arange(n_j), np.arange(n_j))] = ep["M"][fu[:, :-1]]
+            tau_bar[rows, :, :n_j] = ep["tau_bar"][fu]
+            stencil_weight[rows] = ep["stencil_weight"][fu]
             q_anchor[rows, :n_j] = ep["q_exact"][ends[rows]]
-            damping[rows, :n_j] = ep["damping"]
         if kinematic:
             ee[rows] = ep["ee"][fu]
+            ee_quat[rows] = ep["ee_quat"][fu]
             anchors[rows, :, :n_j] = ep["anchors"][fu]
     batch = {
         "x": torch.from_numpy(x),  # (B, T, J, 3) normalized angle, velocity, torque
@@ -316,15 +309,30 @@ def collate(
         batch["cmd"] = torch.from_numpy(cmd)  # (B, H, J) normalized future commands
     if physics:
         batch |= {
-            "times": torch.from_numpy(times),
-            "acc": torch.from_numpy(acc),
-            "M": torch.from_numpy(M),
-            "q_anchor": torch.from_numpy(q_anchor),
-            "damping": torch.from_numpy(damping),
+            "times": torch.from_numpy(times),  # (B, H+1) s since frame t, with the fieldbus jitter
+            "tau_bar": torch.from_numpy(tau_bar),  # (B, H, J) applied torque over each future frame's stencil
+            "stencil_weight": torch.from_numpy(stencil_weight),  # (B, H) ρ of each future frame's stencil
+            "q_anchor": torch.from_numpy(q_anchor),  # (B, J) exact q(t)
         }
     if kinematic:
-        batch |= {"ee": torch.from_numpy(ee), "anchors": torch.from_numpy(anchors)}
+        batch |= {"ee": torch.from_numpy(ee), "ee_quat": torch.from_numpy(ee_quat), "anchors": torch.from_numpy(anchors)}
     return batch
+
+
+def split_episodes(layout: Layout, spec: WindowSpec, split: str) -> tuple[list[tuple[int, int, int]], list[int]]:
+    """(file, row, windows) of every episode of the split that holds a window, and the global
+    index of each file's first configuration."""
+    episodes, config_offsets, config_offset = [], [], 0
+    for k, src in enumerate(layout.sources):
+        config_offsets.append(config_offset)
+        config_offset += len(src.config_mjcf)
+        step = src.decimation(spec.rate_hz)
+        for row in src.episodes_of(split, spec.holdout_configs):
+            n = (int(src.episode_length[row]) - 1) // step + 1
+            windows = n - spec.t_in - spec.horizon + 1
+            if windows > 0:
+                episodes.append((k, int(row), windows))
+    return episodes, config_offsets
 
 
 class WindowStream(torch.utils.data.IterableDataset):
@@ -348,19 +356,7 @@ class WindowStream(torch.utils.data.IterableDataset):
         self.batch_size, self.shuffle, self.seed, self.group_episodes = batch_size, shuffle, seed, group_episodes
         self.fields, self.window_stride = set(fields), window_stride
         self.epoch, self.skip_batches = 0, 0
-        # (file, row, windows) of every episode of the split
-        self.episodes: list[tuple[int, int, int]] = []
-        config_offset = 0
-        self.config_offsets = []
-        for k, src in enumerate(layout.sources):
-            self.config_offsets.append(config_offset)
-            config_offset += len(src.config_mjcf)
-            step = src.decimation(spec.rate_hz)
-            for row in src.episodes_of(split, spec.holdout_configs):
-                n = (int(src.episode_length[row]) - 1) // step + 1
-                windows = n - spec.t_in - spec.horizon + 1
-                if windows > 0:
-                    self.episodes.append((k, int(row), windows))
+        self.episodes, self.config_offsets = split_episodes(layout, spec, split)
         self.episode_ids = {(k, r): i for i, (k, r, _) in enumerate(self.episodes)}
 
     @property
@@ -439,9 +435,14 @@ class WindowStream(torch.utils.data.IterableDataset):
         return collate(episodes, np.concatenate(which), np.concatenate(ends), file_of, self.layout, self.spec, np.asarray(meta, np.int64))
 
 
-def loader(stream: WindowStream, workers: int = 0) -> torch.utils.data.DataLoader:
-    """A DataLoader over a stream of whole batches (the stream batches itself)."""
-    return torch.utils.data.DataLoader(stream, batch_size=None, num_workers=workers, persistent_workers=False, prefetch_factor=4 if workers else None)
+def loader(stream, workers: int = 0, pin_memory: bool = False):
+    """What a training epoch iterates: a DataLoader over a lazy stream of whole batches (the stream
+    batches itself; ``pin_memory`` for non-blocking copies to a GPU), or the in-memory cache itself."""
+    if not isinstance(stream, WindowStream):
+        return stream  # cache.WindowCache: its batches already live on the training device
+    return torch.utils.data.DataLoader(
+        stream, batch_size=None, num_workers=workers, persistent_workers=False, prefetch_factor=4 if workers else None, pin_memory=pin_memory
+    )
 
 
 def build_layout(paths: list[str | Path], spec: WindowSpec) -> Layout:

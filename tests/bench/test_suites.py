@@ -90,7 +90,7 @@ def test_tiny_ablation_end_to_end(tmp_path):
 def test_all_runs_every_suite_and_every_suite_has_both_forms():
     from hybridmech.bench import _suites
 
-    assert list(_suites()) == ["gen", "loader", "ablation", "disturbance", "physics", "latency"] == list(SETTINGS)
+    assert list(_suites()) == ["gen", "loader", "train", "ablation", "disturbance", "physics", "latency"] == list(SETTINGS)
     for name in _suites():
         assert isinstance(load(name, quick=True), SETTINGS[name]) and isinstance(load(name, quick=False), SETTINGS[name])
     ablation = load("ablation", quick=True)
@@ -164,3 +164,18 @@ def test_tiny_gen_suite_reports_both_baselines_from_the_runs_it_keeps(tmp_path):
     assert r["bare_steps_per_s"] == max(r["bare_runs_steps_per_s"]) and r["ratio"] == r["gen_steps_per_s"] / r["bare_steps_per_s"]
     assert r["ratio_profiler_off"] == r["gen_steps_per_s"] / r["bare_profiler_off_steps_per_s"]
     assert "dof6:" in result.summary and "profiler off in both" in result.summary
+
+
+def test_tiny_train_suite_times_every_path_in_fresh_processes(tmp_path):
+    from hybridmech.bench import train_speed
+    from hybridmech.bench.settings import TrainSpeedSettings
+
+    settings = TrainSpeedSettings(episodes=6, duration_s=3.0, models=("linear", "st"), paper_models=(), steps=2, rounds=1, batch_size=32)
+    result = train_speed.run(settings, out=tmp_path, quick=True)
+    for name in ("linear", "st"):
+        cell = result.data[f"{name}@cpu-small"]
+        assert cell["in_memory"]["data_path"] == "WindowCache" and cell["lazy"]["data_path"] == "WindowStream"
+        for path in cell.values():
+            assert path["windows_per_s"] > 0 and path["ratio"] == path["step_s_loader"] / path["step_s_in_memory"]
+            assert path["peak_rss_mb"] > 50  # a real process with torch in it
+    assert "linear" in result.summary and "st" in result.summary

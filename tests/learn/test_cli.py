@@ -167,3 +167,20 @@ def test_nan_loss_stops_with_a_clear_message_and_keeps_the_checkpoint(data6, tin
     assert (tmp_path / "r" / "last.pt").is_file()
     weights = _weights(tmp_path / "r" / "last.pt")
     assert all(torch.isfinite(w).all() for w in weights.values())
+
+
+def test_resume_checks_what_it_resumes(data6, data10, tiny_recipe, tmp_path):
+    """--resume continues the run's own configuration on the run's own, unchanged data: other
+    data, a flag that changes the run, or a dataset regenerated at the same path are refused."""
+    data = tmp_path / "d.h5"
+    shutil.copy(data6, data)
+    out = tmp_path / "run"
+    first = run_cli("train", data, "--model", "linear", "--recipe", tiny_recipe, "--epochs", "1", "--out", out)
+    assert first.returncode == 0, first.stderr
+    assert_one_line_error(run_cli("train", data10, "--out", out, "--resume"), "was trained on", str(data))
+    assert_one_line_error(run_cli("train", data, "--out", out, "--resume", "--epochs", "3"), "epochs = 1", "gives 3")
+    assert_one_line_error(run_cli("train", data, "--out", out, "--resume", "--model", "lstm"), "model = 'linear'")
+    same = run_cli("train", data, "--out", out, "--resume", "--epochs", "1", "--device", "cpu")  # matching flags are fine
+    assert same.returncode == 0, same.stderr
+    shutil.copy(data10, data)  # another dataset in the run's file
+    assert_one_line_error(run_cli("train", data, "--out", out, "--resume"), "has changed", "fingerprint")

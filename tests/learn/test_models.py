@@ -1,10 +1,11 @@
-"""Every registry model runs on both ends of the family and can fit one batch."""
+"""Every registry model runs on both ends of the family and can fit one batch; the ladder is
+nested; the graph follows the state."""
 
 import pytest
 import torch
 
-from hybridmech.learn import physics
 from hybridmech.learn.models import MODELS, build_model, count_parameters
+from hybridmech.learn.prior import PhysicsPrior
 from hybridmech.learn.train import TrainConfig, masked_mse, model_arguments
 from hybridmech.learn.windows import WindowSpec, WindowStream, build_layout
 
@@ -12,7 +13,7 @@ SPEC = WindowSpec(t_in=20, horizon=10)
 SMALL_ARGS = {
     "lstm": {"d": 32},
     "mamba": {"d": 16, "state": 4},
-    "transformer": {"d": 32, "heads": 2},
+    "transformer": {"d": 16, "heads": 2},
     "st": {"d": 16, "heads": 2},
     "st-dgcn": {"d": 16, "heads": 2},
     "full": {"d": 16, "heads": 2},
@@ -41,11 +42,12 @@ def test_overfits_one_batch(batches, name, dof):
     layout, batch = batches[dof]
     model = _model(name, layout)
     optimizer = torch.optim.Adam(model.parameters(), lr=1e-2)
+    prior = PhysicsPrior(layout, SPEC) if model.uses_physics_loss else None
 
     def loss_of():
         q_pred = batch["q_last"].unsqueeze(1) + model(batch)
         loss = masked_mse(q_pred, batch)
-        return loss + 0.5 * physics.physics_loss(q_pred, batch, SPEC.rate_hz) if model.uses_physics_loss else loss
+        return loss + 0.5 * sum(prior.terms(q_pred, batch)) if prior is not None else loss
 
     first = loss_of().item()
     for _ in range(600):
@@ -77,14 +79,46 @@ def test_learned_models_start_at_constant_velocity(batches):
         torch.testing.assert_close(_model(name, layout)(batch), cv, msg=name)
 
 
-def test_dynamic_graph_is_state_dependent(batches):
+def test_the_graph_follows_the_state(batches):
+    """The adjacency's off-diagonal entries change across the windows of one configuration and
+    between configurations by tens of percent of their value, not by round-off (the old all-pairs
+    proximity graph changed by 1e-3 of 0.33)."""
     layout, batch = batches[6]
     model = _model("st-dgcn", layout)
-    A = model.graph.adjacency(model.anchors(batch), batch["mask"])  # (B, T, J, J)
-    assert (A - A[:, :1]).abs().amax() > 1e-4  # changes over time within a window
-    assert (A - A[:1]).abs().amax() > 1e-3  # and between configurations
+    q = batch["q_hist"][:, model.embed.last_frames(SPEC.t_in)]  # (B, N, J)
+    C = model.graph.coupling(q, batch["meta"][:, 0])  # (B, N, J, J) mask ⊙ normalized |M_ij|
+    links = model.graph.topology[0].bool()
+    assert links.any() and torch.equal(links, links.T) and not links.diagonal().any()
+    assert (C[..., ~links] == 0).all()  # only the mechanism's own links carry weight
+    coupling = C[..., links].flatten(0, 1)  # (B·N, links) over every window and token time
+    live = coupling.mean(0) > 1e-3  # links whose joints are inertially coupled at all
+    spread = (coupling.amax(0) - coupling.amin(0))[live] / coupling.mean(0)[live]
+    print(f"inertial coupling of {int(live.sum())} live links: relative range over windows {spread.tolist()}")
+    assert spread.max() > 0.15 and spread.median() > 0.03
+    # the CPU fast path (MuJoCo's own inertia) is the torch dynamics' inertia
+    torch.testing.assert_close(model.graph.mass_matrices(0, q), model.graph.dynamics[0].mass_matrix(q), rtol=1e-5, atol=1e-6)
+    A = model.graph.adjacency(q, batch["meta"][:, 0])
     assert (A >= 0).all()
     torch.testing.assert_close(A, A.transpose(-1, -2))
+    torch.testing.assert_close(A.sum(-1).clamp(max=2), A.sum(-1).clamp(max=2))  # finite everywhere
+
+
+def test_the_ladder_is_nested(batches):
+    """transformer → st → st-dgcn → full: the same tokens and head, each rung one component more,
+    parameter counts within 10 % of each other at both recipes' sizes."""
+    from hybridmech.learn.train import load_recipe
+
+    layout, _ = batches[6]
+    for recipe in ("cpu-small", "paper"):
+        counts = {}
+        for name in ("transformer", "st", "st-dgcn", "full"):
+            config = load_recipe(recipe, name)
+            model = build_model(name, **model_arguments(config, layout))
+            counts[name] = count_parameters(model)
+            assert type(model.head).__name__ == "ForecastHead" and type(model.embed).__name__ == "PatchEmbedding"
+        print(recipe, counts)
+        assert max(counts.values()) <= 1.1 * min(counts.values()), counts
+        assert counts["st-dgcn"] == counts["full"]
 
 
 def test_paper_size(batches):

@@ -1,66 +1,123 @@
-"""The physics loss: at its finite-difference floor on ground truth, far above it on noisy angles,
-and it needs the Coriolis/gravity and closed-loop constraint terms to get there."""
+"""The physics loss of ``full`` as training sees it (``prior.PhysicsPrior`` on real batches): at
+its floor on the exact future, far above it for an acceleration error or an opened loop, and its
+gradient leads back to the truth; the 100 Hz stencil needs every term of the equation of motion."""
 
 import numpy as np
+import pytest
 import torch
 
 from hybridmech.data.reader import bulk
 from hybridmech.learn import physics
-from hybridmech.learn.windows import WindowSpec, WindowStream, build_layout
+from hybridmech.learn.cache import WindowCache
+from hybridmech.learn.kinematics import compile_mjcf
+from hybridmech.learn.prior import PhysicsPrior
+from hybridmech.learn.windows import WindowSpec, build_layout
+
+SPEC = WindowSpec(t_in=20, horizon=10)
 
 
-def _batch(path, dof_fields=("physics",)):
-    spec = WindowSpec(t_in=20, horizon=10)
-    layout = build_layout([path], spec)
-    stream = WindowStream(layout, spec, "train", batch_size=512, shuffle=True, fields=dof_fields)
-    return next(iter(stream)), layout
+def _setup(path):
+    layout = build_layout([path], SPEC)
+    batch = next(iter(WindowCache(layout, SPEC, "train", batch_size=256, shuffle=True, fields=("physics",))))
+    batch = {k: v.double() if v.is_floating_point() else v for k, v in batch.items()}
+    return layout, batch, PhysicsPrior(layout, SPEC, torch.float64)
 
 
-def test_physics_loss_floor_vs_noisy(data6, data10):
-    for path in (data6, data10):
-        batch, _ = _batch(path)
-        floor = physics.physics_loss(batch["y"].double(), {k: v.double() if v.is_floating_point() else v for k, v in batch.items()}, 100.0).item()
-        noisy_q = batch["y"] + 1e-3 * torch.randn(batch["y"].shape, generator=torch.Generator().manual_seed(0))  # 0.06° of noise
-        noisy = physics.physics_loss(noisy_q, batch, 100.0).item()
-        encoder = physics.physics_loss(batch["y"] + np.deg2rad(0.01) * torch.randn_like(batch["y"]), batch, 100.0).item()  # one encoder count
-        print(f"{path.name}: L_phy ground truth {floor:.3e}, with 1e-3 rad noise {noisy:.3e} ({noisy / floor:.1e}×), with 0.01° noise {encoder:.3e}")
-        assert floor < 1e-8  # the floor: the integrator's round-off through a 1/Δt² stencil
-        assert noisy >= 100 * floor
-        assert encoder >= 100 * floor
+@pytest.mark.parametrize("dof", [6, 10])
+def test_floor_on_the_truth_and_far_above_it_off_it(data6, data10, dof):
+    layout, batch, prior = _setup(data6 if dof == 6 else data10)
+    eom_floor, loop_floor = (float(t) for t in prior.terms(batch["y"], batch))
+    src = layout.sources[0]
+    actuated = np.flatnonzero(src.actuated)
+    passive = np.flatnonzero(~np.asarray(src.actuated))
+    t = batch["times"][:, 1:]  # (B, H) s since frame t
+    print(f"dof{dof}: L_eom floor {eom_floor:.3g}, L_loop floor {loop_floor:.3g}")
+    for j in actuated:  # 0.1 rad/s² of acceleration error on one actuated joint over the horizon
+        q = batch["y"].clone()
+        q[..., j] += 0.5 * 0.1 * t**2
+        eom = float(prior.terms(q, batch)[0])
+        assert eom >= 10 * eom_floor, (j, eom, eom_floor)
+    for j in passive:  # a loop opened by 1 mrad on one passive joint
+        q = batch["y"].clone()
+        q[..., j] += 1e-3
+        loop = float(prior.terms(q, batch)[1])
+        assert loop >= 10 * loop_floor, (j, loop, loop_floor)
+    assert loop_floor < 1e-4  # mm²: the logged motion closes its loops to µm
 
 
-def test_residual_needs_the_constraint_and_bias_forces(data6):
-    """Drop a term of the equation of motion and the truth is no longer at the floor: the loss
-    really contains the closed-loop constraint forces and the Coriolis/centrifugal/gravity terms."""
-    batch, layout = _batch(data6)
+def test_the_gradient_leads_back_to_the_truth(data6):
+    """Noisy angles descend towards the truth under the physics terms alone (no labels)."""
+    _, batch, prior = _setup(data6)
+    noise = 2e-4 * torch.randn(batch["y"].shape, generator=torch.Generator().manual_seed(0), dtype=torch.float64)
+    q = (batch["y"] + noise).requires_grad_()
+    first = sum(prior.terms(q, batch))
+    optimizer = torch.optim.Adam([q], lr=2e-5)
+    for _ in range(100):
+        optimizer.zero_grad()
+        loss = sum(prior.terms(q, batch))
+        loss.backward()
+        optimizer.step()
+    assert float(loss) < 0.5 * float(first)
+
+
+def test_one_configuration_per_step_is_an_unbiased_estimate(data6):
+    """Training scores the configuration of the batch's first window only; over the windows that
+    estimate averages to the full-batch loss (each configuration weighted by its share)."""
+    _, batch, prior = _setup(data6)
+    q = batch["y"] + 1e-4
+    full = prior.terms(q, batch)
+    configs = batch["meta"][:, 1]
+    estimates = []
+    for c in torch.unique(configs).tolist():
+        first = int(torch.nonzero(configs == c)[0])
+        order = torch.cat([torch.tensor([first]), torch.arange(len(configs))[torch.arange(len(configs)) != first]])
+        share = float((configs == c).double().mean())
+        estimates.append([share * float(t) for t in prior.terms(q[order], {k: v[order] for k, v in batch.items()}, one_config=True)])
+    np.testing.assert_allclose(np.sum(estimates, 0), [float(t) for t in full], rtol=1e-9)
+
+
+def test_the_100hz_stencil_needs_the_constraint_and_bias_forces(data6):
+    """Drop a term of the equation of motion and the logged motion no longer balances over the
+    100 Hz stencil: the closed-loop constraint forces and the Coriolis/centrifugal/gravity terms
+    are really in it, and the instantaneous accelerations are not what a 100 Hz difference sees."""
+    layout = build_layout([data6], SPEC)
     src = layout.sources[0]
     f = bulk(src.path)
     n = int(src.episode_length[0])
     raw = {k: f[k][:n] for k in ("time", "M", "tau_exact", "qfrc_passive", "qfrc_constraint", "qfrc_bias")}
-    timestep, damping = src.dynamics(int(src.episode_config[0]))
+    model = compile_mjcf(src.config_mjcf[int(src.episode_config[0])])
     q = f["q_exact"][:n:10]
     times = torch.from_numpy(raw["time"][::10][None])
     _, acc_fd = physics.second_difference(torch.from_numpy(q[None]), times)
 
     def misfit(**drop):
         terms = {k: (np.zeros_like(v) if k in drop else v) for k, v in raw.items()}
-        acc = physics.coarse_acceleration(terms, 10, len(q), timestep, damping)[1:-1]
+        acc = physics.coarse_acceleration(terms, 10, len(q), float(model.opt.timestep), model.dof_damping.copy())[1:-1]
         return float(np.sqrt(np.mean((acc_fd[0].numpy() - acc) ** 2)))
 
     full = misfit()
     assert full < 1e-4
     assert misfit(qfrc_constraint=True) > 1e3 * full
     assert misfit(qfrc_bias=True) > 1e3 * full
-    # instantaneous accelerations instead of the stencil-consistent ones: a much higher "floor"
     qdd = f["qdd_exact"][:n:10][1:-1]
     assert np.sqrt(np.mean((acc_fd[0].numpy() - qdd) ** 2)) > 100 * full
 
 
-def test_physics_loss_gradient_points_back_to_the_truth(data6):
-    batch, _ = _batch(data6)
-    q = (batch["y"] + 1e-3 * torch.randn_like(batch["y"])).requires_grad_(True)
-    before = physics.physics_loss(q, batch, 100.0)
-    before.backward()
-    with torch.no_grad():
-        stepped = q - 1e-7 * q.grad / q.grad.abs().max()
-    assert physics.physics_loss(stepped, batch, 100.0) < before
+def test_posture_error_is_zero_on_the_truth_and_measures_a_rotation(data6):
+    """The orientation error eval reports: forward kinematics of the exact angles reproduces the
+    logged end-effector orientation, and a known rotation of the wrist shows up as its angle."""
+    from hybridmech.learn.evaluate import config_kinematics, orientation_error_deg
+
+    layout = build_layout([data6], SPEC)
+    batch = next(iter(WindowCache(layout, SPEC, "val", batch_size=64, shuffle=False, fields=("kinematics",))))
+    fk = config_kinematics(layout)[int(batch["meta"][0, 1])]
+    rows = batch["meta"][:, 1] == batch["meta"][0, 1]
+    q = batch["y"][rows].double()
+    _, quat = fk.ee(q)
+    logged = batch["ee_quat"][rows].double()
+    assert orientation_error_deg(quat.numpy(), logged.numpy()).max() < 1e-3  # float32 storage of the log
+    wrist = layout.sources[0].joint_names.index("wrist_pitch")
+    turned = q.clone()
+    turned[..., wrist] += np.deg2rad(2.0)
+    _, quat_turned = fk.ee(turned)
+    np.testing.assert_allclose(orientation_error_deg(quat_turned.numpy(), logged.numpy()), 2.0, atol=1e-2)

@@ -24,7 +24,7 @@ def test_data_arguments_go_only_to_the_constructors_that_take_them():
 
 
 def test_a_key_no_constructor_takes_is_refused(tmp_path):
-    with pytest.raises(UserError, match=r"unknown argument 'layerz'; valid ones are d, layers, heads, ffn, dropout"):
+    with pytest.raises(UserError, match=r"unknown argument 'layerz'; valid ones are d, layers, heads, ffn, patch, dropout"):
         build_model("transformer", **ARGS, layerz=1)
     assert not set(recipe_arguments("full")) & set(DATA_ARGUMENTS)
 
@@ -32,7 +32,7 @@ def test_a_key_no_constructor_takes_is_refused(tmp_path):
 @pytest.mark.parametrize(
     "text,words",
     [
-        ("[models.transformer]\nlayerz = 1\n", ["[models.transformer]", "'layerz'", "known keys are d, layers, heads, ffn, dropout"]),
+        ("[models.transformer]\nlayerz = 1\n", ["[models.transformer]", "'layerz'", "known keys are d, layers, heads, ffn, patch, dropout"]),
         ("[models.transformer]\njoints = 3\n", ["'joints'"]),  # the data decides it, not the recipe
         ("[models.linear]\nd = 3\n", ["'d'", "takes no arguments"]),
         ("[models.transfomer]\n", ["[models.transfomer]", "names no model"]),

@@ -16,8 +16,8 @@ import inspect
 
 from hybridmech.core.errors import UserError
 from hybridmech.learn.models.baselines import ConstantVelocity, Linear, ZeroVelocity
-from hybridmech.learn.models.sequence import LSTMForecaster, MambaForecaster, TransformerForecaster
-from hybridmech.learn.models.spatiotemporal import SpatioTemporal, SpatioTemporalGraph, SpatioTemporalPhysics
+from hybridmech.learn.models.sequence import LSTMForecaster, MambaForecaster
+from hybridmech.learn.models.spatiotemporal import SpatioTemporal, SpatioTemporalGraph, SpatioTemporalPhysics, TemporalTransformer
 
 MODELS = {
     "zero-velocity": ZeroVelocity,
@@ -25,7 +25,7 @@ MODELS = {
     "linear": Linear,
     "lstm": LSTMForecaster,
     "mamba": MambaForecaster,
-    "transformer": TransformerForecaster,
+    "transformer": TemporalTransformer,
     "st": SpatioTemporal,
     "st-dgcn": SpatioTemporalGraph,
     "full": SpatioTemporalPhysics,

@@ -1,5 +1,6 @@
-"""Temporal sequence models: one token per time step holding every joint's (angle, velocity,
-torque). ``lstm`` and ``mamba`` are recurrent, ``transformer`` attends over time."""
+"""The external baselines of the ladder: recurrent models with one token per time step holding
+every joint's (angle, velocity, torque). ``lstm`` and ``mamba`` end in the ladder's shared
+per-joint ``ForecastHead``."""
 
 from __future__ import annotations
 
@@ -9,26 +10,25 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from hybridmech.learn.models.baselines import horizon_steps, learned_output, zero_
+from hybridmech.learn.models.spatiotemporal import ForecastHead
 
 
-class TemporalHead(nn.Module):
-    """(B, T, d) encoder states -> (B, H, J) normalized Δq. A linear map over time (T -> H) lets
-    every future step read every past state (not just the last one), then a per-step projection
-    that also sees the future commands on the commanded track."""
+class JointFeatures(nn.Module):
+    """(B, T, d) per-time encoder states -> (B, J, H·F) per-joint features for the ladder's shared
+    ``ForecastHead``: a map over time (T -> H) lets every future step read every past state, then
+    each of the H states gives every joint F numbers of its own."""
 
-    def __init__(self, t_in: int, horizon: int, d: int, joints: int, commanded: bool, rate_hz: float):
+    def __init__(self, t_in: int, horizon: int, d: int, joints: int, per_step: int = 4):
         super().__init__()
-        self.register_buffer("steps", horizon_steps(horizon, rate_hz), persistent=False)
         self.time = nn.Linear(t_in, horizon)
-        self.out = nn.Sequential(nn.Linear(d + (joints if commanded else 0), d), nn.GELU(), zero_(nn.Linear(d, joints)))
-        self.commanded = commanded
+        self.joints = nn.Linear(d, joints * per_step)
+        self.shape = (joints, per_step)
+        self.features = horizon * per_step
 
-    def forward(self, h: torch.Tensor, batch) -> torch.Tensor:
+    def forward(self, h: torch.Tensor) -> torch.Tensor:
         z = self.time(h.transpose(1, 2)).transpose(1, 2)  # (B, H, d)
-        if self.commanded:
-            z = torch.cat([z, batch["cmd"]], -1)
-        return learned_output(batch, self.out(z), self.steps)
+        z = F.gelu(self.joints(z)).unflatten(-1, self.shape)  # (B, H, J, F)
+        return z.permute(0, 2, 1, 3).flatten(2)  # (B, J, H·F)
 
 
 def _tokens(batch) -> torch.Tensor:
@@ -43,6 +43,7 @@ class LSTMForecaster(nn.Module):
         self,
         *,
         joints: int,
+        t_in: int,
         horizon: int,
         rate_hz: float,
         commanded: bool = False,
@@ -52,48 +53,12 @@ class LSTMForecaster(nn.Module):
     ):
         super().__init__()
         self.lstm = nn.LSTM(3 * joints, d, num_layers=layers, batch_first=True, dropout=dropout if layers > 1 else 0.0)
-        self.commanded, self.horizon, self.joints = commanded, horizon, joints
-        self.head = nn.Sequential(nn.Linear(d + (horizon * joints if commanded else 0), 2 * d), nn.GELU(), zero_(nn.Linear(2 * d, horizon * joints)))
-        self.register_buffer("steps", horizon_steps(horizon, rate_hz), persistent=False)
+        self.features = JointFeatures(t_in, horizon, d, joints)
+        self.head = ForecastHead(self.features.features, horizon, rate_hz, commanded)
 
     def forward(self, batch):
         h, _ = self.lstm(_tokens(batch))  # (B, T, d)
-        z = h[:, -1]  # the last state summarizes the history
-        if self.commanded:
-            z = torch.cat([z, batch["cmd"].flatten(1)], -1)
-        return learned_output(batch, self.head(z).view(-1, self.horizon, self.joints), self.steps)
-
-
-class TransformerForecaster(nn.Module):
-    """Temporal self-attention over the T input steps (a standard pre-norm encoder)."""
-
-    uses_physics_loss = False
-
-    def __init__(
-        self,
-        *,
-        joints: int,
-        t_in: int,
-        horizon: int,
-        rate_hz: float,
-        commanded: bool = False,
-        d: int = 64,
-        layers: int = 2,
-        heads: int = 4,
-        ffn: int = 4,
-        dropout: float = 0.0,
-    ):
-        super().__init__()
-        self.embed = nn.Linear(3 * joints, d)
-        self.position = nn.Parameter(torch.randn(t_in, d) * 0.02)
-        layer = nn.TransformerEncoderLayer(d, heads, ffn * d, dropout, activation="gelu", batch_first=True, norm_first=True)
-        self.encoder = nn.TransformerEncoder(layer, layers, enable_nested_tensor=False)
-        self.norm = nn.LayerNorm(d)
-        self.head = TemporalHead(t_in, horizon, d, joints, commanded, rate_hz)
-
-    def forward(self, batch):
-        h = self.embed(_tokens(batch)) + self.position  # (B, T, d)
-        return self.head(self.norm(self.encoder(h)), batch)
+        return self.head(self.features(h), batch)
 
 
 class SelectiveScan(nn.Module):
@@ -158,10 +123,11 @@ class MambaForecaster(nn.Module):
         self.blocks = nn.ModuleList(SelectiveScan(d, state, expand) for _ in range(layers))
         self.norms = nn.ModuleList(nn.RMSNorm(d) for _ in range(layers))
         self.norm = nn.RMSNorm(d)
-        self.head = TemporalHead(t_in, horizon, d, joints, commanded, rate_hz)
+        self.features = JointFeatures(t_in, horizon, d, joints)
+        self.head = ForecastHead(self.features.features, horizon, rate_hz, commanded)
 
     def forward(self, batch):
         h = self.embed(_tokens(batch))  # (B, T, d)
         for norm, block in zip(self.norms, self.blocks, strict=True):
             h = h + block(norm(h))
-        return self.head(self.norm(h), batch)
+        return self.head(self.features(self.norm(h)), batch)

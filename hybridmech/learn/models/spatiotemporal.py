@@ -1,89 +1,119 @@
-"""The paper's model family (seed-paper §III): hierarchical spatio-temporal attention (``st``,
-eq. 2–4), plus a dynamic graph convolution over the joints (``st-dgcn``, eq. 5–6), plus the
-Lagrangian physics loss in training (``full``, eq. 7–15; the loss lives in ``physics.py``).
+"""The paper's model family (seed-paper §III) as a nested ladder: every rung has the same tokens,
+the same width and the same output head, and adds exactly one component to the rung below.
 
-Tokens are (time step, joint) pairs: X ∈ R^{T×N×3} (angle, velocity, torque per joint) is
-embedded to H⁽⁰⁾ ∈ R^{T×N×d}. Each layer attends over time per joint and over joints per time
-step, then fuses: H⁽ˡ⁺¹⁾ = LayerNorm(H⁽ˡ⁾ + FFN(H⁽ᵗ⁾ + H⁽ˢ⁾)) (eq. 4).
+    transformer   temporal attention per joint                    (eq. 2)
+    st            + spatial attention per token time, fused       (eq. 3–4)
+    st-dgcn       + dynamic graph convolution over the joints     (eq. 5–6, ``graph.py``)
+    full          + the physics loss in training                  (eq. 7–15, ``prior.py``)
 
-The graph is state-dependent (benchmark pitfall 7): A(t)_ij = exp(−‖p_i(t) − p_j(t)‖ / ℓ), the
-proximity of the joint anchors p(t) that forward kinematics of the measured angles gives at every
-input frame, so the coupling changes with the configuration. Eq. 6's rate of change
-ΔA(t) = A(t) − A(t−1) modulates it multiplicatively, Ã = A ⊙ (1 + tanh(γ·ΔA/Δt)) ≥ 0, then
-self-loops and symmetric normalization D̃^{-½}(Ã + I)D̃^{-½} (eq. 5). ℓ and γ are learned.
+Tokens (``PatchEmbedding``). The input X ∈ R^{T×J×3} (angle, velocity, torque per joint, eq. 1
+normalized) is cut into N = ⌈T/P⌉ temporal patches of P frames per joint (PatchTST): one token
+holds P·3 numbers of one joint, so a window is J×N tokens, not J×T (40 frames → 10 tokens at
+P = 4). The attention cost falls by P² and every linear layer by P, which is what makes the
+model trainable on a CPU; the tokens are kept as one (B, J, N, d) tensor throughout.
+
+A layer (``SpatioTemporalLayer``) projects the tokens once into the queries, keys and values of
+both attentions, attends over the N tokens of each joint (temporal) and over the J joints at each
+token time (spatial, padded joints masked), and fuses them as eq. 4 does,
+H⁽ˡ⁺¹⁾ = LayerNorm(H⁽ˡ⁾ + FFN(W_t·H⁽ᵗ⁾ + W_s·H⁽ˢ⁾)). The temporal-only layer of ``transformer``
+has a feed-forward 2d wider, so both layers have the same parameter count and the ladder compares
+components, not sizes.
+
+The head (``ForecastHead``) is per joint: joint j's N·d encoded history (and on the commanded
+track its H future reference samples) -> its H future corrections, as every learned model
+predicts (``baselines.learned_output``).
 """
 
 from __future__ import annotations
+
+import math
 
 import torch
 import torch.nn.functional as F
 from torch import nn
 
-from hybridmech.learn.kinematics import ForwardKinematics
 from hybridmech.learn.models.baselines import horizon_steps, learned_output, zero_
 
 
+class PatchEmbedding(nn.Module):
+    """x (B, T, J, 3) -> tokens (B, J, N, d): P consecutive frames of one joint per token, plus a
+    joint and a token-time embedding. T not a multiple of P: the oldest frame is repeated in front."""
+
+    def __init__(self, *, joints: int, t_in: int, patch: int, d: int):
+        super().__init__()
+        self.patch, self.patches = patch, math.ceil(t_in / patch)
+        self.pad = self.patches * patch - t_in
+        self.proj = nn.Linear(3 * patch, d)
+        self.joint = nn.Parameter(torch.randn(joints, 1, d) * 0.02)
+        self.position = nn.Parameter(torch.randn(self.patches, d) * 0.02)
+
+    def last_frames(self, t_in: int) -> slice:
+        """The input frames that end each token (for the graph's state at each token)."""
+        return slice(self.patch - 1 - self.pad, t_in, self.patch)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        B, T, J, C = x.shape
+        if self.pad:
+            x = torch.cat([x[:, :1].expand(B, self.pad, J, C), x], 1)
+        tokens = x.view(B, self.patches, self.patch, J, C).permute(0, 3, 1, 2, 4).reshape(B, J, self.patches, self.patch * C)
+        return self.proj(tokens) + self.joint + self.position  # (B, J, N, d)
+
+
 class SpatioTemporalLayer(nn.Module):
-    """Eq. 2–4: temporal attention per joint, spatial attention per time step, fused by an FFN."""
+    """Eq. 2–4 on tokens (B, J, N, d); ``spatial=False`` is the temporal-only layer of ``transformer``."""
 
-    def __init__(self, d: int, heads: int, ffn: int, dropout: float):
+    def __init__(self, d: int, heads: int, ffn: int, dropout: float, spatial: bool = True):
         super().__init__()
-        self.temporal = nn.MultiheadAttention(d, heads, dropout=dropout, batch_first=True)
-        self.spatial = nn.MultiheadAttention(d, heads, dropout=dropout, batch_first=True)
-        self.ffn = nn.Sequential(nn.Linear(d, ffn * d), nn.ReLU(), nn.Dropout(dropout), nn.Linear(ffn * d, d))  # two layers + ReLU, as in the paper
+        if d % heads:
+            raise TypeError(f"width d = {d} is not a multiple of heads = {heads}")
+        self.heads, self.spatial, self.dropout = heads, spatial, dropout
+        branches = 2 if spatial else 1
+        self.qkv = nn.Linear(d, 3 * d * branches)  # the q, k, v projections of every branch in one matmul
+        self.mix = nn.Linear(d * branches, d)  # W_t·H⁽ᵗ⁾ + W_s·H⁽ˢ⁾ in one matmul
+        hidden = (ffn if spatial else ffn + 2) * d  # temporal-only: the spatial branch's 4d² go to the FFN
+        self.ffn = nn.Sequential(nn.Linear(d, hidden), nn.ReLU(), nn.Dropout(dropout), nn.Linear(hidden, d))  # two layers + ReLU, as in the paper
         self.norm = nn.LayerNorm(d)
 
-    def forward(self, h: torch.Tensor, joint_padding: torch.Tensor) -> torch.Tensor:
-        B, T, J, d = h.shape
-        per_joint = h.transpose(1, 2).reshape(B * J, T, d)  # (B·J, T, d): eq. 2, every joint in parallel
-        h_t, _ = self.temporal(per_joint, per_joint, per_joint, need_weights=False)
-        h_t = h_t.view(B, J, T, d).transpose(1, 2)
-        per_time = h.reshape(B * T, J, d)  # (B·T, J, d): eq. 3, every time step in parallel
-        pad = joint_padding.repeat_interleave(T, 0)  # (B·T, J) True where a joint is padding
-        h_s, _ = self.spatial(per_time, per_time, per_time, key_padding_mask=pad, need_weights=False)
-        h_s = h_s.view(B, T, J, d)
-        return self.norm(h + self.ffn(h_t + h_s))  # eq. 4
+    def forward(self, h: torch.Tensor, joint_mask: torch.Tensor) -> torch.Tensor:
+        """h (B, J, N, d), joint_mask (B, J) True for real joints -> (B, J, N, d)."""
+        B, J, N, d = h.shape
+        hd = d // self.heads
+        p = self.dropout if self.training else 0.0
+        qkv = self.qkv(h).view(B, J, N, -1, 3, self.heads, hd)  # (B, J, N, branch, q|k|v, heads, hd)
+        # eq. 2: every joint attends over its own tokens; SDPA gets 4-D contiguous blocks (its fast
+        # CPU kernel; 5-D or strided inputs fall back to a path ~5x slower)
+        q, k, v = qkv[:, :, :, 0].permute(3, 0, 1, 4, 2, 5).reshape(3, B * J, self.heads, N, hd).unbind(0)
+        temporal = F.scaled_dot_product_attention(q, k, v, dropout_p=p)  # (B·J, heads, N, hd)
+        parts = [temporal.view(B, J, self.heads, N, hd).permute(0, 1, 3, 2, 4).reshape(B, J, N, d)]
+        if self.spatial:  # eq. 3: at every token time the joints attend over each other
+            q, k, v = qkv[:, :, :, 1].permute(3, 0, 2, 4, 1, 5).reshape(3, B * N, self.heads, J, hd).unbind(0)
+            # padded joints are no keys (a mixed-dof batch); without padding no mask, which is faster
+            real = None if bool(joint_mask.all()) else joint_mask.repeat_interleave(N, 0)[:, None, None, :]  # (B·N, 1, 1, J)
+            spatial = F.scaled_dot_product_attention(q, k, v, attn_mask=real, dropout_p=p)  # (B·N, heads, J, hd)
+            parts.append(spatial.view(B, N, self.heads, J, hd).permute(0, 3, 1, 2, 4).reshape(B, J, N, d))
+        return self.norm(h + self.ffn(self.mix(torch.cat(parts, -1) if self.spatial else parts[0])))  # eq. 4
 
 
-class DynamicGraph(nn.Module):
-    """Eq. 5–6 on a state-dependent adjacency (module docstring)."""
+class ForecastHead(nn.Module):
+    """(B, J, F) per-joint features (+ the commanded track's (B, H, J) future reference) -> (B, H, J)."""
 
-    def __init__(self, d: int, layers: int, rate_hz: float, length_m: float = 0.3):
+    def __init__(self, features: int, horizon: int, rate_hz: float, commanded: bool):
         super().__init__()
-        self.log_length = nn.Parameter(torch.tensor(float(length_m)).log())  # ℓ, metres
-        self.gain = nn.Parameter(torch.tensor(0.1))  # γ: seconds, scales ΔA/Δt before tanh
-        self.convs = nn.ModuleList(nn.Linear(d, d, bias=False) for _ in range(layers))  # W_g of eq. 5
-        self.fuse = nn.Linear(2 * d, d)
-        self.norm = nn.LayerNorm(d)
-        self.rate_hz = rate_hz
+        self.commanded = commanded
+        self.linear = zero_(nn.Linear(features + (horizon if commanded else 0), horizon))
+        self.register_buffer("steps", horizon_steps(horizon, rate_hz), persistent=False)
 
-    def adjacency(self, anchors: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
-        """anchors (B, T, J, 3), mask (B, J) -> normalized adjacency (B, T, J, J)."""
-        J = anchors.shape[-2]
-        eye = torch.eye(J, dtype=anchors.dtype, device=anchors.device)
-        distance = (anchors.unsqueeze(-2) - anchors.unsqueeze(-3)).norm(dim=-1)  # (B, T, J, J)
-        real = (mask.unsqueeze(-1) & mask.unsqueeze(-2)).unsqueeze(1)  # (B, 1, J, J)
-        A = torch.exp(-distance / self.log_length.exp()) * real * (1 - eye)
-        delta = A - torch.cat([A[:, :1], A[:, :-1]], 1)  # eq. 6: change since the previous frame
-        A = A * (1 + torch.tanh(self.gain * delta * self.rate_hz)) + eye  # modulated, ≥ 0, with self-loops
-        degree = A.sum(-1)  # (B, T, J) ≥ 1
-        scale = degree.rsqrt()
-        return scale.unsqueeze(-1) * A * scale.unsqueeze(-2)
-
-    def forward(self, h: torch.Tensor, anchors: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
-        A = self.adjacency(anchors, mask)
-        z = h
-        for conv in self.convs:
-            z = F.gelu(A @ conv(z))  # eq. 5, independently at every time step
-        return self.norm(h + self.fuse(torch.cat([h, z], -1)))  # residual fusion of Z with H
+    def forward(self, z: torch.Tensor, batch) -> torch.Tensor:
+        if self.commanded:
+            z = torch.cat([z, batch["cmd"].transpose(1, 2)], -1)
+        return learned_output(batch, self.linear(z).transpose(1, 2), self.steps)  # (B, H, J)
 
 
 class SpatioTemporal(nn.Module):
-    """``st``; its subclasses ``st-dgcn`` (``with_graph`` adds the DGCN, which needs the
-    mechanism's ``mjcf``) and ``full`` (``uses_physics_loss`` marks it for training with the
-    physics loss) are the same network."""
+    """``st``; ``transformer`` (no spatial attention), ``st-dgcn`` (plus the graph, which needs the
+    mechanism's ``mjcf``) and ``full`` (``uses_physics_loss``) are its rungs (module docstring)."""
 
-    with_graph = False
+    spatial = True
     uses_physics_loss = False
 
     def __init__(
@@ -96,65 +126,75 @@ class SpatioTemporal(nn.Module):
         commanded: bool = False,
         d: int = 32,
         layers: int = 2,
-        heads: int = 4,
+        heads: int = 2,
         ffn: int = 2,
-        graph_layers: int = 2,
+        patch: int = 10,
         dropout: float = 0.0,
-        mjcf: list[str] | None = None,
     ):
         super().__init__()
-        graph = self.with_graph
-        self.commanded, self.horizon = commanded, horizon
-        self.embed = nn.Linear(3, d)  # shared over joints and modes (eq. 1 already harmonized the scales)
-        self.joint_embedding = nn.Parameter(torch.randn(joints, d) * 0.02)
-        self.time_embedding = nn.Parameter(torch.randn(t_in, d) * 0.02)
-        self.layers = nn.ModuleList(SpatioTemporalLayer(d, heads, ffn, dropout) for _ in range(layers))
-        self.graph = DynamicGraph(d, graph_layers, rate_hz) if graph else None
-        if graph:
-            if not mjcf:
-                raise TypeError("st-dgcn and full need the mechanism's MJCF (mjcf=[...]) for the joint geometry")
-            # one forward kinematics per training file (mechanism); its buffers are rebuilt from mjcf
-            self.kinematics = nn.ModuleList(ForwardKinematics.from_mjcf(x, torch.float32) for x in mjcf)
-            for fk in self.kinematics:
-                for name, buf in list(fk.named_buffers()):
-                    fk.register_buffer(name, buf, persistent=False)  # derived from mjcf, not learned
-        # per-joint decoder: a joint's whole encoded history (and its future commands) -> its H future changes
-        self.head = zero_(nn.Linear(t_in * d + (horizon if commanded else 0), horizon))
-        self.register_buffer("steps", horizon_steps(horizon, rate_hz), persistent=False)
-
-    def anchors(self, batch) -> torch.Tensor:
-        """Joint anchor positions (B, T, J, 3) of the measured input angles."""
-        q = batch["q_hist"]  # (B, T, J)
-        files = batch["meta"][:, 0]
-        out = q.new_zeros(*q.shape, 3)
-        for k, fk in enumerate(self.kinematics):
-            rows = torch.nonzero(files == k).squeeze(1)
-            if len(rows):
-                out[rows, :, : fk.njnt] = fk(q[rows, :, : fk.nq])["anchors"]
-        return out
+        self.t_in = t_in
+        self.embed = PatchEmbedding(joints=joints, t_in=t_in, patch=patch, d=d)
+        self.layers = nn.ModuleList(SpatioTemporalLayer(d, heads, ffn, dropout, self.spatial) for _ in range(layers))
+        self.graph = None
+        self.head = ForecastHead(self.embed.patches * d, horizon, rate_hz, commanded)
 
     def forward(self, batch):
         x, mask = batch["x"], batch["mask"]  # (B, T, J, 3), (B, J)
-        h = self.embed(x) + self.joint_embedding + self.time_embedding[:, None]  # (B, T, J, d)
-        padding = ~mask
+        h = self.embed(x)  # (B, J, N, d)
         for layer in self.layers:
-            h = layer(h, padding)
+            h = layer(h, mask)
         if self.graph is not None:
-            h = self.graph(h, self.anchors(batch), mask)
-        B, T, J, d = h.shape
-        z = h.permute(0, 2, 1, 3).reshape(B, J, T * d)  # (B, J, T·d)
-        if self.commanded:
-            z = torch.cat([z, batch["cmd"].transpose(1, 2)], -1)
-        return learned_output(batch, self.head(z).transpose(1, 2), self.steps)  # (B, H, J)
+            q = batch["q_hist"][:, self.embed.last_frames(self.t_in)]  # (B, N, J) measured angles at each token's end
+            h = self.graph(h, q, batch["meta"][:, 0])
+        return self.head(h.flatten(2), batch)  # (B, J, N·d) -> (B, H, J)
+
+
+class TemporalTransformer(SpatioTemporal):
+    """``transformer``: the ladder's first rung, temporal attention per joint only (eq. 2)."""
+
+    spatial = False
 
 
 class SpatioTemporalGraph(SpatioTemporal):
-    """``st-dgcn``: ``st`` plus the dynamic graph convolution over the joints (eq. 5–6)."""
+    """``st-dgcn``: ``st`` plus the dynamic graph convolution over the joints (eq. 5–6), on the
+    topology and inertia of the training files' mechanisms (``mjcf``, one per file)."""
 
-    with_graph = True
+    def __init__(
+        self,
+        *,
+        joints: int,
+        t_in: int,
+        horizon: int,
+        rate_hz: float,
+        mjcf: list[str],
+        commanded: bool = False,
+        d: int = 32,
+        layers: int = 2,
+        heads: int = 2,
+        ffn: int = 2,
+        patch: int = 10,
+        graph_layers: int = 2,
+        dropout: float = 0.0,
+    ):
+        super().__init__(
+            joints=joints,
+            t_in=t_in,
+            horizon=horizon,
+            rate_hz=rate_hz,
+            commanded=commanded,
+            d=d,
+            layers=layers,
+            heads=heads,
+            ffn=ffn,
+            patch=patch,
+            dropout=dropout,
+        )
+        from hybridmech.learn.models.graph import DynamicGraph
+
+        self.graph = DynamicGraph(d, graph_layers, rate_hz / patch, mjcf, joints)
 
 
 class SpatioTemporalPhysics(SpatioTemporalGraph):
-    """``full``: ``st-dgcn`` trained with the Lagrangian physics loss (eq. 7–15)."""
+    """``full``: ``st-dgcn`` trained with the physics loss (eq. 7–15, ``prior.py``)."""
 
     uses_physics_loss = True

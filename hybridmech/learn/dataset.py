@@ -1,0 +1,129 @@
+"""``hybridmech.WindowDataset``: the windows of a dataset as a conventional map-style torch Dataset.
+
+    ds = hybridmech.WindowDataset("data/dof6.h5", split="train", t_in=40, horizon=10)
+    item = ds[0]                 # a dict of tensors of one window (no batch axis)
+    loader = torch.utils.data.DataLoader(ds, batch_size=32, shuffle=True, num_workers=2, collate_fn=collate_windows)
+    batch = next(iter(loader))   # the same keys, each with a leading axis of 32
+
+Item ``i`` is one window (see ``hybridmech.learn.windows``): ``x`` (T, J, 3) normalized measured
+angle, velocity and torque; ``q_hist`` (T, J), ``q_last`` (J,), ``qd_last`` (J,) raw measured
+angles and velocities; ``y`` (H, J) the exact future angles [rad]; ``mask`` (J,), ``dq_scale``
+(J,) and ``meta`` (4,) = (file, configuration, episode row, end frame). On the commanded track
+``cmd`` (H, J); with ``fields=("kinematics",)`` ``ee`` (H, 3) and ``anchors`` (H, J, 3); with
+``"physics"`` what the physics loss needs. Batches of ``collate_windows`` are exactly the batches
+``WindowStream`` (the training fast path) and every hybridmech model take, so a hybridmech model
+or ``Predictor.predict`` accepts them as they are.
+
+Normalization is fit on the file's training episodes whatever ``split`` is read, so train, val and
+test items are scaled alike. Reading is lazy and per process: an index of (episode, end frame)
+pairs is built up front; an item reads its episode's decimated channels once
+(``windows.read_episode``, through ``hybridmech.data.reader.bulk``, which opens one HDF5 handle per
+process, so DataLoader workers never share one across a fork) and keeps the decimated
+episodes that process used last in memory, up to ``cache_mb`` (256 MB; an 8 s episode of 6 joints
+at 100 Hz is ~80 kB, so most splits fit whole). Any sampler works: ``shuffle=True``,
+``DistributedSampler`` (each rank reads only the episodes of its own indices), a subset.
+"""
+
+from __future__ import annotations
+
+import os
+from collections import OrderedDict
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from hybridmech.core.errors import UserError
+from hybridmech.learn.windows import Layout, WindowSpec, build_layout, collate, read_episode
+
+
+def collate_windows(items: Sequence[dict[str, torch.Tensor]]) -> dict[str, torch.Tensor]:
+    """Stack items of ``WindowDataset`` into one batch: every tensor gets a leading batch axis."""
+    if not items:
+        raise UserError("collate_windows needs at least one item")
+    return {key: torch.stack([item[key] for item in items]) for key in items[0]}
+
+
+class WindowDataset(torch.utils.data.Dataset):
+    """Every window of one split of one (or several) hybridmech datasets, one item per window."""
+
+    def __init__(
+        self,
+        path: str | os.PathLike | Sequence[str | os.PathLike],
+        split: str = "train",
+        *,
+        t_in: int = 40,
+        horizon: int = 10,
+        rate_hz: float = 100,
+        track: str = "forecast",
+        holdout_configs: Sequence[int] = (),
+        fields: Sequence[str] = (),
+        cache_mb: float = 256,
+        layout: Layout | None = None,
+    ):
+        super().__init__()
+        unknown = set(fields) - {"kinematics", "physics"}
+        if unknown:
+            raise UserError(f"unknown fields {', '.join(sorted(unknown))}; choose from: kinematics, physics")
+        self.spec = WindowSpec(t_in=int(t_in), horizon=int(horizon), rate_hz=float(rate_hz), track=track, holdout_configs=list(holdout_configs))
+        paths = [path] if isinstance(path, str | os.PathLike) else list(path)
+        self.layout = layout if layout is not None else build_layout([Path(p) for p in paths], self.spec)  # normalizers fit on train
+        self.split, self.fields, self.cache_bytes = split, set(fields), max(0.0, float(cache_mb)) * 2**20
+        files, rows, ends, configs = [], [], [], []
+        config_offset = 0
+        for k, src in enumerate(self.layout.sources):
+            step = src.decimation(self.spec.rate_hz)
+            for row in src.episodes_of(split, self.spec.holdout_configs):
+                n = (int(src.episode_length[row]) - 1) // step + 1
+                end = np.arange(self.spec.t_in - 1, n - self.spec.horizon)  # every window; none cross the episode
+                files.append(np.full(len(end), k))
+                rows.append(np.full(len(end), int(row)))
+                configs.append(np.full(len(end), config_offset + int(src.episode_config[row])))
+                ends.append(end)
+            config_offset += len(src.config_mjcf)
+        cat = lambda parts: np.concatenate(parts).astype(np.int64) if parts else np.zeros(0, np.int64)  # noqa: E731
+        self.index = np.stack([cat(files), cat(rows), cat(ends), cat(configs)], 1)  # (N, 4): file, row, end, global config
+        self._cache: OrderedDict[tuple[int, int], dict[str, np.ndarray]] = OrderedDict()
+        self._cached_bytes, self._pid = 0, os.getpid()
+
+    @property
+    def normalizer(self):
+        """The training statistics of the (first) file, as ``Normalizer``."""
+        return self.layout.normalizers[0]
+
+    @property
+    def joints(self) -> int:
+        return self.layout.joints
+
+    def __len__(self) -> int:
+        return len(self.index)
+
+    def _episode(self, k: int, row: int) -> dict[str, np.ndarray]:
+        if self._pid != os.getpid():  # a forked worker starts its own cache (the parent's is a copy anyway)
+            self._cache, self._cached_bytes, self._pid = OrderedDict(), 0, os.getpid()
+        key = (k, row)
+        if key in self._cache:
+            self._cache.move_to_end(key)
+            return self._cache[key]
+        episode = read_episode(self.layout.sources[k], row, self.spec, self.fields)
+        self._cache[key] = episode
+        self._cached_bytes += sum(a.nbytes for a in episode.values())
+        while len(self._cache) > 1 and self._cached_bytes > self.cache_bytes:  # least recently used first; the newest stays
+            _, old = self._cache.popitem(last=False)
+            self._cached_bytes -= sum(a.nbytes for a in old.values())
+        return episode
+
+    def __getitem__(self, i: int) -> dict[str, torch.Tensor]:
+        n = len(self.index)
+        if not -n <= int(i) < n:
+            raise IndexError(f"window {i} is out of range: this {self.split} split has {n} windows")
+        k, row, end, config = (int(v) for v in self.index[int(i)])
+        meta = np.array([[self.layout.slot(k), config, row]], np.int64)
+        batch = collate([self._episode(k, row)], np.zeros(1, int), np.array([end]), [k], self.layout, self.spec, meta)
+        return {key: value[0] for key, value in batch.items()}
+
+    @staticmethod
+    def collate(items: Sequence[dict[str, torch.Tensor]]) -> dict[str, torch.Tensor]:
+        """``collate_windows``: the DataLoader's ``collate_fn`` (torch's default collate gives the same)."""
+        return collate_windows(items)

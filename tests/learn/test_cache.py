@@ -1,0 +1,67 @@
+"""The in-memory data path gives exactly the lazy path's batches, visits every window once per
+epoch, resumes mid-epoch, and is chosen from the size of the data."""
+
+import dataclasses
+
+import numpy as np
+import pytest
+import torch
+
+from hybridmech.learn import cache
+from hybridmech.learn.cache import WindowCache, windows_for
+from hybridmech.learn.windows import WindowSpec, WindowStream, build_layout
+
+SPEC = WindowSpec(t_in=20, horizon=10)
+
+
+@pytest.mark.parametrize("track", ["forecast", "commanded"])
+def test_cached_batches_equal_the_lazy_ones(data6, data10, track):
+    """Unshuffled, both paths give the same batches key for key, value for value, physics and
+    kinematics fields included, also for mixed-dof data (padded joints)."""
+    spec = dataclasses.replace(SPEC, track=track)
+    layout = build_layout([data6, data10], spec)
+    fields = ("physics", "kinematics")
+    lazy = list(WindowStream(layout, spec, "val", batch_size=64, shuffle=False, fields=fields))
+    cached = list(WindowCache(layout, spec, "val", batch_size=64, shuffle=False, fields=fields))
+    window_major = list(WindowCache(layout, spec, "val", batch_size=64, shuffle=False, fields=fields, window_major=True))
+    assert len(lazy) == len(cached) == len(window_major) > 1
+    for a, b in [*zip(lazy, cached, strict=True), *zip(lazy, window_major, strict=True)]:
+        assert a.keys() == b.keys()
+        for key in a:
+            assert a[key].dtype == b[key].dtype and a[key].shape == b[key].shape, key
+            torch.testing.assert_close(a[key], b[key], rtol=0, atol=0, equal_nan=True, msg=key)
+
+
+def test_every_window_once_per_epoch_and_resume(data6):
+    layout = build_layout([data6], SPEC)
+
+    def epoch(e, skip=0, stride=1):
+        c = WindowCache(layout, SPEC, "train", batch_size=50, shuffle=True, seed=3, window_stride=stride)
+        c.epoch, c.skip_batches = e, skip
+        return [b["meta"] for b in c], c
+
+    batches, c = epoch(2)
+    meta = torch.cat(batches).numpy()
+    assert len(meta) == c.windows == len({(m[2], m[3]) for m in meta})  # each window exactly once
+    assert len(batches) == len(c)
+    resumed, _ = epoch(2, skip=5)
+    assert len(resumed) == len(batches) - 5 and all(torch.equal(a, b) for a, b in zip(batches[5:], resumed, strict=True))
+    other, _ = epoch(3)
+    assert not torch.equal(other[0], batches[0])  # epochs are shuffled differently
+    # a stride of 2 alternates the phase: two epochs together see every window once
+    halves = [torch.cat(epoch(e, stride=2)[0]).numpy() for e in (0, 1)]
+    together = {(m[2], m[3]) for h in halves for m in h}
+    assert len(together) == sum(len(h) for h in halves) == c.windows
+
+
+def test_the_path_is_chosen_from_the_size(data6, monkeypatch):
+    layout = build_layout([data6], SPEC)
+    options = {"batch_size": 32, "shuffle": False, "fields": ("physics",)}
+    assert isinstance(windows_for(layout, SPEC, "train", **options), WindowCache)  # a small split fits
+    assert isinstance(windows_for(layout, SPEC, "train", in_memory="never", **options), WindowStream)
+    estimate = cache.estimated_bytes(layout, SPEC, "train", ("physics",))
+    held = WindowCache(layout, SPEC, "train", batch_size=32, shuffle=False, fields=("physics",)).bytes
+    assert 0.8 * held <= estimate <= 1.25 * held  # the estimate is what the cache really holds
+    monkeypatch.setattr(cache, "available_memory", lambda: 2 * estimate)  # a machine where it would not fit comfortably
+    assert isinstance(windows_for(layout, SPEC, "train", **options), WindowStream)
+    assert np.isfinite(estimate)
