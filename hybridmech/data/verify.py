@@ -13,7 +13,9 @@ from dataclasses import dataclass
 import mujoco
 import numpy as np
 
+from hybridmech.core.errors import UserError
 from hybridmech.data.reader import Dataset
+from hybridmech.sim.quiet import quiet_mujoco
 
 
 @dataclass
@@ -35,13 +37,25 @@ def _sample(rows: np.ndarray, count: int, rng) -> np.ndarray:
 
 
 def verify(ds: Dataset, *, episodes: int = 8, frames: int = 40, seed: int = 0) -> list[Check]:
+    # checking nothing must not read as "all checks passed"
+    if episodes < 1:
+        raise UserError(f"`episodes` must be ≥ 1 to verify anything (got {episodes})")
+    if frames < 1:
+        raise UserError(f"`frames` must be ≥ 1 to verify anything (got {frames})")
+    with quiet_mujoco():  # the replay's warnings (a contact-rich model warns) must not land in the user's folder
+        return _verify(ds, episodes, frames, seed)
+
+
+def _verify(ds: Dataset, episodes: int, frames: int, seed: int) -> list[Check]:
     rng = np.random.default_rng(seed)
     rows = _sample(np.flatnonzero(ds.episodes.valid), episodes, rng)
     models = {}
     ee_err = m_err = bias_err = tau_err = anchor_err = qacc_err = 0.0
     residual_rel, fd_rel, grid_err = 0.0, 0.0, 0.0
     gap_max = 0.0
+    step_q = step_qd = 0.0
     resolution = np.deg2rad(_scenario_value(ds, "fieldbus", "encoder_resolution_deg"))
+    substeps = int(_scenario_value(ds, "fieldbus", "substeps"))
     hinge = np.array([k == "hinge" for k in _json(ds, "joint_kinds")])
     for row in rows:
         config = int(ds.episodes.config[row])
@@ -57,7 +71,7 @@ def verify(ds: Dataset, *, episodes: int = 8, frames: int = 40, seed: int = 0) -
             data.qpos[:], data.qvel[:] = ep["q_exact"][k], ep["qd_exact"][k]
             data.ctrl[:] = 0.0
             data.ctrl[acts] = ep["ctrl_applied"][k]
-            model.opt.timestep = ep["dt"][k]  # this cycle's (jittered) step
+            model.opt.timestep = ep["dt"][k] / substeps  # this cycle's (jittered) physics step
             mujoco.mj_forward(model, data)
             dense = np.zeros((model.nv, model.nv))
             mujoco.mj_fullM(model, data, dense)
@@ -67,6 +81,11 @@ def verify(ds: Dataset, *, episodes: int = 8, frames: int = 40, seed: int = 0) -
             tau_err = max(tau_err, np.abs(data.qfrc_actuator - ep["tau_exact"][k]).max())
             anchor_err = max(anchor_err, np.abs(data.xanchor - ep["joint_pos"][k]).max())
             qacc_err = max(qacc_err, np.abs(data.qacc - ep["qdd_exact"][k]).max() / max(np.abs(ep["qdd_exact"][k]).max(), 1e-9))
+            # one cycle of MuJoCo's own stepping from the logged state lands on the next frame
+            for _ in range(substeps):
+                mujoco.mj_step(model, data)
+            step_q = max(step_q, np.abs(data.qpos - ep["q_exact"][k + 1]).max())
+            step_qd = max(step_qd, np.abs(data.qvel - ep["qd_exact"][k + 1]).max() / max(np.abs(ep["qd_exact"][k + 1]).max(), 1e-3))
         # equation of motion on every frame, from the logged channels alone
         torque_rms = np.sqrt(np.mean(ep["tau_exact"] ** 2))
         residual = np.einsum("kij,kj->ki", ep["M"], ep["qdd_exact"]) + ep["qfrc_bias"] - ep["tau_exact"] - ep["qfrc_passive"] - ep["qfrc_constraint"]
@@ -104,6 +123,8 @@ def verify(ds: Dataset, *, episodes: int = 8, frames: int = 40, seed: int = 0) -
             informational=True,
         ),
         Check("acceleration q̈ (replay, constraint solver)", qacc_err, 1e-4, "relative", "iterative solver, warm start differs"),
+        Check("one cycle of mj_step from a frame lands on the next: q", step_q, 1e-9, "rad|m", "stored model, logged dt"),
+        Check("… and q̇", step_qd, 1e-4, "relative", "iterative solver, warm start differs"),
         Check("measured angles on the encoder grid", grid_err, 1e-6, "of a count"),
         Check("loop gap, all frames", gap_max, 1e-4, "m"),
     ]

@@ -77,6 +77,11 @@ def create(path: Path, *, mechanism, configs, scenario, episodes: int, command: 
                 "actuated": json.dumps([j.actuated for j in mechanism.joints]),
                 "joint_loops": json.dumps([j.loop for j in mechanism.joints]),
                 "actuator_joints": json.dumps([mechanism.joint_names[d] for d in mechanism.actuated_dofs]),
+                # the actuator of the stored model behind each ctrl column, and its moment arm on that
+                # joint (a tendon motor drives one joint of its tendon: docs/format.md)
+                "actuator_ids": json.dumps([int(a) for a in mechanism.actuator_of_dof]),
+                "actuator_gears": json.dumps([float(g) for g in mechanism.gear]),
+                "physics_timestep_s": scenario.fieldbus.cycle_s / scenario.fieldbus.substeps,
                 "loops": json.dumps(list(mechanism.loops)),
                 "frames_per_episode": K,
                 "cycle_s": scenario.fieldbus.cycle_s,

@@ -78,6 +78,8 @@ def configurations(dof, model, scenario: Scenario) -> list[Mechanism]:
             ) from None
     if len(out) < wanted:
         raise UserError(f"structure.configurations = {wanted}: only {len(out)} automatic variants exist; ask for fewer or list structure.variants")
+    for mech in out:  # the stored models say which physics step ran, not the file's own timestep
+        mech.set_timestep(scenario.fieldbus.cycle_s / scenario.fieldbus.substeps)
     return out
 
 

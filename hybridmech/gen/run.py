@@ -25,6 +25,7 @@ from hybridmech.data import open_dataset, writer
 from hybridmech.data.schema import Layout
 from hybridmech.gen import journal
 from hybridmech.gen.disk import check_size, no_space, writable_bytes
+from hybridmech.gen.lock import exclusive
 from hybridmech.gen.plan import chunk_size, chunk_sizes, configurations, fingerprint
 from hybridmech.gen.runners import check_backend, run_local, run_ray
 from hybridmech.gen.workers import adopt, pooled_stats
@@ -74,13 +75,33 @@ def generate(
     out = Path(out)
     fieldbus.library()  # built once here, before the workers load it
     try:
-        return _generate(dof, model, scenario, out, workers, backend, address, command, on_progress)
+        _check_out(out)
+        with exclusive(out):  # one writer per output, for the whole run
+            return _generate(dof, model, scenario, out, workers, backend, address, command, on_progress)
     except OSError as exc:
         if not no_space(exc):
-            raise
+            raise UserError(f"{out}: cannot write it ({_os_reason(exc)}); choose another `out`") from None
         raise UserError(
             f"{out}: no space left on device in {out.parent.resolve()}; free some space and rerun the same command (finished chunks are kept: it resumes)"
         ) from None
+
+
+def _check_out(out: Path) -> None:
+    """UserError for an ``out`` that cannot be a file in an existing folder."""
+    if out.is_dir() or not out.name:
+        raise UserError(f"`out` {out} is a folder; give a file name such as {out / 'data.h5'}")
+    if not out.parent.is_dir():
+        raise UserError(f"{out}: folder {out.parent} does not exist; create it or choose another `out`")
+    if not os.access(out.parent, os.W_OK | os.X_OK):
+        raise UserError(f"{out}: folder {out.parent} is not writable; choose another `out`")
+
+
+def _os_reason(exc: OSError) -> str:
+    """An OSError in a few words: its strerror and file, or the first line of the HDF5 library's text."""
+    if exc.strerror:
+        return f"{exc.strerror}: {exc.filename}" if exc.filename else exc.strerror
+    lines = [line.strip() for line in str(exc).splitlines() if line.strip()]
+    return lines[0] if lines else type(exc).__name__
 
 
 @dataclass(frozen=True)
@@ -101,10 +122,6 @@ class _Run:
 
 def _generate(dof, model, scenario: Scenario, out: Path, workers, backend, address, command, on_progress) -> Summary:
     started = time.perf_counter()
-    if out.is_dir() or not out.name:
-        raise UserError(f"`out` {out} is a folder; give a file name such as {out / 'data.h5'}")
-    if not out.parent.is_dir():
-        raise UserError(f"{out}: folder {out.parent} does not exist; create it or choose another `out`")
     check_backend(backend, address)
     configs = configurations(dof, model, scenario)
     tasks = tasks_for(scenario)

@@ -48,6 +48,7 @@ def run_ray(pending, init, *, workers, address):
 
     started_here = not ray.is_initialized()
     if started_here:
+        address = address or os.environ.get("RAY_ADDRESS")  # a given cluster: Ray refuses num_cpus
         options = {"address": address} if address else {"num_cpus": workers}
         ray.init(include_dashboard=False, log_to_driver=False, configure_logging=False, **options)
     try:
@@ -79,6 +80,7 @@ def check_backend(backend: str, address: str | None) -> None:
             import ray  # noqa: F401
         except ImportError:
             raise UserError("`backend` ray needs Ray: pip install 'hybridmech[cluster]'") from None
+        address = address or os.environ.get("RAY_ADDRESS")
         if address:
             _probe(address)
 
@@ -88,6 +90,13 @@ def _probe(address: str) -> None:
     import socket
 
     text = address.removeprefix("ray://")
+    if text == "auto":  # the cluster that 'ray start' left on this machine
+        from ray._private.services import canonicalize_bootstrap_address_or_die
+
+        try:
+            text = canonicalize_bootstrap_address_or_die("auto")
+        except ConnectionError:
+            raise UserError("`address` auto: no Ray cluster runs on this machine; start one with 'ray start --head' or leave out `address`") from None
     host, _, port = text.rpartition(":")
     if not host or not port.isdigit():
         raise UserError(f"`address` {address!r}: expected HOST:PORT, e.g. 10.0.0.5:6379 (or 'auto' for a cluster started on this machine)")

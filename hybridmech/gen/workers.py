@@ -4,11 +4,9 @@ pre-laid-out file (``run_chunk``), its results in the form the journal keeps."""
 from __future__ import annotations
 
 import base64
-import contextlib
 import math
 import signal
 
-import mujoco
 import numpy as np
 
 from hybridmech.core.lifetime import exit_with_parent
@@ -16,6 +14,7 @@ from hybridmech.data.writer import RawWriter
 from hybridmech.gen.plan import configurations
 from hybridmech.sim.chunk import simulate_chunk
 from hybridmech.sim.episodes import EpisodeTask
+from hybridmech.sim.quiet import quiet_mujoco
 from hybridmech.sim.scenario import from_json
 from hybridmech.sim.stats import MOMENTS, pool_stats
 
@@ -63,7 +62,7 @@ def run_chunk(number: int, tasks: list[EpisodeTask]) -> tuple[int, list[dict]]:
     try:
         # No fsync here: bytes handed to the kernel survive the process being killed; only the
         # finished file is synced (power loss is not among the faults guarded against).
-        with _quiet_mujoco():
+        with quiet_mujoco():
             results = simulate_chunk(
                 w["configs"], tasks, w["scenario"], writer=writer, slots=[t.index for t in tasks], progress=progress_counter(w["counter"])
             )
@@ -71,23 +70,6 @@ def run_chunk(number: int, tasks: list[EpisodeTask]) -> tuple[int, list[dict]]:
         writer.close()
     out = [_jsonable(r) for r in results]
     return number, out
-
-
-@contextlib.contextmanager
-def _quiet_mujoco():
-    """MuJoCo prints every warning and appends it to MUJOCO_LOG.TXT in the current folder; the
-    simulator detects a diverging episode itself and the run reports it, so while chunks run
-    the warnings go nowhere (the previous handler is restored after)."""
-    previous = mujoco.get_mju_user_warning()
-    mujoco.set_mju_user_warning(_drop_warning)
-    try:
-        yield
-    finally:
-        mujoco.set_mju_user_warning(previous)
-
-
-def _drop_warning(message: str) -> None:
-    pass
 
 
 def _jsonable(result: dict) -> dict:

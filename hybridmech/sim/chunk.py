@@ -12,7 +12,8 @@ model fields, expanded per simulation). Both log the same bits. Per cycle k:
 4. the fieldbus delivers τ_cmd[k − latency] unless this cycle's frame is dropped (the drive then
    holds its last command);
 5. MuJoCo steps for this cycle's (jittered) duration; the forces, accelerations and kinematics it
-   computes in that step describe the cycle's start state, and are logged with it.
+   computes in that step describe the cycle's start state, and are logged with it (after an RK4
+   step they would not: there ``mj_forward`` at the sample computes them first, ``inputs.forward_at_sample``).
 
 The feed-forward τ_ff = Nᵀ(M N θ̈_ref + c − passive) projects the dynamics through the loop
 null-space basis N (``control.py``, ``loop_kinematics.py``); M, c, N are refreshed every ``feedforward_period_cycles``
@@ -220,7 +221,7 @@ def _block_logs(inp: ChunkInput) -> dict[str, np.ndarray]:
     nv, B = model.nv, min(inp.cycles, BLOCK_CYCLES)
     shapes = {"time": (), "q_exact": (nv,), "qd_exact": (nv,), "ctrl_cmd": (na,), "ctrl_applied": (na,), "qacc": (nv,)}
     shapes |= {name: (nv,) for name in ("qfrc_bias", "qfrc_passive", "qfrc_constraint", "qfrc_actuator")}
-    shapes |= {"M": (model.nM,), "site_xpos": (model.nsite, 3), "xanchor": (model.njnt, 3), "ee_xmat": (9,)}
+    shapes |= {"M": (model.nC,), "site_xpos": (model.nsite, 3), "xanchor": (model.njnt, 3), "ee_xmat": (9,)}
     return {name: scratch(name, (n, B) + shape) for name, shape in shapes.items()}
 
 

@@ -13,7 +13,9 @@ from __future__ import annotations
 import mujoco
 import numpy as np
 
+from hybridmech.sim.family import FAMILY
 from hybridmech.sim.mechanism import Mechanism, loop_gaps, loop_jacobian, nullspace_basis
+from hybridmech.sim.quiet import quiet_mujoco
 from hybridmech.sim.scenario import Controller
 
 
@@ -37,9 +39,19 @@ def reduced_inertia(mech: Mechanism, data: mujoco.MjData) -> np.ndarray:
 
 def pd_gains(mech: Mechanism, config: Controller) -> tuple[np.ndarray, np.ndarray]:
     """(kp, kd), each (na,): ``config.bandwidth_hz`` and ``damping_ratio`` for every motor, scaled
-    by the diagonal of the reduced inertia at home."""
+    by each motor's inertia at home.
+
+    The built-in family takes the diagonal of the reduced inertia Nᵀ M N. A user's model may
+    couple its joints strongly (a light hinge on a body that slides: the diagonal counts the
+    body's mass times its lever, which the hinge alone never sees), and diagonal gains then put
+    a closed-loop mode far above the bandwidth; there each motor's gain scales with the inertia
+    it sees when the others move freely, 1 / ((Nᵀ M N)⁻¹)ᵢᵢ, which keeps every mode within
+    √(motors) × the bandwidth.
+    """
     data = mech.new_data()
-    inertia = np.diag(reduced_inertia(mech, data))
+    reduced = reduced_inertia(mech, data)
+    builtin = FAMILY.get(mech.info.dof) is mech.info
+    inertia = np.diag(reduced) if builtin else 1.0 / np.diag(np.linalg.inv(reduced))
     omega = 2 * np.pi * config.bandwidth_hz
     return omega**2 * inertia, 2 * config.damping_ratio * omega * inertia
 
@@ -72,7 +84,7 @@ def hold_and_excite(
     model, data = mech.model, mech.new_data()
     kp, kd = pd_gains(mech, controller)
     act, acts = mech.actuated_dofs, mech.actuator_of_dof
-    gear = model.actuator_gear[acts, 0]
+    gear = mech.gear
     limit = mech.torque_limit
     lo, hi = model.jnt_range[act].T
     span = np.where(model.jnt_limited[act].astype(bool), (hi - lo) / 2, 1.0)
@@ -82,14 +94,15 @@ def hold_and_excite(
     gaps, poses = [], []
 
     steps = int(round(seconds / model.opt.timestep))
-    for _ in range(steps):
-        t = data.time
-        ref = home + amplitude * span * np.sin(w * t + phase) * np.minimum(1.0, t)  # ramp in over 1 s
-        dref = amplitude * span * w * np.cos(w * t + phase) * np.minimum(1.0, t)
-        tau = feedforward(mech, data) + kp * (ref - data.qpos[act]) + kd * (dref - data.qvel[act])
-        data.ctrl[acts] = np.clip(tau, -limit, limit) / gear
-        mujoco.mj_step(model, data)
-        mujoco.mj_kinematics(model, data)
-        gaps.append(loop_gaps(model, data))
-        poses.append(data.qpos.copy())
+    with quiet_mujoco():  # an extreme edit may make MuJoCo warn: no MUJOCO_LOG.TXT in the user's folder
+        for _ in range(steps):
+            t = data.time
+            ref = home + amplitude * span * np.sin(w * t + phase) * np.minimum(1.0, t)  # ramp in over 1 s
+            dref = amplitude * span * w * np.cos(w * t + phase) * np.minimum(1.0, t)
+            tau = feedforward(mech, data) + kp * (ref - data.qpos[act]) + kd * (dref - data.qvel[act])
+            data.ctrl[acts] = np.clip(tau, -limit, limit) / gear
+            mujoco.mj_step(model, data)
+            mujoco.mj_kinematics(model, data)
+            gaps.append(loop_gaps(model, data))
+            poses.append(data.qpos.copy())
     return (np.array(gaps), np.array(poses)) if return_qpos else np.array(gaps)

@@ -10,6 +10,7 @@ from __future__ import annotations
 import enum
 from dataclasses import dataclass
 
+import mujoco
 import numpy as np
 
 from hybridmech.sim.control import pd_gains
@@ -19,6 +20,15 @@ from hybridmech.sim.mechanism import EE_SITE, Mechanism
 from hybridmech.sim.scenario import Scenario
 
 CHECK_CYCLES = 50  # cycles between two checks of the state for divergence
+# integrators whose mj_step leaves MuJoCo's derived fields (forces, qacc, kinematics) at the
+# state it started from; after any other (RK4: its last stage) the loop runs mj_forward at the
+# sample and logs that, for one forward more per cycle (docs/format.md)
+SAMPLE_EXACT_INTEGRATORS = ("mjINT_EULER", "mjINT_IMPLICIT", "mjINT_IMPLICITFAST")
+
+
+def forward_at_sample(model) -> bool:
+    """Whether the loop must compute the sample's fields with mj_forward before each step."""
+    return mujoco.mjtIntegrator(model.opt.integrator).name not in SAMPLE_EXACT_INTEGRATORS
 
 
 class Feedforward(enum.IntEnum):
@@ -47,6 +57,7 @@ class ChunkInput:
     feedforward: Feedforward
     period: int  # P, cycles between two refreshes of the feed-forward's model terms
     check_cycles: int
+    forward_at_sample: bool  # mj_forward at each sample before stepping (forward_at_sample)
     max_speed: float  # |q̇| beyond which an episode has diverged
     max_loop_gap: float  # m
     torque_resolution: float
@@ -59,7 +70,7 @@ class ChunkInput:
     kp: np.ndarray  # (n, na) PD gains of each episode's configuration
     kd: np.ndarray  # (n, na)
     limit: np.ndarray  # (n, na) torque limits
-    inv_gear: np.ndarray  # (n, na) 1 / actuator gear
+    inv_gear: np.ndarray  # (n, na) 1 / moment arm of each actuator on its dof (its gear for a joint motor)
     home: np.ndarray  # (n, nq) initial pose
 
     @classmethod
@@ -80,6 +91,7 @@ class ChunkInput:
             feedforward=Feedforward.of(ctl.feedforward),
             period=ctl.feedforward_period_cycles,
             check_cycles=CHECK_CYCLES,
+            forward_at_sample=forward_at_sample(lead.model),
             max_speed=scenario.checks.max_speed,
             max_loop_gap=scenario.checks.max_loop_gap,
             torque_resolution=tres,
@@ -92,7 +104,7 @@ class ChunkInput:
             kp=np.array([gains[t.config][0] for t in tasks]),
             kd=np.array([gains[t.config][1] for t in tasks]),
             limit=np.array([m.torque_limit for m in mechs]),
-            inv_gear=1.0 / np.array([m.model.actuator_gear[m.actuator_of_dof, 0] for m in mechs]),
+            inv_gear=1.0 / np.array([m.gear for m in mechs]),
             home=np.array([m.home for m in mechs]),
         )
 

@@ -7,6 +7,7 @@ from __future__ import annotations
 import mujoco
 import numpy as np
 
+from hybridmech.sim.loops import point_pairs
 from hybridmech.sim.mechanism import Mechanism
 
 
@@ -21,7 +22,7 @@ class LoopKinematics:
         m = mech.model
         self.nv = m.nv
         data = mujoco.MjData(m)
-        data.M[:] = np.arange(1, m.nM + 1)
+        data.M[:] = np.arange(1, m.nC + 1)  # MuJoCo keeps M in nC entries (nM counts the full sparsity pattern)
         index = np.zeros((m.nv, m.nv))
         mujoco.mj_fullM(m, data, index)
         self.m_index = index.astype(int) - 1  # -1: structural zero
@@ -33,16 +34,8 @@ class LoopKinematics:
                 ancestors[b, m.jnt_bodyid == body] = True
                 body = m.body_parentid[body]
         self.is_hinge = m.jnt_type == mujoco.mjtJoint.mjJNT_HINGE
-        self.points = []  # per loop: ((site or -1, body, anchor), (…))
-        for e in range(m.neq):
-            if m.eq_type[e] != mujoco.mjtEq.mjEQ_CONNECT:
-                continue
-            a, b = m.eq_obj1id[e], m.eq_obj2id[e]
-            if m.eq_objtype[e] == mujoco.mjtObj.mjOBJ_SITE:
-                ends = ((a, m.site_bodyid[a], None), (b, m.site_bodyid[b], None))
-            else:
-                ends = ((-1, a, m.eq_data[e, 0:3].copy()), (-1, b, m.eq_data[e, 3:6].copy()))
-            self.points.append(ends)
+        # per closing point pair: ((site or -1, body, anchor), (…)); a connect is one pair, a weld three
+        self.points = point_pairs(m, mech.home)
         self.site_form = all(site >= 0 for ends in self.points for site, _, _ in ends)  # every loop closes between two sites
         # the loop Jacobian of each end is ±(Σ over the joints above it): first end +, second −
         self.end_signs = np.array(

@@ -59,6 +59,7 @@ class NumpyCycles:
         self.sample = {name: batch.bind(name) for name in fieldbus.SAMPLED}
         self.act, self.actuator, self.ee, self.substeps, self.max_speed = inp.act, inp.actuator, inp.ee, inp.substeps, inp.max_speed
         self.W, self.L = inp.window, inp.latency
+        self.forward_at_sample = inp.forward_at_sample
         self.a, self.logs = arrays, logs
         self.any_drop = arrays["drop"].view(bool).any(axis=0)  # (K,): a cycle with a dropped frame
         self.quantized = bool(np.all(arrays["res"] > 0))  # encoder_resolution_deg = 0: exact readings
@@ -146,17 +147,22 @@ class NumpyCycles:
             ctrl[:, self.actuator] = applied
             timestep[:] = substep[:, k]
             try:
-                batch.step(ids)
-                if self.substeps > 1:
+                if self.forward_at_sample:  # RK4 & co. leave their last stage's fields: compute the sample's own
+                    batch.forward(ids)
                     self._log_derived(j)
-                    batch.step(ids, nstep=self.substeps - 1)
+                    batch.step(ids, nstep=self.substeps)
+                else:
+                    batch.step(ids)
+                    if self.substeps > 1:
+                        self._log_derived(j)
+                        batch.step(ids, nstep=self.substeps - 1)
             except mjbatch.SimulationError as err:
                 for i in err.ids:
                     failed[int(i)] = (k, batch.error(i))
                 alive = alive.copy()
                 alive[err.ids] = False
                 ids = np.flatnonzero(alive)
-            if self.substeps == 1:
+            if self.substeps == 1 and not self.forward_at_sample:
                 self._log_derived(j)
         if check:
             bad = alive & ~(np.isfinite(qpos).all(1) & np.isfinite(qvel).all(1) & (np.abs(qvel).max(1) < self.max_speed))

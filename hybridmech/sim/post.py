@@ -184,7 +184,7 @@ class CompiledBlockPost:
         self.checked = [name for name in CHECKED if self.sources[name].size]
         self.stats = {name: {"count": 0, **{key: np.zeros((n,) + self.sources[name].shape[2:]) for key in MOMENTS}} for name in STATS_CHANNELS}
         sizes = dict(
-            n=n, block=B, cycles=inp.cycles, nv=nv, na=inp.na, nM=model.nM, nloop=len(sites), ee=inp.ee, nsite=model.nsite, window=W,
+            n=n, block=B, cycles=inp.cycles, nv=nv, na=inp.na, nM=model.nC, nloop=len(sites), ee=inp.ee, nsite=model.nsite, window=W,
             torque_res=inp.torque_resolution, inv_torque_res=inp.inv_torque_resolution, max_gap=inp.max_loop_gap,
         )  # fmt: skip
         arrays = {

@@ -109,11 +109,29 @@ def validate(s: Scenario, where: str = "scenario") -> Scenario:
             len(variants) >= s.structure.configurations - 1,
             f"structure.variants lists {len(variants)} variants, fewer than configurations - 1 = {s.structure.configurations - 1}",
         )
+        # a variant past configurations - 1 would never run: say so rather than drop it
+        need(
+            len(variants) <= s.structure.configurations - 1,
+            f"structure.variants lists {len(variants)} variants, more than configurations - 1 = {s.structure.configurations - 1} "
+            "(configuration 0 is the nominal one); raise structure.configurations or list fewer",
+        )
+        empty = [k + 1 for k, v in enumerate(variants) if not v]
+        need(
+            not empty,
+            f"structure.variants: variant {(empty or [0])[0]} is empty (it would repeat the nominal configuration 0); give it a perturbation",
+        )
+        need(
+            all(isinstance(p, str) and p.strip() for v in variants for p in v),
+            'structure.variants: every perturbation is a non-empty string such as "payload=0.5"',
+        )
     unknown = [f for f in s.motion.families if f not in MOTION_FAMILIES]
     need(s.motion.families and not unknown, f"motion.families: unknown family {unknown[:1]}; choose from {', '.join(MOTION_FAMILIES)}")
     need(0 < s.motion.range_fraction <= 1, "motion.range_fraction must be in (0, 1]")
     need(s.motion.max_velocity > 0 and s.motion.max_acceleration > 0, "motion.max_velocity and max_acceleration must be > 0")
-    need(s.motion.ramp_s >= 0 and s.motion.ramp_s < s.duration_s, "motion.ramp_s must be ≥ 0 and shorter than duration_s")
+    need(
+        s.motion.ramp_s >= 0 and s.motion.ramp_s < s.duration_s,
+        f"motion.ramp_s ({s.motion.ramp_s:g} s) must be ≥ 0 and shorter than duration_s ({s.duration_s:g} s); shorten the one or lengthen the other",
+    )
     need(s.controller.feedforward in FEEDFORWARD, f"controller.feedforward must be one of {', '.join(FEEDFORWARD)}")
     need(s.controller.bandwidth_hz > 0 and s.controller.damping_ratio >= 0, "controller.bandwidth_hz must be > 0 and damping_ratio ≥ 0")
     need(s.controller.feedforward_period_cycles >= 1, "controller.feedforward_period_cycles must be ≥ 1")

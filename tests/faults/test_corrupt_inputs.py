@@ -239,6 +239,8 @@ def test_gen_refuses_a_damaged_partial(tmp_path, small_data):
     partial = tmp_path / "data.h5.partial"
     partial.write_bytes(partial.read_bytes()[:4096])
     before = snapshot(tmp_path)
+    # the killed run's lock file (its flock died with it): the refusing run takes it over and removes it
+    before.pop("data.h5.lock", None)
     with chdir(tmp_path):
         proc = cli(*gen_args())
     assert_clean_failure(proc, "data.h5.partial", "damaged", "delete it")

@@ -261,9 +261,15 @@ static int run_episode(const Chunk* c, int i, int k0, int k1, int b0) {
     for (int a = 0; a < na; a++) d->ctrl[c->actuator[a]] = applied[a];
 
     m->opt.timestep = c->substep[(size_t)i * c->cycles + k];
-    mj_step(m, d);
-    log_derived(c, d, i, j);
-    for (int s = 1; s < c->substeps; s++) mj_step(m, d);
+    if (c->forward_at_sample) {  // RK4 & co. leave their last stage's fields: compute the sample's own
+      mj_forward(m, d);
+      log_derived(c, d, i, j);
+      for (int s = 0; s < c->substeps; s++) mj_step(m, d);
+    } else {  // Euler, implicit, implicitfast: the step's fields describe its start state
+      mj_step(m, d);
+      log_derived(c, d, i, j);
+      for (int s = 1; s < c->substeps; s++) mj_step(m, d);
+    }
     if ((k + 1) % c->check_cycles == 0 && diverged(c, d)) return 1;
   }
   keep_sample(c, d, i);

@@ -52,6 +52,7 @@
   F(double*, applied)                             /* (n, na) what each drive holds */               \
   F(int*, cycle)                                  /* (n) the cycle each episode last began */       \
   F(int, check_cycles)                            /* the state is checked every this many cycles */ \
+  F(int, forward_at_sample)                       /* 1: mj_forward at the sample before the step */ \
   /* the feed-forward: 0 none, 1 gravity (bias), 2 inverse dynamics; refreshed every period */      \
   F(int, feedforward) F(int, period)                                                                \
   F(int, npassive) F(int, nend)                   /* passive dofs; loop ends (two per loop) */      \

@@ -66,7 +66,7 @@ class Chunk(ctypes.Structure):
                 "q_ring", "t_ring", "cmd_ring", "applied", "cycle",
             )
         ),
-        *((name, ctypes.c_int) for name in ("check_cycles", "feedforward", "period", "npassive", "nend")),
+        *((name, ctypes.c_int) for name in ("check_cycles", "forward_at_sample", "feedforward", "period", "npassive", "nend")),
         *(
             (name, _p)
             for name in (
@@ -385,9 +385,9 @@ class CompiledCycles:
         addresses = [(_p * n)(*(x._address for x in self.models)), (_p * n)(*(x._address for x in self.datas))]
         self._keep += ints + addresses
         c = Chunk(
-            n=n, na=inp.na, nv=m.nv, nM=m.nM, nsite=m.nsite, nbody=m.nbody, njnt=m.njnt, ee=inp.ee,
+            n=n, na=inp.na, nv=m.nv, nM=m.nC, nsite=m.nsite, nbody=m.nbody, njnt=m.njnt, ee=inp.ee,
             window=inp.window, latency=inp.latency, substeps=inp.substeps, block=next(iter(logs.values())).shape[1], max_speed=inp.max_speed,
-            cycles=inp.cycles, check_cycles=inp.check_cycles, feedforward=int(inp.feedforward), period=inp.period,
+            cycles=inp.cycles, check_cycles=inp.check_cycles, forward_at_sample=int(inp.forward_at_sample), feedforward=int(inp.feedforward), period=inp.period,
             npassive=len(arrays["passive_dofs"]),
             nend=len(arrays["end_site"]),
             nstate=self.states.shape[1], models=addresses[0], datas=addresses[1], states=pointer(self.states),
