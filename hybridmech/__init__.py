@@ -3,7 +3,8 @@ the trajectory predictors trained on it.
 
 The public face, each loaded on first use (generating data needs no torch, reading it no
 MuJoCo): ``build`` a mechanism, ``load_scenario``, ``generate`` a dataset, ``open_dataset``,
-``load_predictor`` of a trained run. The layers behind them are the subpackages ``core``,
+``load_predictor`` of a trained run, ``WindowDataset`` (a map-style torch Dataset of
+training windows) and its ``collate_windows``. The layers behind them are the subpackages ``core``,
 ``sim``, ``data``, ``gen``, ``learn``, ``bench``, ``view`` and ``cli`` (README, "The code").
 """
 
@@ -23,6 +24,8 @@ _PUBLIC = {
     "generate": ("hybridmech.gen.run", "generate"),
     "open_dataset": ("hybridmech.data.reader", "open_dataset"),
     "load_predictor": ("hybridmech.learn.predictor", "load_predictor"),
+    "WindowDataset": ("hybridmech.learn.dataset", "WindowDataset"),
+    "collate_windows": ("hybridmech.learn.dataset", "collate_windows"),
 }
 __all__ = ["__version__", *_PUBLIC]
 

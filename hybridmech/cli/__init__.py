@@ -18,7 +18,8 @@ from hybridmech.core.errors import UserError
 
 app = typer.Typer(
     no_args_is_help=True,
-    add_completion=False,
+    add_completion=True,  # --install-completion / --show-completion for bash, zsh, fish, PowerShell
+    rich_markup_mode=None,  # plain help: brackets print as written (hybridmech[cluster]), flags show no <bool>
     pretty_exceptions_enable=False,
     help="hybridmech: data of hybrid mechanisms, and a bench for their trajectory predictors.",
 )
@@ -51,6 +52,7 @@ _data.register(app)
 _model.register(app)
 _learn.register(app)
 _view.register(app)
+__import__("hybridmech.cli.export", fromlist=["register"]).register(app)  # pack, export
 
 
 def main() -> None:
@@ -73,7 +75,7 @@ def main() -> None:
         sys.exit(2)  # the help has been printed
     except ClickException as exc:  # unknown command or option, a value of the wrong type, …
         ctx = getattr(exc, "ctx", None)
-        _fail(exc.format_message() + (f" (see {ctx.command_path} --help)" if ctx is not None else ""), exc.exit_code)
+        _fail(_usage_message(exc) + (f" (see {ctx.command_path} --help)" if ctx is not None else ""), exc.exit_code)
     except (KeyboardInterrupt, Abort):
         _fail(_interrupted(), 130)
     except Exception as exc:
@@ -85,6 +87,21 @@ def main() -> None:
     if code == 130:  # typer turns Ctrl-C (KeyboardInterrupt) into exit code 130
         _fail(_interrupted(), 130)
     sys.exit(code if isinstance(code, int) else 0)
+
+
+def _usage_message(exc) -> str:
+    """typer's message, with a value outside an enumerated flag's choices said as the library
+    says it: "unknown model 'gpt' (--model); choose one of: …"."""
+    import re
+
+    text = exc.format_message().replace("Value error, ", "")
+    param = getattr(exc, "param", None)
+    desc = getattr(param, "type_descriptor", None)
+    bad = re.search(r"'([^']*)' is not one of", text)
+    if bad is None or desc is None or not desc.is_choice:
+        return text
+    flag = max(param.opts, key=len) if param.opts else param.name
+    return f"unknown {param.name.replace('_', ' ')} {bad.group(1)!r} ({flag}); choose one of: {', '.join(map(str, desc.choices))}"
 
 
 def _caused_by_interrupt(exc: BaseException) -> bool:

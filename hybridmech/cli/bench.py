@@ -7,7 +7,7 @@ from typing import Annotated
 
 import typer
 
-from hybridmech.cli.common import console
+from hybridmech.cli.common import complete_shipped, console, shipped
 
 
 def register(app: typer.Typer) -> None:
@@ -15,7 +15,14 @@ def register(app: typer.Typer) -> None:
 
 
 def bench(
-    suite: Annotated[str, typer.Argument(help="Suite name (a file of benchmarks/), a settings file of the same form, or 'all'.")],
+    suite: Annotated[
+        str,
+        typer.Argument(
+            metavar="SUITE",
+            help=f"A suite of benchmarks/ ({', '.join(shipped('benchmarks'))}), 'all', or a settings file of the same form.",
+            autocompletion=complete_shipped("benchmarks", "all"),
+        ),
+    ],
     quick: Annotated[bool, typer.Option("--quick", help="The few-minute form of the suite.")] = False,
     out: Annotated[Path | None, typer.Option("--out", help="Results folder (default runs/bench).")] = None,
 ):

@@ -1,14 +1,24 @@
-"""Options and helpers shared by the command modules."""
+"""Options and helpers shared by the command modules.
+
+What the CLI prints is what it means: both consoles have rich markup off, so brackets in
+messages, paths and table cells (``length [m]``, ``hybridmech[cluster]``) print as they are;
+styles are given explicitly (``rich.text.Text``, or ``markup=True`` on one print).
+"""
 
 from __future__ import annotations
 
+import os
+import time
+from contextlib import contextmanager
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Literal
 
 import typer
 from rich.console import Console
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
-console = Console(width=max(100, Console().width))
+console = Console(width=max(100, Console().width), markup=False)
+err_console = Console(stderr=True, markup=False)
 
 # the library's names of settings (in its messages, as `name`) → the flags that set them
 FLAGS = {
@@ -16,8 +26,20 @@ FLAGS = {
     "seed": "--seed", "workers": "--workers", "backend": "--backend", "address": "--address", "data": "--data",
     "episode": "--episode", "fps": "--fps", "seconds": "--seconds", "track": "--track", "device": "--device",
     "max_minutes": "--max-minutes", "recipe": "--recipe", "resume": "--resume", "epochs": "--epochs", "horizon": "--horizon",
+    "logger": "--logger",
 }  # fmt: skip
-err_console = Console(stderr=True)
+
+# The choices of the enumerated flags. They are spelled out here so that the CLI starts without
+# importing torch; tests/cli/test_help.py checks each against its registry
+# (hybridmech.learn.models.MODELS, learn.windows.TRACKS, learn.recipe.resolve_device,
+# gen.run.RUNNERS, learn.logging_choice.LOGGERS).
+MODEL_NAMES = ("zero-velocity", "constant-velocity", "linear", "lstm", "mamba", "transformer", "st", "st-dgcn", "full")
+ModelName = Literal[MODEL_NAMES]
+Track = Literal["forecast", "commanded"]
+Device = Literal["auto", "cpu", "cuda"]
+Backend = Literal["local", "ray"]
+Logger = Literal["auto", "tensorboard", "none"]
+Precision = Literal["fp32", "bf16"]
 
 Dof = Annotated[int | None, typer.Option("--dof", help="Built-in mechanism with N joints (6–10).")]
 ModelPath = Annotated[Path | None, typer.Option("--model", help="Your own MJCF (hinge/slide joints) instead of --dof.")]
@@ -25,6 +47,25 @@ Perturb = Annotated[
     list[str] | None,
     typer.Option("--perturb", "-p", help="Structural edit, e.g. link:coupler=1.05, range:elbow_p=0.5, payload=0.5, or a TOML file. Repeatable."),
 ]
+
+
+def shipped(folder: str) -> list[str]:
+    """The names of the TOML files shipped in ``folder`` (generators, training, benchmarks)."""
+    from hybridmech.core.resources import data_dir
+
+    try:
+        return sorted(p.stem for p in data_dir(folder).glob("*.toml"))
+    except FileNotFoundError:  # pragma: no cover  (a broken installation: the command says so)
+        return []
+
+
+def complete_shipped(folder: str, *extra: str):
+    """A shell-completion callback offering the names shipped in ``folder`` (and ``extra``)."""
+
+    def complete(incomplete: str) -> list[str]:
+        return [name for name in [*shipped(folder), *extra] if name.startswith(incomplete)]
+
+    return complete
 
 
 def pick_mechanism(dof, model):
@@ -36,3 +77,45 @@ def pick_mechanism(dof, model):
     if dof is None and model is None:
         dof = 6
     return dof, model
+
+
+# how often a command whose stderr is not a terminal (a log file, a pipe) prints a progress line
+PROGRESS_EVERY_S = float(os.environ.get("HYBRIDMECH_PROGRESS_EVERY_S", "5"))
+
+
+class ProgressLines:
+    """Progress as plain lines on stderr, one every ``every_s`` seconds, for runs whose output goes
+    to a log: ``lines(done, total, text)``. No line at the end: the run's summary (or its one-line
+    error) says how it ended, and a run shorter than ``every_s`` prints only that."""
+
+    def __init__(self, label: str, every_s: float = PROGRESS_EVERY_S):
+        self.label, self.every_s = label, every_s
+        self.started = self.last = time.perf_counter()
+
+    def __call__(self, done: int, total: int, text: str = "") -> None:
+        now = time.perf_counter()
+        if now - self.last < self.every_s:
+            return
+        self.last = now
+        elapsed = int(now - self.started)
+        err_console.print(
+            f"{self.label} {done}/{total}{f', {text}' if text else ''}, {elapsed // 60}:{elapsed % 60:02d} elapsed", soft_wrap=True, highlight=False
+        )
+
+
+@contextmanager
+def progress_bar(label: str, unit: str = ""):
+    """A transient bar on stderr (none where stderr is not a terminal, so a log or an error
+    message gets no blank line where it was); yields the ``on_progress(done, total)`` callback."""
+    with Progress(
+        TextColumn(label, style="bold", markup=False),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TextColumn(unit, markup=False),
+        TimeElapsedColumn(),
+        console=err_console,
+        transient=True,
+        disable=not err_console.is_terminal,
+    ) as bar:
+        task = bar.add_task(label, total=None)
+        yield lambda done, total: bar.update(task, completed=done, total=total)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import time
 from pathlib import Path
@@ -11,11 +12,23 @@ import numpy as np
 import typer
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 from rich.table import Table
+from rich.text import Text
 
-from hybridmech.cli.common import Dof, ModelPath, console, err_console, pick_mechanism
+from hybridmech.cli.common import (
+    Backend,
+    Dof,
+    ModelPath,
+    ProgressLines,
+    complete_shipped,
+    console,
+    err_console,
+    pick_mechanism,
+    progress_bar,
+    shipped,
+)
 from hybridmech.core.errors import UserError
 
-Data = Annotated[Path, typer.Argument(help="A dataset written by hybridmech gen.")]
+Data = Annotated[Path, typer.Argument(metavar="DATA", help="A dataset written by hybridmech gen.")]
 
 
 def register(app: typer.Typer) -> None:
@@ -27,14 +40,31 @@ def register(app: typer.Typer) -> None:
 def gen(
     dof: Dof = None,
     model: ModelPath = None,
-    scenario: Annotated[str, typer.Option("--scenario", help="A scenario of generators/ by name, or a TOML path.")] = "default",
+    scenario: Annotated[
+        str,
+        typer.Option(
+            "--scenario",
+            help=f"A scenario of generators/ by name ({', '.join(shipped('generators'))}) or a TOML path.",
+            autocompletion=complete_shipped("generators"),
+        ),
+    ] = "default",
     episodes: Annotated[int | None, typer.Option("--episodes", help="Number of episodes (default: the scenario's).")] = None,
     seed: Annotated[int | None, typer.Option("--seed", help="Seed (default: the scenario's).")] = None,
-    duration: Annotated[float | None, typer.Option("--duration", help="Seconds per episode (default: the scenario's).")] = None,
+    duration: Annotated[
+        float | None,
+        typer.Option("--duration", help="Seconds per episode (default: the scenario's; one at or below its motion.ramp_s also halves the ramp)."),
+    ] = None,
     workers: Annotated[int | None, typer.Option("--workers", help="Processes (default: all cores). Results do not depend on it.")] = None,
     out: Annotated[Path | None, typer.Option("--out", help="Output file (default: data/dofN.h5 or data/MODEL.h5).")] = None,
-    backend: Annotated[str, typer.Option("--backend", help="local (process pool) or ray (needs hybridmech[cluster]).")] = "local",
-    address: Annotated[str | None, typer.Option("--address", help="Ray cluster address HOST:PORT (default: a local Ray instance).")] = None,
+    backend: Annotated[Backend, typer.Option("--backend", help="local (process pool) or ray (needs hybridmech[cluster]).")] = "local",
+    address: Annotated[
+        str | None,
+        typer.Option(
+            "--address",
+            help="Ray cluster address HOST:PORT, or auto for the cluster started on this machine (default: RAY_ADDRESS, else a new local Ray instance).",
+        ),
+    ] = None,
+    pack: Annotated[bool, typer.Option("--pack", help="At the end, rewrite the file chunked and compressed (hybridmech pack).")] = False,
 ):
     """Simulate episodes under the 1 kHz fieldbus loop and write one HDF5 dataset (resumable)."""
     from hybridmech.gen import generate
@@ -47,6 +77,12 @@ def gen(
     if episodes is not None and episodes < 1:
         raise UserError("--episodes must be ≥ 1")
     sc = scenarios.load(scenario)
+    if duration is not None and 0 < duration <= sc.motion.ramp_s:  # a short run ramps in over half of it
+        err_console.print(
+            f"note: --duration {duration:g} s is not longer than the scenario's motion.ramp_s ({sc.motion.ramp_s:g} s): ramping in over {duration / 2:g} s",
+            soft_wrap=True,
+        )
+        sc = sc.replace(motion=dataclasses.replace(sc.motion, ramp_s=duration / 2))
     sc = scenarios.validate(sc.replace(episodes=episodes, seed=seed, duration_s=duration), f"scenario {scenario}")
     if out is None:
         out = Path("data") / (f"dof{dof}.h5" if model is None else f"{Path(model).stem}.h5")
@@ -71,19 +107,23 @@ def gen(
         auto_refresh=backend != "local",
     ) as bar:
         task = bar.add_task("gen", total=total_steps, episodes="", rate="")
+        lines = None if err_console.is_terminal else ProgressLines("gen: episodes")  # a log gets a line every few seconds
 
         def progress(done, total, steps):
             elapsed = max(time.perf_counter() - started, 1e-9)
             bar.update(task, completed=steps, episodes=f"episodes {done}/{total}", rate=f"{steps / elapsed / 1e3:.0f}k sim-steps/s", refresh=True)
+            if lines:
+                lines(done, total, f"{steps / elapsed / 1e3:.0f}k sim-steps/s")
 
         summary = generate(dof=dof, model=model, scenario=sc, out=out, workers=workers, backend=backend, address=address, on_progress=progress)
     if summary.already_complete:
         console.print(f"{out} is already complete (same scenario, seed and model): nothing to do")
+        _pack_after_gen(out, pack)
         return
     table = Table(title=f"generated {out}", show_header=False)
     for key, value in (
         ("episodes", f"{summary.episodes} written, {summary.diverged} diverged/rejected"),
-        ("configurations", str(summary.configurations)),
+        ("configurations", _configurations(summary)),
         ("frames", f"{summary.frames:,} at {1 / sc.fieldbus.cycle_s:g} Hz ({summary.frames * sc.fieldbus.cycle_s:.0f} s of motion)"),
         (
             "throughput",
@@ -94,6 +134,31 @@ def gen(
     ):
         table.add_row(key, value)
     console.print(table)
+    _pack_after_gen(out, pack)
+
+
+def _pack_after_gen(out: Path, pack: bool) -> None:
+    """``gen --pack``: ``hybridmech pack OUT``, unless the file is packed already."""
+    if pack:
+        from hybridmech.cli.export import pack_after_gen
+
+        pack_after_gen(out)
+
+
+def _configurations(summary) -> str:
+    """The summary's configurations row: their number, and any that got no episode."""
+    from hybridmech.data import open_dataset
+
+    with open_dataset(summary.out) as ds:
+        empty = [k for k, n in enumerate(ds.episodes_per_config()) if n == 0]
+    if not empty:
+        return str(summary.configurations)
+    why = (
+        f"episodes go to the configurations in turn: give --episodes ≥ {summary.configurations}"
+        if summary.episodes + summary.diverged < summary.configurations
+        else "its episodes diverged"
+    )
+    return f"{summary.configurations}; configuration {', '.join(map(str, empty))} got no episode ({why})"
 
 
 def info(data: Data):
@@ -102,7 +167,7 @@ def info(data: Data):
 
     with open_dataset(data) as ds:
         a = ds.attrs
-        console.print(f"[bold]{data}[/]: {a['mechanism']} — {a['title']}")
+        console.print(Text.assemble((str(data), "bold"), f": {a['mechanism']} — {a['title']}"))
         console.print(
             f"format {a['format']} v{a['format_version']}, hybridmech {a['hybridmech_version']}, MuJoCo {a['mujoco_version']}, numpy {a['numpy_version']}"
         )
@@ -203,13 +268,14 @@ def verify(
     from hybridmech.data.verify import verify as run_checks
 
     with open_dataset(data) as ds:
-        checked = ds.check_data()  # every byte of /data against its CRC-32 (a one-line error if damaged)
+        with progress_bar("checksums", "channels") as on_progress:
+            checked = ds.check_data(on_progress)  # every byte of /data against its CRC-32 (a one-line error if damaged)
         checks = run_checks(ds, episodes=episodes, frames=frames)
     if checked is not None:
         console.print(f"checksums: all {checked} (episode, channel) blocks of /data and the metadata match")
     t = Table("check", "worst", "limit", "unit", "", "note", title=f"verify {data}")
     for c in checks:
-        mark = "[green]pass[/]" if c.passed and not c.informational else ("info" if c.informational else "[red]FAIL[/]")
+        mark = Text("pass", "green") if c.passed and not c.informational else ("info" if c.informational else Text("FAIL", "red"))
         t.add_row(c.name, f"{c.value:.3g}", "–" if c.informational else f"{c.limit:g}", c.unit, mark, c.note)
     console.print(t)
     failed = [c.name for c in checks if not c.passed]

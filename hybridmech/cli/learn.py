@@ -7,11 +7,10 @@ from pathlib import Path
 from typing import Annotated
 
 import typer
-from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, SpinnerColumn, TextColumn, TimeElapsedColumn
 from rich.table import Table
 
-from hybridmech.cli.common import console, err_console
-from hybridmech.core.errors import UserError
+from hybridmech.cli.common import Device, Logger, ModelName, Precision, Track, complete_shipped, console, err_console, shipped
 
 
 def register(app: typer.Typer) -> None:
@@ -20,14 +19,23 @@ def register(app: typer.Typer) -> None:
 
 
 def train(
-    data: Annotated[list[Path], typer.Argument(help="Dataset(s) written by hybridmech gen; several files (e.g. dof6 and dof10) train one model.")],
-    model: Annotated[
-        str, typer.Option("--model", help="Model name: zero-velocity, constant-velocity, linear, lstm, mamba, transformer, st, st-dgcn, full.")
-    ] = "full",
-    recipe: Annotated[str, typer.Option("--recipe", help="A recipe of training/ by name (cpu-small, paper) or a TOML path.")] = "cpu-small",
-    track: Annotated[str | None, typer.Option("--track", help="forecast (past only) or commanded (plus the future commands).")] = None,
+    data: Annotated[
+        list[Path], typer.Argument(metavar="DATA", help="Dataset(s) written by hybridmech gen; several files (e.g. dof6 and dof10) train one model.")
+    ],
+    model: Annotated[ModelName | None, typer.Option("--model", help="The predictor to train (default full; with --resume the run's).")] = None,
+    recipe: Annotated[
+        str | None,
+        typer.Option(
+            "--recipe",
+            help=f"A recipe of training/ by name ({', '.join(shipped('training'))}) or a TOML path (default cpu-small; with --resume the run's).",
+            autocompletion=complete_shipped("training"),
+        ),
+    ] = None,
+    track: Annotated[
+        Track | None, typer.Option("--track", help="forecast (past only) or commanded (plus the future commands); default: the recipe's.")
+    ] = None,
     epochs: Annotated[int | None, typer.Option("--epochs", help="Epochs (default: the recipe's).")] = None,
-    device: Annotated[str | None, typer.Option("--device", help="auto, cpu or cuda (default: the recipe's, auto).")] = None,
+    device: Annotated[Device | None, typer.Option("--device", help="Where to train (default: the recipe's, auto = cuda where available).")] = None,
     seed: Annotated[int | None, typer.Option("--seed", help="Seed (default: the recipe's, 0).")] = None,
     horizon: Annotated[int | None, typer.Option("--horizon", help="Predicted frames H (default: the recipe's, 10).")] = None,
     holdout_config: Annotated[
@@ -40,38 +48,46 @@ def train(
     ] = None,
     out: Annotated[Path | None, typer.Option("--out", help="Run folder (default: runs/MODEL).")] = None,
     resume: Annotated[bool, typer.Option("--resume", help="Continue the run in --out from its last checkpoint.")] = False,
+    logger: Annotated[
+        Logger,
+        typer.Option("--logger", help="Where to log scalars: tensorboard (the tensorboard extra), none, or auto = tensorboard where installed."),
+    ] = "auto",
+    precision: Annotated[
+        Precision | None, typer.Option("--precision", help="bf16 autocast of the forward on CUDA, or fp32 (default: the recipe's, fp32).")
+    ] = None,
+    compile_model: Annotated[bool, typer.Option("--compile", help="torch.compile the model (helps on a GPU; on a CPU mostly compile time).")] = False,
 ):
     """Train a predictor; writes checkpoints, per-epoch metrics and the resolved config to the run folder."""
     import dataclasses
 
     from hybridmech.learn.models import check_name
-    from hybridmech.learn.train import load_recipe, resolve_device
+    from hybridmech.learn.train import load_recipe, resolve_device, resume_config
     from hybridmech.learn.train import train as run_training
 
-    check_name(model)
-    config = load_recipe(recipe, model)
-    spec = dataclasses.replace(
-        config.spec,
-        track=track or config.spec.track,
-        horizon=horizon or config.spec.horizon,
-        holdout_configs=list(holdout_config or config.spec.holdout_configs),
-    )
-    config = dataclasses.replace(
-        config,
-        spec=spec,
-        epochs=epochs or config.epochs,
-        device=device or config.device,
-        seed=config.seed if seed is None else seed,
-        max_minutes=config.max_minutes if max_minutes is None else max_minutes,
-    )
+    given = {
+        "epochs": epochs,
+        "device": device,
+        "seed": seed,
+        "max_minutes": max_minutes,
+        "precision": precision,
+        "track": track,
+        "horizon": horizon,
+        "holdout_configs": list(holdout_config) if holdout_config else None,
+        "compile": compile_model or None,
+    }
+    given = {k: v for k, v in given.items() if v is not None}  # the flags this command gives
+    out = out or Path("runs") / (model or "full")
+    if resume and recipe is None:  # the run's own configuration; a given flag that changes it is refused by train
+        config = resume_config(out, **given, **({"model": check_name(model)} if model else {}), logger=logger)
+    else:
+        config = load_recipe(recipe or "cpu-small", check_name(model or "full"))
+        spec = {k: given.pop(k) for k in ("track", "horizon", "holdout_configs") if k in given}
+        config = dataclasses.replace(config, spec=dataclasses.replace(config.spec, **spec), logger=logger, **given)
     resolve_device(config.device)  # fail before reading any data
-    if epochs is not None and epochs < 1:
-        raise UserError("--epochs must be ≥ 1")
-    if max_minutes is not None and max_minutes < 0:
-        raise UserError("--max-minutes must be ≥ 0")
     lead = int(os.environ.get("RANK", "0")) == 0  # under torchrun only rank 0 reports
-    with Progress(*_COLUMNS, console=err_console, transient=True, disable=not lead) as bar:
-        result = run_training(config, data, out or Path("runs") / model, resume=resume, callbacks=_progress_callbacks(bar))
+    # no bar where stderr is not a terminal: a log gets the epoch lines, an error no blank line first
+    with Progress(*_COLUMNS, console=err_console, transient=True, disable=not (lead and err_console.is_terminal)) as bar:
+        result = run_training(config, data, out, resume=resume, callbacks=_progress_callbacks(bar))
     if lead:
         console.print(
             f"best validation EE RMSE {result.best_val_ee_rmse_mm:.3f} mm at epoch {result.best_epoch}; run in {result.run} ({result.minutes:.1f} min)"
@@ -79,7 +95,7 @@ def train(
 
 
 _COLUMNS = (
-    TextColumn("[bold]{task.description}[/]"),
+    TextColumn("{task.description}", style="bold", markup=False),
     BarColumn(),
     MofNCompleteColumn(),
     TextColumn("{task.fields[loss]}"),
@@ -124,20 +140,24 @@ def _progress_callbacks(bar: Progress):
 
 
 def evaluate(
-    run: Annotated[Path, typer.Argument(help="A run folder (or a checkpoint .pt) written by hybridmech train.")],
+    run: Annotated[Path, typer.Argument(metavar="RUN", help="A run folder (or a checkpoint .pt) written by hybridmech train.")],
     data: Annotated[
         list[Path] | None, typer.Option("--data", help="Dataset(s) to evaluate on (default: the ones it was trained on). Repeatable.")
     ] = None,
     split: Annotated[str, typer.Option("--split", help="test, val, train, ood (held-out configurations), config:K or all.")] = "test",
     out: Annotated[Path | None, typer.Option("--out", help="Folder for metrics.json and plots (default: RUN/eval-SPLIT).")] = None,
-    device: Annotated[str, typer.Option("--device", help="auto, cpu or cuda.")] = "cpu",
+    device: Annotated[Device, typer.Option("--device", help="Where to evaluate (auto = cuda where available, as train).")] = "auto",
 ):
     """Metrics in physical units (printed with their definitions), metrics JSON and PNG plots."""
     from hybridmech.learn.evaluate import DEFINITIONS, evaluate_run
     from hybridmech.learn.train import resolve_device
 
     dev = resolve_device(device)
-    m = evaluate_run(run, [str(d) for d in data] if data else None, split, out, str(dev))
+    with Progress(
+        SpinnerColumn(), TextColumn(f"evaluating on {split}", markup=False), TimeElapsedColumn(), console=err_console, transient=True,
+        disable=not err_console.is_terminal,
+    ):  # fmt: skip
+        m = evaluate_run(run, [str(d) for d in data] if data else None, split, out, str(dev))
     table = Table(
         "metric",
         "value",
@@ -149,6 +169,8 @@ def evaluate(
         "ee_rmse_mm",
         "ee_mae_mm",
         "ee_rmse_final_mm",
+        "ee_orient_rmse_deg",
+        "ee_orient_mae_deg",
         "loop_violation_mm",
         "loop_violation_max_mm",
         "loop_violation_true_mm",

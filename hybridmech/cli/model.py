@@ -7,11 +7,12 @@ from typing import Annotated
 
 import typer
 from rich.table import Table
+from rich.text import Text
 
 from hybridmech.cli.common import Dof, ModelPath, Perturb, console, pick_mechanism
 from hybridmech.core.errors import UserError
 
-model_app = typer.Typer(no_args_is_help=True, help="Inspect the mechanisms.")
+model_app = typer.Typer(no_args_is_help=True, rich_markup_mode=None, help="Inspect the mechanisms.")
 
 
 def register(app: typer.Typer) -> None:
@@ -33,7 +34,7 @@ def model_show(
     dof, model = pick_mechanism(dof, model)
     mech = build(dof=dof, path=model, perturbations=perturb or ())
     m = mech.model
-    console.print(f"[bold]{mech.source}[/]: {mech.info.title}")
+    console.print(Text.assemble((str(mech.source), "bold"), f": {mech.info.title}"))
     if mech.perturbations:
         console.print("perturbed: " + ", ".join(map(str, mech.perturbations)))
     joints = Table("joint", "type", "role", "loop", "range", "home", title="joints (the J axis, in this order)")

@@ -2,14 +2,12 @@
 
 from __future__ import annotations
 
-from contextlib import contextmanager
 from pathlib import Path
 from typing import Annotated
 
 import typer
-from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
-from hybridmech.cli.common import console, err_console
+from hybridmech.cli.common import console, err_console, progress_bar
 
 
 def register(app: typer.Typer) -> None:
@@ -17,24 +15,8 @@ def register(app: typer.Typer) -> None:
     app.command("report")(report)
 
 
-@contextmanager
-def _progress(label: str):
-    """A transient bar on stderr; yields the ``on_progress(done, total)`` callback."""
-    with Progress(
-        TextColumn(f"[bold]{label}[/]"),
-        BarColumn(),
-        MofNCompleteColumn(),
-        TextColumn("frames"),
-        TimeElapsedColumn(),
-        console=err_console,
-        transient=True,
-    ) as bar:
-        task = bar.add_task(label, total=None)
-        yield lambda done, total: bar.update(task, completed=done, total=total)
-
-
 def render(
-    data: Annotated[Path, typer.Argument(help="A dataset written by hybridmech gen.")],
+    data: Annotated[Path, typer.Argument(metavar="DATA", help="A dataset written by hybridmech gen.")],
     episode: Annotated[int, typer.Option("--episode", "-e", help="Row of the dataset's episode table (0…E−1; see hybridmech info).")] = 0,
     out: Annotated[Path | None, typer.Option("--out", "-o", help="Video to write: *.mp4 or *.gif (default: episodeK.mp4).")] = None,
     run: Annotated[
@@ -51,7 +33,7 @@ def render(
 
     out = check_output(out if out is not None else Path(f"episode{episode}.mp4"))
     predictor = load_run_predictor(run) if run is not None else None
-    with open_dataset(data) as ds, _progress("render") as progress:
+    with open_dataset(data) as ds, progress_bar("render", "frames") as progress:
         clip = replay(ds, episode, out, fps=fps, seconds=seconds, width=width, height=height, predictor=predictor, on_progress=progress)
     if clip.note:
         err_console.print(f"note: {clip.note}", soft_wrap=True)
@@ -63,6 +45,12 @@ def render(
         console.print(
             f"end-effector error over the horizon, averaged over {len(clip.errors_mm)} frames: {sum(clip.errors_mm) / len(clip.errors_mm):.2f} mm"
         )
+    if clip.episode and clip.episode["windows"]:
+        e = clip.episode
+        console.print(
+            f"end-effector error of the episode (configuration {e['config']}'s own kinematics, all {e['windows']} windows, as eval computes it): mean {e['ee_mae_mm']:.3f} mm, RMSE {e['ee_rmse_mm']:.3f} mm",
+            soft_wrap=True,
+        )
 
 
 def report(
@@ -73,7 +61,7 @@ def report(
     """One self-contained HTML page: metric tables, plots and a short replay clip."""
     from hybridmech.view.report import build_report
 
-    with _progress("clip") as progress:
+    with progress_bar("clip", "frames") as progress:
         result = build_report(src, out, data=data, on_progress=progress)
     console.print(f"wrote {result.path} ({result.bytes / 1e6:.2f} MB): {result.tables} tables, {result.images} images", soft_wrap=True)
     console.print(f"clip: {result.clip}", soft_wrap=True)

@@ -102,12 +102,19 @@ class Dataset:
     def actuator_indices(self, model) -> np.ndarray:
         """(na,) the actuator of ``model`` (a configuration's) driving each logged actuated joint,
         in the order of the ``ctrl_cmd`` and ``ctrl_applied`` columns."""
+        if "actuator_ids" in self.attrs:  # files that name the actuators (a tendon motor has no joint of its own)
+            return np.array(json.loads(self.attrs["actuator_ids"]), dtype=int)
         by_joint = {model.joint(model.actuator_trnid[a, 0]).name: a for a in range(model.nu)}
         return np.array([by_joint[name] for name in json.loads(self.attrs["actuator_joints"])], dtype=int)
 
     @property
     def configs(self) -> int:
         return len(self.file["configs"])
+
+    def episodes_per_config(self) -> np.ndarray:
+        """(configs,) the number of written (valid) episodes of each structural configuration."""
+        e = self.episodes
+        return np.bincount(e.config[e.valid].astype(int), minlength=self.configs)
 
     def check_data(self, on_progress=None) -> int | None:
         """Compare every episode of every /data channel with its stored CRC-32 (reads the whole
@@ -185,7 +192,8 @@ def open_dataset(path: str | Path) -> Dataset:
         # files written before checksums have none
         if "checksums" in handle and handle["checksums"]["meta"][:].tobytes() != metadata_digest(handle):
             raise UserError(
-                f"{path}: corrupt dataset: its metadata does not match the checksum written with it (damaged, or edited after generation); regenerate it"
+                f"{path}: corrupt dataset: its metadata does not match the checksum written with it (damaged, or edited after generation: "
+                "annotations belong in attributes named user.* or under the /user group); regenerate it"
             )
         return dataset
     except UserError:

@@ -14,6 +14,10 @@ STATUS = {"pending": 0, "ok": 1, "diverged": 2}
 REASON_BYTES = 240
 FAMILY_BYTES = 32
 REQUIRED_ATTRS = ("format", "format_version", "frames_per_episode", "cycle_s", "joint_names", "actuated", "loops", "scenario")
+# the user's namespace: attributes named ``user.*`` (on any group or dataset) and the ``/user``
+# group hold annotations; they are outside the metadata digest and the structural checks
+USER_PREFIX = "user."
+USER_GROUP = "user"
 
 
 @dataclass(frozen=True)
@@ -30,9 +34,10 @@ class Layout:
 def metadata_digest(handle: h5py.File) -> bytes:
     """SHA-256 over every group, attribute and dataset of the file in name order: names, shapes,
     dtypes and values, except the bulk contents of ``/data`` (their shapes and storage places
-    count; their bytes have ``/checksums/data``), ``/checksums/meta`` itself and ``/complete``.
-    Reading everything also makes h5py parse every object header now, so damage surfaces when
-    the file is opened rather than in the middle of a command."""
+    count; their bytes have ``/checksums/data``), ``/checksums/meta`` itself, ``/complete`` and
+    the user's namespace (``user.*`` attributes, the ``/user`` group). Reading everything also
+    makes h5py parse every object header now, so damage surfaces when the file is opened rather
+    than in the middle of a command."""
     h = hashlib.sha256()
 
     def feed(*parts):
@@ -48,18 +53,22 @@ def metadata_digest(handle: h5py.File) -> bytes:
         v = np.asarray(v)
         return repr(v.tolist()).encode() if v.dtype.kind == "O" else v.dtype.str.encode() + v.tobytes()
 
+    def attrs(obj):
+        for key in sorted(k for k in obj.attrs if not k.startswith(USER_PREFIX)):
+            feed("A", key, value(obj.attrs[key]))
+
     def walk(group, path):
-        for key in sorted(group.attrs):
-            feed("A", key, value(group.attrs[key]))
+        attrs(group)
         for name in sorted(group):
+            if path == "" and name == USER_GROUP:
+                continue
             obj, where = group[name], f"{path}/{name}"
             if isinstance(obj, h5py.Group):
                 feed("G", where)
                 walk(obj, where)
                 continue
             feed("D", where, obj.shape, obj.dtype.str)
-            for key in sorted(obj.attrs):
-                feed("A", key, value(obj.attrs[key]))
+            attrs(obj)
             if where.startswith("/data/"):
                 feed(obj.id.get_offset(), obj.id.get_storage_size())
             elif where not in ("/complete", "/checksums/meta"):

@@ -160,7 +160,13 @@ def _clip(src: Path, data: Path | None, on_progress) -> tuple[str, str]:
             clip = replay(ds, row, Path(tmp) / "clip.gif", on_progress=on_progress, **CLIP)
         gif = clip.path.read_bytes()
     what = f"episode {row} of {data}" + (" with the run's predictions" if predictor is not None and clip.errors_mm else "") + why
-    if clip.errors_mm:
+    if clip.episode and clip.episode["windows"]:
+        e = clip.episode
+        what += (
+            f"; end-effector error of the episode (configuration {e['config']}, its own kinematics, all {e['windows']} windows, as eval computes it):"
+            f" mean {e['ee_mae_mm']:.3f} mm, RMSE {e['ee_rmse_mm']:.3f} mm"
+        )
+    elif clip.errors_mm:
         what += f"; mean end-effector error over the clip {sum(clip.errors_mm) / len(clip.errors_mm):.1f} mm"
     return "<h2>replay</h2>" + _figure(gif, "image/gif", what), what
 

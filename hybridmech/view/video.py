@@ -2,6 +2,12 @@
 end-effector trace so far, and, with a predictor, its predicted future end-effector path next to
 the logged one and the error between them in mm.
 
+Predicted angles become end-effector positions through the kinematics of the episode's own
+structural configuration (the model compiled from the file's MJCF, as ``hybridmech eval`` does),
+never the nominal one: on a perturbed configuration the nominal kinematics alone are millimetres
+off at the true angles. With a ``hybridmech.load_predictor`` predictor the clip also carries the
+episode's error over every window exactly as eval computes it (``Clip.episode``).
+
 Frames are logged at 1 kHz; a clip samples them at ``fps`` by timestamp. MP4 goes through
 imageio's bundled ffmpeg; GIF (``*.gif``, or when no MP4 encoder works) through Pillow. Output
 is written to a hidden ``.NAME.partial.EXT`` beside the target and renamed when complete, so an
@@ -42,6 +48,7 @@ class Clip:
     render_s: float  # wall time of rendering + encoding
     note: str = ""  # why the format differs from the one asked for, or why no overlay was drawn
     errors_mm: list[float] = field(default_factory=list)  # per overlaid frame: mean EE error over the horizon
+    episode: dict | None = None  # the whole episode's error as eval computes it (Predictor.episode_errors), when the predictor offers it
 
     @property
     def render_fps(self) -> float:
@@ -107,7 +114,7 @@ def replay(
     picks = sample_frames(ep["time"], fps, seconds)
     model = ds.config_model(config)
     data = mujoco.MjData(model)
-    overlay = _Forecast(ds, ep, predictor) if predictor is not None else None
+    overlay = _Forecast(ds, ep, predictor, model) if predictor is not None else None
     caption = f"episode {row} · config {config}: {_perturbation_text(ds, config)}"
     stride = max(1, len(ep["time"]) // MAX_TRACE_POINTS)
     radius = 0.006 * model.stat.extent  # of the markers at the ends of the forecasts
@@ -143,7 +150,10 @@ def replay(
     if overlay is not None and not errors:
         short = f"episode too short for the predictor ({overlay.need_s:.2f} s of past and future needed): no overlay drawn"
         note = f"{note}; {short}" if note else short
-    return Clip(path, len(picks), width, height, fps, time.perf_counter() - started, note, errors)
+    episode = None
+    if overlay is not None and errors and hasattr(predictor, "episode_errors"):
+        episode = predictor.episode_errors(ds.path, row)
+    return Clip(path, len(picks), width, height, fps, time.perf_counter() - started, note, errors, episode)
 
 
 def _even(n: int) -> int:
@@ -184,8 +194,10 @@ def _perturbation_text(ds, config: int) -> str:
 class _Forecast:
     """The predictor's view of one episode: windows at its rate, its horizon, the logged truth."""
 
-    def __init__(self, ds, ep, predictor):
+    def __init__(self, ds, ep, predictor, model):
         self.p, self.ep = predictor, ep
+        self.fk_model, self.fk_data = model, mujoco.MjData(model)  # the episode's configuration
+        self.ee_site = model.site("ee").id
         self.step = max(1, round(1.0 / (float(predictor.rate_hz) * float(ds.attrs["cycle_s"]))))  # logged frames per input frame
         t_in = getattr(predictor, "input_frames", None) or predictor.t_in  # the API's name, or hybridmech.learn's
         self.past = (int(t_in) - 1) * self.step
@@ -209,7 +221,7 @@ class _Forecast:
             edges = k + self.step * np.arange(int(self.p.horizon) + 1)
             future_cmd = (self.cmd_sums[edges[1:]] - self.cmd_sums[edges[:-1]]) / self.step
         q_pred = self._predict(self.ep["q"][window], self.ep["qd"][window], self.ep["tau"][window], future_cmd)
-        ee_pred = np.asarray(self.p.fk(q_pred), float).reshape(-1, 3)
+        ee_pred = self.fk(q_pred)
         truth_idx = np.arange(k + self.step, k + self.future + 1, self.step)
         err = np.linalg.norm(ee_pred - self.ep["ee_pos"][truth_idx], axis=1) * 1e3
         now = self.ep["ee_pos"][k]
@@ -226,6 +238,15 @@ class _Forecast:
             (f"EE error: mean {err.mean():.1f} mm, at horizon {err[-1]:.1f} mm", (150, 20, 110)),
         ]
         return items, lines, float(err.mean())
+
+    def fk(self, q: np.ndarray) -> np.ndarray:
+        """End-effector positions (H, 3) of joint angles (H, J) with the episode's configuration."""
+        out = np.empty((len(q), 3))
+        for h, row in enumerate(q):
+            self.fk_data.qpos[:] = row
+            mujoco.mj_kinematics(self.fk_model, self.fk_data)
+            out[h] = self.fk_data.site_xpos[self.ee_site]
+        return out
 
     def _predict(self, q, qd, tau, future_cmd=None) -> np.ndarray:
         args = (q, qd, tau) if future_cmd is None else (q, qd, tau, future_cmd)

@@ -54,3 +54,10 @@ def test_jaco_from_dm_control(jaco_xml):
     proc = run_cli("model", "show", "--model", jaco_xml)
     assert proc.returncode == 0, proc.stderr
     assert "joint_6" in proc.stdout and "mobility: 6" in proc.stdout
+
+
+def test_model_show_keeps_the_units_in_its_headers(tmp_path):
+    proc = run_cli("model", "show", "--dof", "6")
+    assert proc.returncode == 0, proc.stderr
+    assert "length [m]" in proc.stdout
+    assert "[m]" in proc.stdout and "[bold]" not in proc.stdout

@@ -1,0 +1,126 @@
+"""What an export holds, whatever the format: the episodes in split order, each decimated to one
+frame rate, and the dataset's metadata (``Plan``)."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from hybridmech.core.errors import UserError
+
+SPLITS = ("train", "val", "test")
+# the exact channels (and any reference channel a file carries) exported next to the measured state
+EXTRA = ("q_exact", "qd_exact", "qdd_exact", "tau_exact", "ctrl_applied", "ee_pos", "ee_quat", "dropped")
+REFERENCE_PREFIXES = ("q_ref", "qd_ref", "qdd_ref", "ref_", "reference")
+AVERAGED = ("ctrl_cmd", "ctrl_applied")  # commands held over an interval: averaged over the frame's interval, not sampled
+
+
+def _installed(module: str, what: str):
+    """A one-line error naming the extra when an export's package is missing."""
+    import importlib
+
+    try:
+        return importlib.import_module(module)
+    except ImportError:
+        raise UserError(f"exporting to {what} needs {module}: pip install 'hybridmech[export]'") from None
+
+
+@dataclass
+class Exported:
+    """What an export wrote."""
+
+    format: str
+    name: str
+    path: Path
+    episodes: int
+    frames: int
+    fps: float
+
+
+@dataclass
+class Plan:
+    """The rows to export (train, then val, then test), their splits, the decimation, the metadata."""
+
+    rows: list[int]
+    splits: list[str]
+    step: int
+    fps: float
+    joint_names: list[str]
+    actuator_joints: list[str]
+    extra: list[str]
+    metadata: dict = field(default_factory=dict)
+
+    @classmethod
+    def of(cls, ds, fps: float) -> Plan:
+        cycle = float(ds.attrs["cycle_s"])
+        if not fps > 0:
+            raise UserError("`fps` must be positive")
+        step = round(1.0 / (cycle * fps))
+        if step < 1 or abs(step * cycle * fps - 1) > 1e-6:
+            raise UserError(f"an export at {fps:g} fps does not divide the {1 / cycle:g} Hz log; choose a divisor of it (e.g. 1000, 500, 100, 50)")
+        ok = ds.episodes.valid
+        rows, splits = [], []
+        for name in SPLITS:
+            members = [int(r) for r in np.flatnonzero(ds.split(name) & ok)]
+            rows += members
+            splits += [name] * len(members)
+        if not rows:
+            raise UserError(f"{ds.path}: no episodes to export")
+        channels = [c["name"] for c in ds.schema]
+        extra = [c for c in EXTRA if c in channels] + [c for c in channels if c.startswith(REFERENCE_PREFIXES)]
+        configs = []
+        for k in range(ds.configs):
+            group = ds.file["configs"][str(k)]
+            configs.append(
+                {
+                    "config": k,
+                    "config_id": str(group.attrs.get("config_id", "")),
+                    "perturbations": json.loads(group.attrs.get("perturbations", "[]")),
+                    "mjcf": ds.config_mjcf(k),
+                }
+            )
+        units = {c["name"]: c["unit"] for c in ds.schema}
+        metadata = {
+            "source": str(Path(ds.path).resolve()),
+            "format": "hybridmech.dataset export",
+            "mechanism": str(ds.attrs.get("mechanism", "")),
+            "title": str(ds.attrs.get("title", "")),
+            "joint_names": list(ds.joint_names),
+            "actuator_joints": json.loads(ds.attrs["actuator_joints"]),
+            "log_rate_hz": 1.0 / cycle,
+            "fps": float(fps),
+            "decimation": step,
+            "observation.state": "measured q (J), qd (J), tau (J), in that order",
+            "action": "ctrl_cmd (A): the command the controller sent, mean over the frame's interval",
+            "units": {k: units[k] for k in ["q", "qd", "tau", "ctrl_cmd", *extra] if k in units},
+            "splits": {name: [i for i, s in enumerate(splits) if s == name] for name in SPLITS},
+            "configs": configs,
+            "fingerprint": str(ds.attrs.get("fingerprint", "")),
+        }
+        return cls(rows, splits, step, float(fps), list(ds.joint_names), metadata["actuator_joints"], extra, metadata)
+
+    def episode(self, ds, row: int) -> dict[str, np.ndarray]:
+        """Episode table row ``row`` at the export rate: ``time`` (n,), ``state`` (n, 3J),
+        ``action`` (n, A) and every extra channel (n, …); frame i holds logged frame i·step,
+        commands their mean over logged frames [i·step, (i+1)·step)."""
+        raw = ds.episode(row, ["time", "q", "qd", "tau", "ctrl_cmd", *self.extra])
+        length = len(raw["time"])
+        n = (length - 1) // self.step + 1
+        out = {"time": raw["time"][:: self.step] - raw["time"][0]}
+        out["state"] = np.concatenate([raw[c][:: self.step] for c in ("q", "qd", "tau")], axis=1)
+        for name in ["ctrl_cmd", *self.extra]:
+            values = raw[name]
+            if name in AVERAGED:
+                edges = np.minimum(np.arange(n + 1) * self.step, length)
+                sums = np.concatenate([np.zeros((1, *values.shape[1:])), np.cumsum(values, axis=0)])
+                values = (sums[edges[1:]] - sums[edges[:-1]]) / (edges[1:] - edges[:-1]).reshape(-1, *[1] * (values.ndim - 1))
+            else:
+                values = values[:: self.step]
+            out["action" if name == "ctrl_cmd" else name] = values
+        return out
+
+    def config_of(self, ds, row: int) -> int:
+        return int(ds.episodes.config[row])
