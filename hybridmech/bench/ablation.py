@@ -23,6 +23,7 @@ from hybridmech.bench.common import (
     episode_sums,
     evaluate_detail,
     fmt_ci,
+    paired_difference,
     pool_map,
     pyplot,
     resamples,
@@ -31,6 +32,9 @@ from hybridmech.bench.common import (
 )
 from hybridmech.bench.result import Result
 from hybridmech.bench.settings import AblationSettings, Data
+
+# the ladder's steps, the external baseline and the trivial one: what the paired tests compare (a − b)
+PAIRS = (("st", "transformer"), ("st-dgcn", "st"), ("full", "st-dgcn"), ("full", "lstm"), ("linear", "constant-velocity"))
 
 
 def nominal_data(data: Data) -> Path:
@@ -78,6 +82,11 @@ def run(settings: AblationSettings, *, out: Path, quick: bool) -> Result:
     best_rmse = significant_best({m: s["rmse"] for m, s in stats.items()}, {m: s["rmse_ci"] for m, s in stats.items()})
     best_mae = significant_best({m: s["mae"] for m, s in stats.items()}, {m: s["mae_ci"] for m, s in stats.items()})
 
+    paired = [
+        {"a": a, "b": b, **paired_difference([r["sums"] for r in per[a]], [r["sums"] for r in per[b]], settings.bootstrap, settings.bootstrap_seed)}
+        for a, b in PAIRS
+        if a in per and b in per
+    ]
     n_seeds = len(seeds)
     caption = (
         f"Ablation (Fig. 3). End-effector position error e = ‖p̂ − p‖ per frame (Euclidean, mm; p̂ from forward kinematics of the predicted joint angles of "
@@ -144,7 +153,27 @@ def run(settings: AblationSettings, *, out: Path, quick: bool) -> Result:
         },
         "significant_best": {"rmse": best_rmse, "mae": best_mae},
     }
-    return Result("ablation", summary, {caption: rows, joint_caption: joint_rows}, data_out, plots)
+    paired_caption = (
+        "Paired differences: RMSE of a − RMSE of b (mm) with a 95 % bootstrap CI over seeds × test episodes, resampled together for a and b "
+        "(seed i of a paired with seed i of b; a parameter-free model pairs with every seed). Resolved: the CI excludes 0."
+    )
+    paired_rows = [
+        {
+            "a − b": f"{p['a']} − {p['b']}",
+            "difference [mm]": f"{p['diff_mm']:+.3f}",
+            "95% CI": fmt_ci(p["ci"]),
+            "resolved": "yes" if p["resolved"] else "no",
+        }
+        for p in paired
+    ]
+    data_out["paired"] = paired
+    if paired:
+        summary += (
+            " Paired: "
+            + "; ".join(f"{p['a']} − {p['b']} {p['diff_mm']:+.3f} mm {fmt_ci(p['ci'])}{'' if p['resolved'] else ' (not resolved)'}" for p in paired)
+            + "."
+        )
+    return Result("ablation", summary, {caption: rows, paired_caption: paired_rows, joint_caption: joint_rows}, data_out, plots)
 
 
 def _t_in(run: Path) -> int:

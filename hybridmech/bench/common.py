@@ -319,6 +319,35 @@ def bootstrap_ci(
     return float(np.quantile(means, alpha)), float(np.quantile(means, 1 - alpha))
 
 
+def paired_difference(sums_a: list[np.ndarray], sums_b: list[np.ndarray], n_boot: int = 2000, seed: int = 0) -> dict:
+    """RMSE of a − RMSE of b (mm), paired over seeds × test episodes, with a 95 % bootstrap CI.
+
+    ``sums_a``/``sums_b``: one (E, 3) episode-sum array per seed (``episode_sums``), seed i of a
+    paired with seed i of b and episodes in the same order; a parameter-free model's single array
+    pairs with every seed. Each draw resamples the seeds and the episodes, the same for a and b,
+    and takes the mean over the drawn seeds of the per-seed difference, so what a and b share
+    (the hard episodes, the seed's data order) cancels. ``resolved``: the CI excludes 0."""
+    A, B = np.stack(sums_a), np.stack(sums_b)  # (seeds or 1, E, 3)
+    seeds = max(len(A), len(B))
+    A, B = np.broadcast_to(A, (seeds, *A.shape[1:])), np.broadcast_to(B, (seeds, *B.shape[1:]))
+    rng = np.random.default_rng(seed)
+    seed_draws = rng.integers(0, seeds, size=(n_boot, seeds))
+    episode_draws = rng.integers(0, A.shape[1], size=(n_boot, A.shape[1]))
+
+    def rmse(S):  # (B, seeds, E, 3) -> (B, seeds)
+        total = S.sum(2)
+        return np.sqrt(total[..., 0] / total[..., 2])
+
+    def picked(S):  # (seeds, E, 3) -> (B, seeds, E, 3): the drawn seeds, each over the drawn episodes
+        index = np.broadcast_to(episode_draws[:, None, :, None], (n_boot, seeds, S.shape[1], 3))
+        return np.take_along_axis(S[seed_draws], index, axis=2)
+
+    boot = (rmse(picked(A)) - rmse(picked(B))).mean(1)
+    point = float(np.mean([rmse_mae(a)[0] - rmse_mae(b)[0] for a, b in zip(A, B, strict=True)]))
+    ci = [float(np.percentile(boot, 2.5)), float(np.percentile(boot, 97.5))]
+    return {"diff_mm": point, "ci": ci, "resolved": bool(ci[0] > 0 or ci[1] < 0)}
+
+
 def significant_best(estimates: dict[str, float], cis: dict[str, tuple[float, float]]) -> str | None:
     """The best (lowest) entry, if its 95 % CI excludes the runner-up's estimate; else None.
 

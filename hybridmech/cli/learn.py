@@ -121,7 +121,7 @@ def _progress_callbacks(bar: Progress):
         task = bar.add_task(f"epoch {epoch}/{epochs}", total=batches, completed=done, loss="", rate="")
 
     def on_step(loss: float, rate: float) -> None:
-        bar.update(task, advance=1, loss=f"loss {loss:.4g}", rate=f"{rate:,.0f} samples/s")
+        bar.update(task, advance=1, loss=f"loss {loss:.4g}", rate=f"{rate:,.0f} windows/s")
 
     def on_epoch(record: dict, improved: bool) -> None:
         nonlocal task
@@ -130,7 +130,7 @@ def _progress_callbacks(bar: Progress):
             task = None
         console.print(
             f"epoch {record['epoch']}/{total}  loss {record['train_loss']:.4g}  val EE RMSE {record['val_ee_rmse_mm']:.3f} mm (MAE {record['val_ee_mae_mm']:.3f})"
-            f"{'  *best*' if improved else ''}  {record['samples_per_s']:,.0f} samples/s  {record['epoch_s']:.0f} s"
+            f"{'  *best*' if improved else ''}  {record['samples_per_s']:,.0f} windows/s  {record['epoch_s']:.0f} s"
         )
 
     def on_stop(epoch: int, reason: str) -> None:

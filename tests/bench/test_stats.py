@@ -43,3 +43,21 @@ def test_significance_mark_only_where_the_ci_excludes_the_runner_up():
     assert significant_best(est, {"a": (0.8, 1.2), "b": (1.3, 1.7), "c": (2, 4)}) == "a"
     assert significant_best(est, {"a": (0.8, 1.6), "b": (1.3, 1.7), "c": (2, 4)}) is None  # b inside a's CI
     assert significant_best({"a": 1.0}, {"a": (0.9, 1.1)}) is None
+
+
+def test_paired_difference_cancels_what_both_models_share():
+    """Episodes of very different difficulty, shared by both models: an unpaired comparison of
+    the two CIs could not separate a model whose error is 3 % lower on every episode; the paired
+    difference resolves it, and finds nothing between a model and itself."""
+    from hybridmech.bench.common import paired_difference
+
+    rng = np.random.default_rng(0)
+    difficulty = rng.uniform(0.3, 3.0, size=10)  # per test episode, mm
+    seeds = [np.stack([(difficulty * (1 + 0.01 * rng.standard_normal(10))) ** 2 * 100, difficulty * 100, np.full(10, 100.0)], 1) for _ in range(5)]
+    better = [s * np.array([0.97**2, 0.97, 1.0]) for s in seeds]  # 3 % lower error on every episode
+    same = paired_difference(seeds, seeds, 500)
+    assert same["diff_mm"] == 0 and same["ci"] == [0.0, 0.0] and not same["resolved"]
+    diff = paired_difference(better, seeds, 500)
+    assert diff["resolved"] and diff["ci"][1] < 0 and diff["diff_mm"] < 0
+    one = paired_difference(better, seeds[:1], 500)  # a parameter-free model pairs with every seed
+    assert one["ci"][1] < 0

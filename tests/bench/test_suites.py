@@ -81,6 +81,10 @@ def test_tiny_ablation_end_to_end(tmp_path):
     models = result.data["models"]
     assert models["zero-velocity"]["rmse"] > models["constant-velocity"]["rmse"]  # the task is not trivial
     assert models["linear"]["rmse_ci"][0] <= models["linear"]["rmse"] <= models["linear"]["rmse_ci"][1]
+    (paired,) = result.data["paired"]  # of the five pairs only linear − constant-velocity is in this run
+    assert (paired["a"], paired["b"]) == ("linear", "constant-velocity")
+    assert paired["diff_mm"] == pytest.approx(models["linear"]["rmse"] - models["constant-velocity"]["rmse"])
+    assert paired["ci"][0] <= paired["diff_mm"] <= paired["ci"][1]
     for plot in result.plots:
         assert (tmp_path / plot).stat().st_size > 1000
     again = ablation.run(settings, out=tmp_path, quick=True)  # cached runs: identical numbers
