@@ -449,6 +449,10 @@ def build_layout(paths: list[str | Path], spec: WindowSpec) -> Layout:
     """Open the files, fit one normalizer per file on its training episodes."""
     if not paths:
         raise UserError("give at least one dataset")
+    resolved = [Path(p).resolve() for p in paths]
+    twice = sorted({str(p) for p in resolved if resolved.count(p) > 1})
+    if twice:
+        raise UserError(f"{twice[0]} is given twice; give each dataset once (a file given twice would count its windows twice)")
     sources = [Source.open(p) for p in paths]
     normalizers = [Normalizer.fit(src, src.episodes_of("train", spec.holdout_configs), spec) for src in sources]
     return Layout(sources, normalizers)

@@ -184,3 +184,7 @@ def test_resume_checks_what_it_resumes(data6, data10, tiny_recipe, tmp_path):
     assert same.returncode == 0, same.stderr
     shutil.copy(data10, data)  # another dataset in the run's file
     assert_one_line_error(run_cli("train", data, "--out", out, "--resume"), "has changed", "fingerprint")
+
+
+def test_a_dataset_given_twice_is_refused(data6, tmp_path):
+    assert_one_line_error(run_cli("train", data6, data6, "--model", "linear", "--out", tmp_path / "r"), "given twice")

@@ -74,8 +74,9 @@ class SpatioTemporalLayer(nn.Module):
         self.ffn = nn.Sequential(nn.Linear(d, hidden), nn.ReLU(), nn.Dropout(dropout), nn.Linear(hidden, d))  # two layers + ReLU, as in the paper
         self.norm = nn.LayerNorm(d)
 
-    def forward(self, h: torch.Tensor, joint_mask: torch.Tensor) -> torch.Tensor:
-        """h (B, J, N, d), joint_mask (B, J) True for real joints -> (B, J, N, d)."""
+    def forward(self, h: torch.Tensor, joint_mask: torch.Tensor | None) -> torch.Tensor:
+        """h (B, J, N, d), joint_mask (B, J) True for real joints, or None when none is padding
+        -> (B, J, N, d)."""
         B, J, N, d = h.shape
         hd = d // self.heads
         p = self.dropout if self.training else 0.0
@@ -88,7 +89,7 @@ class SpatioTemporalLayer(nn.Module):
         if self.spatial:  # eq. 3: at every token time the joints attend over each other
             q, k, v = qkv[:, :, :, 1].permute(3, 0, 2, 4, 1, 5).reshape(3, B * N, self.heads, J, hd).unbind(0)
             # padded joints are no keys (a mixed-dof batch); without padding no mask, which is faster
-            real = None if bool(joint_mask.all()) else joint_mask.repeat_interleave(N, 0)[:, None, None, :]  # (B·N, 1, 1, J)
+            real = None if joint_mask is None else joint_mask.repeat_interleave(N, 0)[:, None, None, :]  # (B·N, 1, 1, J)
             spatial = F.scaled_dot_product_attention(q, k, v, attn_mask=real, dropout_p=p)  # (B·N, heads, J, hd)
             parts.append(spatial.view(B, N, self.heads, J, hd).permute(0, 3, 1, 2, 4).reshape(B, J, N, d))
         return self.norm(h + self.ffn(self.mix(torch.cat(parts, -1) if self.spatial else parts[0])))  # eq. 4
@@ -141,8 +142,9 @@ class SpatioTemporal(nn.Module):
     def forward(self, batch):
         x, mask = batch["x"], batch["mask"]  # (B, T, J, 3), (B, J)
         h = self.embed(x)  # (B, J, N, d)
+        padding = None if bool(mask.all()) else mask  # one check (a device sync on a GPU) per forward, not per layer
         for layer in self.layers:
-            h = layer(h, mask)
+            h = layer(h, padding)
         if self.graph is not None:
             q = batch["q_hist"][:, self.embed.last_frames(self.t_in)]  # (B, N, J) measured angles at each token's end
             h = self.graph(h, q, batch["meta"][:, 0])
