@@ -42,6 +42,18 @@ def test_a_key_no_constructor_takes_is_refused(tmp_path):
         ("[models.lstm.train]\nlr = 'fast'\n", ["[models.lstm.train]", "lr"]),
         ("[models.lstm]\nd = 1.5\n", ["[models.lstm]", "d must be a int"]),
         ("[trian]\n", ["'trian'"]),
+        # numbers out of range, caught before any data is read
+        ("[train]\nbatch_size = 0\n", ["batch_size", "≥ 1", "0"]),
+        ("[train]\nlr = nan\n", ["lr", "finite", "nan"]),
+        ("[train]\nlr = -1e-3\n", ["lr", "> 0"]),
+        ('[train]\nepochs = "four"\n', ["epochs", "four"]),
+        ("[train]\nthreads = -2\n", ["threads", "≥ 0"]),
+        ("[train]\nwindow_stride = 0\n", ["window_stride", "≥ 1"]),
+        ("[train]\nlambda_phy = inf\n", ["lambda_phy", "finite"]),
+        ('[train]\nprecision = "fp16"\n', ["precision", "fp32, bf16"]),
+        ('[train]\nin_memory = "maybe"\n', ["in_memory", "auto, always, never"]),
+        ("[window]\nhorizon = 0\n", ["horizon", "≥ 3"]),
+        ("[window]\nrate_hz = 0.0\n", ["rate_hz", "> 0"]),
     ],
 )
 def test_recipe_mistakes_are_refused_in_one_line(tmp_path, text, words):
