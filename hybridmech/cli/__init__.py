@@ -81,9 +81,14 @@ def main() -> None:
     except Exception as exc:
         if _caused_by_interrupt(exc):  # a library that turned Ctrl-C into an error of its own
             _fail(_interrupted(), 130)
-        if debug or not (isinstance(exc, OSError) and _no_space(exc)):
+        if debug or not isinstance(exc, OSError):
             raise
-        _fail(f"no space left on device{f' writing {exc.filename}' if exc.filename else ''}; free some space and rerun the same command", 2)
+        if _no_space(exc):
+            _fail(f"no space left on device{f' writing {exc.filename}' if exc.filename else ''}; free some space and rerun the same command", 2)
+        # a file-system error on a path the user gave (a folder that does not exist or is read-only,
+        # a name too long, a file where a folder should be): one line naming the path and the reason
+        where = f"{exc.filename}: " if exc.filename else ""
+        _fail(f"{where}{exc.strerror or exc}; check the path (it must be writable where output goes) and rerun", 2)
     if code == 130:  # typer turns Ctrl-C (KeyboardInterrupt) into exit code 130
         _fail(_interrupted(), 130)
     sys.exit(code if isinstance(code, int) else 0)

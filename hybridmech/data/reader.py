@@ -158,6 +158,8 @@ def open_dataset(path: str | Path) -> Dataset:
     path = Path(path)
     if not path.exists():
         raise UserError(f"{path}: no such dataset")
+    if not path.is_file():  # a folder, a FIFO or a device: opening a FIFO would block for ever
+        raise UserError(f"{path}: not a regular file; give a dataset file written by hybridmech gen")
     if path.name.endswith(".partial"):
         raise UserError(f"{path}: incomplete dataset (a generation run in progress or interrupted); rerun the same gen command to finish it")
     try:
