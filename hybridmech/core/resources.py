@@ -1,4 +1,5 @@
-"""Where the shipped data folders live, installed or in a checkout.
+"""Where the shipped data folders live, installed or in a checkout, and how much memory the
+machine has free.
 
 The wheel carries ``models_xml/``, ``generators/``, ``training/`` and ``benchmarks/`` inside the
 package; an editable install (or a plain checkout) finds them at the repository root.
@@ -32,3 +33,15 @@ def named_file(folder: str, name_or_path: str, suffix: str) -> Path:
         return candidate
     names = sorted(p.stem for p in shipped.glob(f"*{suffix}"))
     raise UserError(f"unknown {folder.rstrip('s')} {name_or_path!r}; choose one of: {', '.join(names)}, or give a path")
+
+
+def available_memory() -> int | None:
+    """Bytes of memory available to new work (Linux ``MemAvailable``), None where unknown."""
+    try:
+        with open("/proc/meminfo") as f:
+            for line in f:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except OSError:
+        pass
+    return None

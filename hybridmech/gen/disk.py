@@ -8,6 +8,7 @@ import shutil
 from pathlib import Path
 
 from hybridmech.core.errors import UserError
+from hybridmech.core.resources import available_memory
 from hybridmech.gen.plan import chunk_size
 from hybridmech.sim.channels import frame_bytes
 from hybridmech.sim.chunk import chunk_memory
@@ -33,7 +34,7 @@ def check_size(out: Path, scenario: Scenario, mech: Mechanism, workers: int | No
             raise UserError(
                 f"{out}: needs about {need / 1e6:,.1f} MB on disk, {free / 1e6:,.1f} MB are free in {out.parent.resolve()}; free space, or choose another `out`, fewer `episodes` or a shorter `duration_s`"
             )
-    available = _available_memory()
+    available = available_memory()
     episodes = min(chunk_size(scenario, mech), scenario.episodes)
     per_chunk = chunk_memory(episodes, K, mech)
     parallel = max(1, min(workers or os.cpu_count() or 1, -(-scenario.episodes // episodes)))
@@ -42,17 +43,6 @@ def check_size(out: Path, scenario: Scenario, mech: Mechanism, workers: int | No
             f"a chunk of {episodes} episodes × {scenario.duration_s:g} s needs about {per_chunk / 1e9:.1f} GB of memory "
             f"per worker ({parallel} workers), {available / 1e9:.1f} GB are available; use a shorter `duration_s` or fewer `workers`"
         )
-
-
-def _available_memory() -> int | None:
-    try:
-        with open("/proc/meminfo") as f:
-            for line in f:
-                if line.startswith("MemAvailable:"):
-                    return int(line.split()[1]) * 1024
-    except OSError:
-        pass
-    return None
 
 
 def writable_bytes(path: Path) -> int:

@@ -20,6 +20,7 @@ import os
 import numpy as np
 import torch
 
+from hybridmech.core import resources
 from hybridmech.learn.windows import MODALITIES, Layout, WindowSpec, WindowStream, read_episode, split_episodes
 
 MEMORY_SHARE = 0.25  # the cache may take this share of the available memory ...
@@ -189,14 +190,8 @@ def estimated_bytes(layout: Layout, spec: WindowSpec, split: str, fields: tuple[
 
 
 def available_memory() -> int:
-    try:
-        with open("/proc/meminfo") as f:
-            for line in f:
-                if line.startswith("MemAvailable:"):
-                    return int(line.split()[1]) * 1024
-    except OSError:
-        pass
-    return os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_AVPHYS_PAGES")
+    """Free memory in bytes; the free physical pages where the kernel does not say."""
+    return resources.available_memory() or os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_AVPHYS_PAGES")
 
 
 def fits_in_memory(layout: Layout, spec: WindowSpec, split: str, fields: tuple[str, ...], window_major: bool = False) -> bool:
