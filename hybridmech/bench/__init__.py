@@ -2,7 +2,9 @@
 module here the code.
 
 ``_suites`` is the registry (a plain dict); every suite returns a ``Result`` that the runner
-writes as JSON and markdown, headed by the command, the versions and the machine.
+writes as JSON and markdown, headed by the command, the versions and the machine, and the
+``ablation`` and ``disturbance`` suites' rows go into ``summary.json`` (``summary``), one
+machine-readable file of every published comparison.
 """
 
 from __future__ import annotations
@@ -30,9 +32,10 @@ def _suites() -> dict:
     }
 
 
-def run(suite: str, *, quick: bool, out: Path) -> list[Result]:
-    """Run ``suite`` (a name, a settings file's path, or 'all') and write its results into ``out``."""
-    from hybridmech.bench import settings
+def run(suite: str, *, quick: bool, out: Path, cell: str | None = None) -> list[Result]:
+    """Run ``suite`` (a name, a settings file's path, or 'all') and write its results into ``out``;
+    ``cell`` (ablation only): reproduce that one cell of the suite, by the name summary.json gives."""
+    from hybridmech.bench import settings, summary
 
     suites = _suites()
     if suite == "all":
@@ -42,10 +45,17 @@ def run(suite: str, *, quick: bool, out: Path) -> list[Result]:
     else:
         raise UserError(f"unknown benchmark suite {suite!r}; choose one of: {', '.join([*suites, 'all'])}, or give a settings file")
     chosen = [(name, settings.load(str(path), quick)) for name, path in files]  # every file checked before anything runs
+    if cell is not None and [name for name, _ in chosen] != ["ablation"]:
+        raise UserError("`--cell` reproduces one cell of the ablation suite: give `bench ablation --cell NAME`")
     out.mkdir(parents=True, exist_ok=True)
     results = []
     for name, suite_settings in chosen:
-        result = suites[name](suite_settings, out=out, quick=quick)
+        if cell is not None:
+            result = suites[name](suite_settings, out=out, quick=quick, only=cell)
+            result.suite = "ablation-cell"
+        else:
+            result = suites[name](suite_settings, out=out, quick=quick)
+            summary.update(out / "summary.json", result)
         write(result, out, quick=quick)
         results.append(result)
     return results

@@ -1,35 +1,25 @@
-"""Ablation beside the paper (seed-paper §V.A, Figs. 3 and 5): every registry model on the same data
-with the same tuning budget, several seeds, end-effector RMSE/MAE with a 95 % bootstrap CI over
-test episodes, the paper's numbers in their own column, per-joint errors and error vs horizon.
+"""Ablation beside the paper (seed-paper §V.A, Fig. 3): every registry model at horizons
+H ∈ settings.horizons on the forecast track and the learned ones on the commanded track, trained
+to convergence under one rule (``cells.Budget``: early stopping on validation, a learning rate
+chosen per model on validation), several seeds; end-effector RMSE/MAE with 95 % bootstrap CIs,
+differences paired over seeds × test episodes, and a data-scarce study (the first N training
+episodes only, the same validation and test sets).
 
-Data: one nominal-structure dataset (the ``disturbance`` suite trains on the same one and reuses
-these runs), split by episode 8:1:1. Every learned model gets the recipe's model size and optimizer
-with the same overrides (``Budget``): no hyperparameter search for anyone, the same epochs and
-windows, the checkpoint chosen on validation EE RMSE; the test split is touched once, at the end.
+Data: one nominal-structure training file (the ``disturbance`` and ``physics`` suites train on it
+too and reuse the H = 10 cells), split by episode 8:1:1 (its test split unused), and a separate
+test file of longer episodes scored on windows whose input starts after the reference's 1 s
+ramp from rest. Every cell is cached and resumable (``cells``).
 """
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import numpy as np
 
-from hybridmech.bench.common import (
-    PAPER_FIG3,
-    TRIVIAL,
-    boot_stats,
-    clean,
-    dataset,
-    episode_sums,
-    evaluate_detail,
-    fmt_ci,
-    paired_difference,
-    pool_map,
-    pyplot,
-    resamples,
-    significant_best,
-    train_all,
-)
+from hybridmech.bench import cells as cellmod
+from hybridmech.bench.common import PAPER_FIG3, TRIVIAL, boot_stats, clean, dataset, fmt_ci, paired_difference, pyplot, resamples
 from hybridmech.bench.result import Result
 from hybridmech.bench.settings import AblationSettings, Data
 
@@ -42,190 +32,258 @@ def nominal_data(data: Data) -> Path:
     return dataset("nominal", dof=data.dof, episodes=data.episodes, duration_s=data.duration_s, seed=data.seed)
 
 
-def _eval_one(task):
-    import torch
+def _train_episodes(data: Path) -> int:
+    from hybridmech.learn.windows import Source
 
-    torch.set_num_threads(1)
-    run, data, split, stride = task
-    d = evaluate_detail(Path(run), [Path(data)], split, window_stride=stride)
-    return {
-        "metrics": d.metrics,
-        "sums": episode_sums(d.e, d.episode),
-        "episodes": np.unique(d.episode),
-        "by_step_sq": (d.e**2).mean(0),
-        "by_step_abs": d.e.mean(0),
-        "joint_sq": np.array([(d.joint_e[:, :, j][d.mask[:, j]] ** 2).mean() for j in range(d.joint_e.shape[2])]),
-        "joint_abs": np.array([d.joint_e[:, :, j][d.mask[:, j]].mean() for j in range(d.joint_e.shape[2])]),
-        "joint_box": [d.joint_e[:, :, j][d.mask[:, j]].ravel()[::7] for j in range(d.joint_e.shape[2])],
-        "joint_names": d.joint_names,
-        "windows": len(d.e),
-        "horizon": d.e.shape[1],
-        "rate_hz": d.rate_hz,
-    }
+    return len(Source.open(str(data)).episodes_of("train", []))
 
 
-def run(settings: AblationSettings, *, out: Path, quick: bool) -> Result:
-    models, seeds, workers = list(settings.models), list(settings.seeds), settings.workers
-    budget = settings.budget
+def plan(settings: AblationSettings, lrs: dict, n_train: int) -> dict[str, list[tuple]]:
+    """Every cell of the suite by section: (horizon, track, model, seed, cell) rows."""
+    learned = [m for m in settings.models if m not in TRIVIAL]
+    rows = {"forecast": [], "commanded": [], "scarce": []}
+    for H, n_seeds in zip(settings.horizons, settings.seeds_per_horizon, strict=True):
+        for m in settings.models:
+            for s in range(n_seeds):
+                rows["forecast"].append((H, "forecast", m, s, cellmod.cell(m, H, s, lrs)))
+    for H in settings.commanded_horizons:
+        for m in learned:
+            for s in range(settings.commanded_seeds):
+                rows["commanded"].append((H, "commanded", m, s, cellmod.cell(m, H, s, lrs, track="commanded")))
+    for n in settings.scarce_episodes:
+        for m in settings.scarce_models or learned:
+            for s in range(settings.scarce_seeds):
+                rows["scarce"].append(
+                    (n, "forecast", m, s, cellmod.cell(m, settings.scarce_horizon, s, lrs, train_episodes=0 if n >= n_train else n))
+                )
+    return rows
+
+
+def run(settings: AblationSettings, *, out: Path, quick: bool, only: str | None = None) -> Result:
+    budget, workers = settings.budget, settings.workers
     data = nominal_data(settings.data)
-    runs = train_all(models, seeds, budget, data, workers)
-    tasks = [(str(runs[(m, s)]), str(data), "test", 1) for m in models for s in ([seeds[0]] if m in TRIVIAL else seeds)]
-    evals = dict(zip([(Path(t[0]), t[1]) for t in tasks], pool_map(_eval_one, tasks, workers), strict=True))
-    per = {m: [evals[(runs[(m, s)], str(data))] for s in seeds] for m in models}
-    ref = per[models[0]][0]
-    H, rate = ref["horizon"], ref["rate_hz"]
-    for m in models:  # every model is scored on the same test episodes
-        for r in per[m]:
-            assert np.array_equal(r["episodes"], ref["episodes"]), "models were evaluated on different test episodes"
-    draws = resamples(len(ref["episodes"]), settings.bootstrap, seed=settings.bootstrap_seed)
-    stats = {m: boot_stats([r["sums"] for r in per[m]], draws) for m in models}
-    best_rmse = significant_best({m: s["rmse"] for m, s in stats.items()}, {m: s["rmse_ci"] for m, s in stats.items()})
-    best_mae = significant_best({m: s["mae"] for m, s in stats.items()}, {m: s["mae_ci"] for m, s in stats.items()})
+    t = settings.test
+    test = dataset("test", dof=settings.data.dof, episodes=t.episodes, duration_s=t.duration_s, seed=t.seed)
+    skip = round(t.skip_s * _rate(budget))
+    lrs = cellmod.chosen_lrs(list(settings.models), budget, data, workers)
+    sections = plan(settings, lrs, _train_episodes(data))
+    every = [row for rows in sections.values() for row in rows]
+    if only is not None:  # one published cell, reproduced (its name as summary.json records it)
+        every = [row for row in every if row[4].name == only]
+        if not every:
+            from hybridmech.core.errors import UserError
 
-    paired = [
-        {"a": a, "b": b, **paired_difference([r["sums"] for r in per[a]], [r["sums"] for r in per[b]], settings.bootstrap, settings.bootstrap_seed)}
-        for a, b in PAIRS
-        if a in per and b in per
-    ]
-    n_seeds = len(seeds)
+            names = sorted({row[4].name for rows in sections.values() for row in rows})
+            raise UserError(f"no cell {only!r} in these settings; cells are named like {names[0]!r} (see summary.json's `cell`)")
+        sections = {k: [r for r in v if r in every] for k, v in sections.items()}
+    trained = cellmod.train_cells([row[4] for row in every], budget, data, workers)
+    evals = cellmod.evaluate_cells([Path(trained[row[4]]["run"]) for row in every], test, skip, workers)
+    view = _View(trained, evals, settings)
+
+    table, summary_rows, paired_rows, paired_summary = [], [], [], []
+    for (H, track), group in _groups(sections["forecast"] + sections["commanded"]).items():
+        stats = {m: view.stats(cells) for m, cells in group.items()}
+        for m, cells in group.items():
+            summary_rows.append(view.summary_row(m, H, track, cells, stats[m]))
+            table.append(view.table_row(m, H, track, cells, stats[m], lrs))
+        for a, b in PAIRS:
+            if a in group and b in group:
+                p = paired_difference(view.sums(group[a]), view.sums(group[b]), settings.bootstrap, settings.bootstrap_seed)
+                paired_summary.append(
+                    {"a": a, "b": b, "horizon": H, "track": track, "diff_mm": p["diff_mm"], "ci": p["ci"], "resolved": p["resolved"]}
+                )
+                paired_rows.append(
+                    {
+                        "a − b": f"{a} − {b}",
+                        "H": H,
+                        "track": track,
+                        "difference [mm]": f"{p['diff_mm']:+.3f}",
+                        "95% CI": fmt_ci(p["ci"]),
+                        "resolved": "yes" if p["resolved"] else "no",
+                    }
+                )
+    scarce_rows, scarce_summary = [], []
+    for (n, _), group in _groups(sections["scarce"]).items():
+        for m, cells in group.items():
+            s = view.stats(cells)
+            scarce_summary.append(
+                {
+                    "model": m,
+                    "episodes": n,
+                    "horizon": settings.scarce_horizon,
+                    "seeds": len(cells),
+                    "ee_rmse_mm": s["rmse"],
+                    "ee_rmse_ci": s["rmse_ci"],
+                }
+            )
+            scarce_rows.append(
+                {
+                    "model": m,
+                    "training episodes": n,
+                    "H": settings.scarce_horizon,
+                    "seeds": len(cells),
+                    "RMSE [mm]": f"{s['rmse']:.3f} ± {s['rmse_std']:.3f}",
+                    "95% CI": fmt_ci(s["rmse_ci"]),
+                }
+            )
+
+    windows = int(next(iter(evals.values()))["windows"])
     caption = (
-        f"Ablation (Fig. 3). End-effector position error e = ‖p̂ − p‖ per frame (Euclidean, mm; p̂ from forward kinematics of the predicted joint angles of "
-        f"every joint, p the logged position); RMSE = sqrt(mean e²) and MAE = mean e over every test window and every horizon step k = 1..{H} "
-        f"({H} frames at {rate:g} Hz = {1e3 * H / rate:.0f} ms ahead, T_in = {_t_in(runs[(models[0], seeds[0])])} input frames). "
-        f"Mean ± std over {n_seeds} training seeds (parameter-free baselines have no seed); 95 % CI: percentile bootstrap over the "
-        f"{len(ref['episodes'])} test episodes ({len(draws)} resamples, the same for every model), of the seed-mean. "
-        "* = best, and its CI excludes the runner-up's value. Paper: seed-paper Fig. 3 (their data, their test set; not comparable in absolute terms)."
+        "Ablation (Fig. 3). e = ‖p̂ − p‖ per frame, the Euclidean end-effector error (mm; p̂ from forward kinematics of the predicted angles of every joint, p the logged position); "
+        f"RMSE = sqrt(mean e²), MAE = mean e over every test window whose input starts after the first {t.skip_s:g} s (the ramp from rest; {windows:,} windows of "
+        f"{t.episodes} test episodes × {t.duration_s:g} s) and every horizon step 1..H at {_rate(budget):g} Hz. Mean ± std over seeds; 95 % CI: percentile bootstrap over "
+        f"the test episodes ({settings.bootstrap} resamples) of the seed-mean. Training rule, the same for every learned model: recipe {budget.recipe}, batch {budget.batch_size}, "
+        f"an epoch = every {budget.window_stride}th training window, early stopping after {budget.patience} epochs without a better validation EE RMSE (caps {budget.max_epochs} epochs, "
+        f"{budget.max_minutes:g} min), the learning rate chosen from {list(budget.lrs)} on validation (seed 0, H = {budget.sweep_horizon}). orient = end-effector orientation RMSE over every window. "
+        "The commanded track also sees the future reference angles q_ref of the horizon. Paper: seed-paper Fig. 3 (their data and test set; not comparable in absolute terms)."
     )
-    rows = []
-    for m in models:
-        s = stats[m]
-        paper = PAPER_FIG3.get(m)
-        rows.append(
-            {
-                "model": m,
-                "params": f"{_params(runs[(m, seeds[0])]):,}",
-                "RMSE [mm]": f"{s['rmse']:.3f} ± {s['rmse_std']:.3f}{' *' if best_rmse == m else ''}",
-                "RMSE 95% CI": fmt_ci(s["rmse_ci"]),
-                "MAE [mm]": f"{s['mae']:.3f} ± {s['mae_std']:.3f}{' *' if best_mae == m else ''}",
-                "MAE 95% CI": fmt_ci(s["mae_ci"]),
-                f"RMSE at k={H} [mm]": f"{np.mean([np.sqrt(r['by_step_sq'][-1]) for r in per[m]]):.3f}",
-                "paper RMSE / MAE [mm]": f"{paper[0]:.2f} / {paper[1]:.2f}" if paper else "—",
-            }
-        )
-    names = [n for n in ref["joint_names"] if not n.startswith("pad")]
-    joint_caption = (
-        "Per-joint position error (Fig. 5): RMSE over all test windows and horizon steps of the Euclidean error of each joint's anchor position "
-        "(forward kinematics of the predicted angles), mm, mean over seeds. The paper's Fig. 5 reports medians of 1.42–1.84 mm for its joints 1–6 of another mechanism."
-    )
-    joint_rows = [{"model": m, **{n: f"{np.mean([np.sqrt(r['joint_sq'][j]) for r in per[m]]):.3f}" for j, n in enumerate(names)}} for m in models]
-
-    plots = _plots(out, models, per, stats, names, H, rate)
-    order = sorted(models, key=lambda m: stats[m]["rmse"])
-    paper_order = sorted(PAPER_FIG3, key=lambda m: PAPER_FIG3[m][0])
-    ours_of_paper = [m for m in order if m in PAPER_FIG3]
-    summary = (
-        f"Ablation on {len(ref['episodes'])} test episodes ({ref['windows']:,} windows) of a nominal 6-dof dataset, {n_seeds} seeds, equal budget "
-        f"({budget.epochs} epochs × every {budget.window_stride}th training window, batch {budget.batch_size}, recipe {budget.recipe}, selection on validation). "
-        f"Ranking by RMSE: {' < '.join(order)}. Paper's ranking of its six models: {' < '.join(paper_order)}; ours of the same six: {' < '.join(ours_of_paper)}. "
-        + (
-            f"{best_rmse} is best with a CI that excludes the runner-up."
-            if best_rmse
-            else "No model's CI excludes the runner-up: the best is not significantly best."
-        )
-    )
-    data_out = {
-        "dataset": str(data),
-        "budget": budget.__dict__,
-        "seeds": seeds,
-        "test_episodes": ref["episodes"].tolist(),
-        "models": {
-            m: {
-                **clean(stats[m]),
-                "rmse_by_step_mm": np.mean([np.sqrt(r["by_step_sq"]) for r in per[m]], 0).tolist(),
-                "mae_by_step_mm": np.mean([r["by_step_abs"] for r in per[m]], 0).tolist(),
-                "joint_pos_rmse_mm": dict(zip(names, np.mean([np.sqrt(r["joint_sq"][: len(names)]) for r in per[m]], 0).tolist(), strict=True)),
-                "joint_pos_mae_mm": dict(zip(names, np.mean([r["joint_abs"][: len(names)] for r in per[m]], 0).tolist(), strict=True)),
-                "runs": [str(runs[(m, s)]) for s in seeds],
-                "metrics_seed0": clean(per[m][0]["metrics"]),
-                "paper_rmse_mae_mm": PAPER_FIG3.get(m),
-            }
-            for m in models
-        },
-        "significant_best": {"rmse": best_rmse, "mae": best_mae},
-    }
     paired_caption = (
         "Paired differences: RMSE of a − RMSE of b (mm) with a 95 % bootstrap CI over seeds × test episodes, resampled together for a and b "
-        "(seed i of a paired with seed i of b; a parameter-free model pairs with every seed). Resolved: the CI excludes 0."
+        "(seed i of a with seed i of b; a parameter-free model pairs with every seed). Resolved: the CI excludes 0."
     )
-    paired_rows = [
-        {
-            "a − b": f"{p['a']} − {p['b']}",
-            "difference [mm]": f"{p['diff_mm']:+.3f}",
-            "95% CI": fmt_ci(p["ci"]),
-            "resolved": "yes" if p["resolved"] else "no",
-        }
-        for p in paired
-    ]
-    data_out["paired"] = paired
-    if paired:
-        summary += (
-            " Paired: "
-            + "; ".join(f"{p['a']} − {p['b']} {p['diff_mm']:+.3f} mm {fmt_ci(p['ci'])}{'' if p['resolved'] else ' (not resolved)'}" for p in paired)
-            + "."
+    scarce_caption = (
+        f"Data-scarce (H = {settings.scarce_horizon}, forecast): trained on the first N training episodes only, the same validation and test sets and training rule; "
+        "RMSE as above, mean ± std over seeds, 95 % CI over test episodes."
+    )
+    resolved = [p for p in paired_summary if p["resolved"]]
+    summary = (
+        f"Ablation at H = {', '.join(map(str, settings.horizons))} (forecast) and {', '.join(map(str, settings.commanded_horizons))} (commanded), "
+        f"{len(every)} cells, every learned model early-stopped on validation. "
+        + "; ".join(
+            f"H = {H} {track}: {' < '.join(sorted(group, key=lambda m: view.stats(group[m])['rmse']))}"
+            for (H, track), group in _groups(sections["forecast"] + sections["commanded"]).items()
         )
-    return Result("ablation", summary, {caption: rows, paired_caption: paired_rows, joint_caption: joint_rows}, data_out, plots)
+        + f". Paired differences resolved: {len(resolved)} of {len(paired_summary)}"
+        + (
+            ""
+            if not resolved
+            else " ("
+            + "; ".join(f"{p['a']} − {p['b']} H={p['horizon']} {p['track']} {p['diff_mm']:+.3f} mm {fmt_ci(p['ci'])}" for p in resolved)
+            + ")"
+        )
+        + "."
+    )
+    plots = _plots(out, sections, view, settings) if only is None else []
+    data_out = {
+        "dataset": str(data),
+        "test_file": str(test),
+        "skip_frames": skip,
+        "budget": clean(budget.__dict__),
+        "learning_rates": clean(lrs),
+        "summary": {"ablation": summary_rows, "paired": paired_summary, "data_scarce": scarce_summary},
+    }
+    tables = {caption: table, paired_caption: paired_rows, scarce_caption: scarce_rows}
+    return Result("ablation", summary, tables, data_out, plots)
 
 
-def _t_in(run: Path) -> int:
-    import json
+def _rate(budget) -> float:
+    from hybridmech.learn.train import load_recipe
 
-    return json.loads((run / "config.json").read_text())["spec"]["t_in"]
-
-
-def _params(run: Path) -> int:
-    import json
-
-    return json.loads((run / "summary.json").read_text())["parameters"]
+    return load_recipe(budget.recipe, "linear").spec.rate_hz
 
 
-def _plots(out: Path, models, per, stats, names, H, rate) -> list[str]:
+def _groups(rows: list[tuple]) -> dict[tuple, dict[str, list]]:
+    """(key, track) -> model -> its cells (in seed order)."""
+    out: dict[tuple, dict[str, list]] = {}
+    for key, track, m, _, c in rows:
+        out.setdefault((key, track), {}).setdefault(m, []).append(c)
+    return out
+
+
+class _View:
+    """The numbers of trained and evaluated cells."""
+
+    def __init__(self, trained: dict, evals: dict, settings: AblationSettings):
+        self.trained, self.evals, self.settings = trained, evals, settings
+        self.draws = None
+
+    def result(self, c):
+        return self.evals[Path(self.trained[c]["run"])]
+
+    def sums(self, cells) -> list[np.ndarray]:
+        return [self.result(c)["sums"] for c in dict.fromkeys(cells)]  # a parameter-free model: one cell for every seed
+
+    def stats(self, cells) -> dict:
+        sums = self.sums(cells)
+        if self.draws is None:
+            self.draws = resamples(len(sums[0]), self.settings.bootstrap, seed=self.settings.bootstrap_seed)
+        return boot_stats(sums, self.draws)
+
+    def _stopped(self, cells) -> str:
+        reasons = {cellmod.STOPPED.get(self.trained[c]["stopped"], "time") for c in dict.fromkeys(cells)}
+        return reasons.pop() if len(reasons) == 1 else "|".join(sorted(reasons))
+
+    def summary_row(self, m, H, track, cells, s) -> dict:
+        unique = list(dict.fromkeys(cells))
+        return {
+            "model": m,
+            "horizon": H,
+            "track": track,
+            "seeds": len(unique) if m not in TRIVIAL else 0,
+            "steps": int(np.mean([self._steps(c) for c in unique])),
+            "stopped": None if m in TRIVIAL else self._stopped(cells),
+            "lr": None if m in TRIVIAL else unique[0].lr,
+            "ee_rmse_mm": s["rmse"],
+            "ee_rmse_ci": s["rmse_ci"],
+            "ee_mae_mm": s["mae"],
+            "ee_mae_ci": s["mae_ci"],
+            "orient_deg": float(np.mean([float(self.result(c)["orient_deg"]) for c in unique])),
+            "per_seed_rmse_mm": s["per_seed_rmse"],
+            "cells": [c.name for c in unique],
+        }
+
+    def _steps(self, c) -> int:
+        history = Path(self.trained[c]["run"]) / "metrics.jsonl"
+        if not history.exists():
+            return 0
+        lines = history.read_text().splitlines()
+        return int(json.loads(lines[-1]).get("step", 0)) if lines else 0
+
+    def table_row(self, m, H, track, cells, s, lrs) -> dict:
+        unique = list(dict.fromkeys(cells))
+        paper = PAPER_FIG3.get(m) if H == 10 and track == "forecast" else None
+        epochs = [self.trained[c]["best_epoch"] for c in unique]
+        return {
+            "H": H,
+            "track": track,
+            "model": m,
+            "params": f"{self.trained[unique[0]]['parameters']:,}",
+            "seeds": len(unique) if m not in TRIVIAL else "—",
+            "lr": f"{unique[0].lr:g}" if m not in TRIVIAL else "—",
+            "best epoch (median)": f"{np.median(epochs):.0f}" if m not in TRIVIAL else "—",
+            "stopped": self._stopped(cells) if m not in TRIVIAL else "—",
+            "RMSE [mm]": f"{s['rmse']:.3f} ± {s['rmse_std']:.3f}",
+            "RMSE 95% CI": fmt_ci(s["rmse_ci"]),
+            "MAE [mm]": f"{s['mae']:.3f}",
+            "orient [°]": f"{np.mean([float(self.result(c)['orient_deg']) for c in unique]):.3f}",
+            "paper RMSE / MAE [mm]": f"{paper[0]:.2f} / {paper[1]:.2f}" if paper else "—",
+        }
+
+
+def _plots(out: Path, sections, view: _View, settings: AblationSettings) -> list[str]:
     plt = pyplot()
-    ms = np.arange(1, H + 1) * 1e3 / rate
-    fig, axes = plt.subplots(1, 2, figsize=(11, 4))
-    for m in models:
-        rmse_k = np.mean([np.sqrt(r["by_step_sq"]) for r in per[m]], 0)
-        mae_k = np.mean([r["by_step_abs"] for r in per[m]], 0)
-        style = "--" if m in TRIVIAL or m == "linear" else "-"
-        axes[0].plot(ms, rmse_k, style, marker="o", ms=3, label=m)
-        axes[1].plot(ms, mae_k, style, marker="o", ms=3, label=m)
-    axes[0].set_title("EE RMSE at horizon step k (not averaged over 1..k)")
-    axes[1].set_title("EE MAE at horizon step k")
+    fig, axes = plt.subplots(1, 2, figsize=(12, 4))
+    forecast = _groups(sections["forecast"])
+    for m in settings.models:
+        pts = [(H, view.stats(g[m])) for (H, _), g in sorted(forecast.items()) if m in g]
+        if not pts:
+            continue
+        x = np.array([p[0] for p in pts])
+        y = np.array([p[1]["rmse"] for p in pts])
+        err = np.array([[p[1]["rmse"] - p[1]["rmse_ci"][0], p[1]["rmse_ci"][1] - p[1]["rmse"]] for p in pts]).T
+        axes[0].errorbar(x, y, yerr=err, marker="o", ms=3, capsize=2, label=m, ls="--" if m in TRIVIAL or m == "linear" else "-")
+    axes[0].set(xlabel="horizon H [frames at 100 Hz]", ylabel="EE RMSE [mm]", yscale="log", title="forecast track: error vs horizon (95% CI)")
+    axes[0].legend(fontsize=7)
+    scarce = _groups(sections["scarce"])
+    for m in dict.fromkeys(m for (_, _), g in scarce.items() for m in g):
+        pts = sorted((n, view.stats(g[m])["rmse"]) for (n, _), g in scarce.items() if m in g)
+        axes[1].plot([p[0] for p in pts], [p[1] for p in pts], marker="o", ms=3, label=m)
+    axes[1].set(xlabel="training episodes", ylabel="EE RMSE [mm]", xscale="log", title=f"data-scarce, H = {settings.scarce_horizon}")
+    if scarce:
+        axes[1].legend(fontsize=7)
     for ax in axes:
-        ax.set_xlabel("horizon [ms]")
-        ax.set_ylabel("end-effector error [mm]")
         ax.grid(alpha=0.3)
-    axes[1].legend(fontsize=7)
     fig.tight_layout()
     fig.savefig(out / "ablation_error_vs_horizon.png", dpi=90)
     plt.close(fig)
-
-    fig, axes = plt.subplots(1, 2, figsize=(12, 4), gridspec_kw={"width_ratios": [1.2, 1]})
-    x = np.arange(len(models))
-    rmse = [stats[m]["rmse"] for m in models]
-    err = np.array([[stats[m]["rmse"] - stats[m]["rmse_ci"][0], stats[m]["rmse_ci"][1] - stats[m]["rmse"]] for m in models]).T
-    axes[0].bar(x - 0.2, rmse, 0.4, yerr=err, capsize=3, label="ours: RMSE (95% CI over test episodes)")
-    axes[0].bar(x + 0.2, [PAPER_FIG3.get(m, (np.nan,))[0] for m in models], 0.4, color="lightgray", label="paper Fig. 3 RMSE (their data)")
-    axes[0].set_xticks(x, models, rotation=30, fontsize=8)
-    axes[0].set_ylabel("EE RMSE [mm]")
-    axes[0].legend(fontsize=7)
-    axes[0].set_title("ablation (Fig. 3)")
-    focus = "full" if "full" in models else models[-1]
-    box = per[focus][0]["joint_box"][: len(names)]
-    axes[1].boxplot(box, showfliers=False)
-    axes[1].set_xticks(range(1, len(names) + 1), names, rotation=30, fontsize=8)
-    axes[1].set_ylabel("joint position error [mm]")
-    axes[1].set_title(f"per-joint error of {focus} (Fig. 5), seed 0, every step")
-    fig.tight_layout()
-    fig.savefig(out / "ablation_models_joints.png", dpi=90)
-    plt.close(fig)
-    return ["ablation_models_joints.png", "ablation_error_vs_horizon.png"]
+    return ["ablation_error_vs_horizon.png"]

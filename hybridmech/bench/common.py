@@ -3,20 +3,17 @@ detail, the bootstrap over test episodes, the significance rule and plotting.
 
 Caching. Datasets and run folders live in a *work* folder (``$HYBRIDMECH_BENCH_WORK``, else
 ``runs/bench-work``), never in the results folder. A dataset is named by a hash of everything that
-makes it (dof, scenario); a run by a hash of its resolved training configuration, its data and the
-source code of ``hybridmech/learn`` — so ``bench all`` trains each (model, seed) once and the
-``disturbance`` and ``physics`` suites reuse the ``ablation`` runs, while any change of code or
-settings trains afresh. Training is deterministic on CPU (fixed seed, one torch thread per
-process), so a cached run and a fresh one give the same weights.
+makes it (dof, scenario); a trained run is a *cell* (``cells``), named by a hash of its resolved
+training configuration, its data and the source code of ``hybridmech/learn`` — so ``bench all``
+trains each cell once, the ``disturbance`` and ``physics`` suites reuse the ``ablation``'s, and
+any change of code or settings trains afresh.
 """
 
 from __future__ import annotations
 
-import dataclasses
 import hashlib
 import json
 import os
-import time
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
 from multiprocessing import get_context
@@ -79,8 +76,9 @@ def dataset(
         episodes=episodes, duration_s=duration_s, seed=seed, structure=Structure(configurations=configurations, variants=variants)
     )
     from hybridmech import __version__
+    from hybridmech.data.schema import FORMAT_MINOR, FORMAT_VERSION
 
-    key = digest({"dof": dof, "scenario": scenario.to_json(), "version": __version__})
+    key = digest({"dof": dof, "scenario": scenario.to_json(), "version": __version__, "format": [FORMAT_VERSION, FORMAT_MINOR]})
     path = work_dir() / "data" / f"{name}-{key}.h5"
     if path.exists():
         try:
@@ -101,67 +99,7 @@ def config_ids(path: Path) -> list[str]:
 
 
 # ---------------------------------------------------------------------------------------------
-# training (cached, in a process pool)
-
-
-@dataclass(frozen=True)
-class Budget:
-    """The tuning budget every learned model gets: the recipe's model sizes and optimizer, no
-    hyperparameter search, the same number of epochs × windows per epoch, selection on validation."""
-
-    recipe: str = "cpu-small"
-    epochs: int = 2
-    window_stride: int = 5
-    batch_size: int = 64
-    warmup_steps: int = 10
-    threads: int = 1
-
-
-def train_config(model: str, seed: int, budget: Budget):
-    from hybridmech.learn.train import load_recipe
-
-    config = load_recipe(budget.recipe, model)
-    return dataclasses.replace(
-        config,
-        seed=seed,
-        epochs=budget.epochs,
-        window_stride=budget.window_stride,
-        batch_size=budget.batch_size,
-        warmup_steps=budget.warmup_steps,
-        threads=budget.threads,
-        device="cpu",
-        workers=0,
-        patience=max(budget.epochs, 1),  # a fixed budget: no early stop (the best epoch is still chosen on validation)
-        max_minutes=0.0,
-        checkpoint_every_s=1e9,
-    )
-
-
-def run_dir(model: str, seed: int, budget: Budget, data: Path) -> Path:
-    config = train_config(model, seed, budget)
-    key = digest({"config": dataclasses.asdict(config), "data": data.name, "code": learn_code_hash()})
-    return work_dir() / "runs" / f"{model}-s{seed}-{key}"
-
-
-def _train_one(task) -> dict:
-    model, seed, budget, data = task
-    import torch
-
-    torch.set_num_threads(budget.threads)
-    from hybridmech.learn.train import train
-
-    run = run_dir(model, seed, budget, data)
-    summary_path = run / "summary.json"
-    if summary_path.exists() and (run / "best.pt").exists():
-        return {**json.loads(summary_path.read_text()), "cached": True}
-    if run.exists():  # an interrupted run: start it again cleanly (training is deterministic)
-        import shutil
-
-        shutil.rmtree(run)
-    started = time.perf_counter()
-    summary = {**train(train_config(model, seed, budget), [data], run).summary(), "train_s": time.perf_counter() - started}
-    summary_path.write_text(json.dumps(summary, indent=2))
-    return {**summary, "cached": False}
+# a process pool
 
 
 def pool_map(fn, tasks: list, workers: int) -> list:
@@ -170,27 +108,6 @@ def pool_map(fn, tasks: list, workers: int) -> list:
         return [fn(t) for t in tasks]
     with ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn")) as pool:
         return list(pool.map(fn, tasks))
-
-
-def train_all(models: list[str], seeds: list[int], budget: Budget, data: Path, workers: int) -> dict[tuple[str, int], Path]:
-    """Train (or reuse) every (model, seed); parameter-free models once (they have no seed)."""
-    tasks = []
-    for model in models:
-        for seed in [seeds[0]] if model in TRIVIAL else seeds:
-            tasks.append((model, seed, budget, data))
-    tasks.sort(key=lambda t: -COST.get(t[0], 0))  # slow ones first: the pool finishes together
-    summaries = pool_map(_train_one, tasks, workers)
-    runs = {}
-    for (model, seed, *_), summary in zip(tasks, summaries, strict=True):
-        runs[(model, seed)] = Path(summary["run"])
-    for model in models:
-        if model in TRIVIAL:
-            for seed in seeds:
-                runs[(model, seed)] = runs[(model, seeds[0])]
-    return runs
-
-
-COST = {"full": 5, "st-dgcn": 5, "st": 5, "mamba": 3, "transformer": 1, "lstm": 1, "linear": 0}
 
 
 # ---------------------------------------------------------------------------------------------

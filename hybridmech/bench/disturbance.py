@@ -1,19 +1,28 @@
 """Structural-disturbance robustness (seed-paper §V.C, Fig. 8; SPEC §8): train on the nominal
-structure only, test on structures the models never saw, at graded severities.
+structure only, test on structures the models never saw, at graded severities chosen so that every
+row changes what the mechanism does (``disturbance_rows``; grades set from the nominal training data):
 
-Perturbations (``hybridmech/sim/perturb.py``), each a structural configuration of one test file:
-
-- a loop link's length ±1 %, ±2 %, ±5 % (``link:NAME=1.01`` …; the link closing the loop),
-- a passive joint's range −10 %, −25 %, −50 % of its width about its centre (``range:JOINT=0.9`` …),
+- a loop link's length ±1 %, ±2 %, ±5 % (``link:NAME=1.01`` …; the loop link that enters the end
+  effector's kinematics),
+- a passive joint's range restricted to the central interval of its nominal motion that leaves out
+  30 %, 40 %, 50 % of the nominal training frames (``range:JOINT=LO:HI``; "binds" reports the share
+  of test frames at the new limits),
 - a payload at the end effector of +10 %, +25 %, +50 % of the mechanism's *moving mass* (the summed
   mass of every body that carries a joint; 4.96 kg for the 6-dof mechanism), ``payload=KG``,
-- the three combined, at each of the three grades.
+- every joint's damping raised by a graded share of its nominal value, and dry friction on every
+  actuated joint of a graded share of its nominal RMS drive torque (``damping:J=…``, ``friction:J=…``),
+- link, range and payload combined, at each of the three grades.
 
 Paired design. A second *twin* file is generated with the same scenario and seed but every
 variant replaced by the no-op ``payload=0``: episode i of the twin runs the same reference motion,
 the same noise stream and the same controller as episode i of the test file, on the nominal
 structure. The degradation ratio of a model for a perturbation is RMSE(perturbed episodes) /
 RMSE(the same episodes' nominal twins), with a paired bootstrap over episodes.
+
+Two scorings. "oracle": the predicted joint angles through each structure's own forward kinematics
+(what ``evaluate_detail`` does). "nominal", for the link rows: through the *nominal* structure's
+kinematics (configuration 0 of the test file), against the logged end effector of the perturbed
+structure — what a deployed predictor that does not know of the change reports.
 
 Leakage guard: ``assert_unseen`` checks, from each run's own checkpoint, that the compiled-model
 hash (``config_id``) of every perturbed test structure differs from that of every structure in the
@@ -28,10 +37,15 @@ from pathlib import Path
 import numpy as np
 
 from hybridmech.bench.ablation import nominal_data
-from hybridmech.bench.common import config_ids, dataset, evaluate_detail, pool_map, pyplot, rmse_mae, train_all
+from hybridmech.bench.cells import train_all
+from hybridmech.bench.common import config_ids, dataset, evaluate_detail, pool_map, pyplot, rmse_mae
+from hybridmech.bench.disturbance_rows import moving_mass, perturbations, range_binding
 from hybridmech.bench.result import Result
 from hybridmech.bench.settings import DisturbanceSettings, DisturbanceTest, with_ablation_data
 from hybridmech.core.errors import UserError
+
+__all__ = ["LeakageError", "assert_unseen", "moving_mass", "nominal_fk_error", "perturbations", "run", "training_config_ids"]
+FAMILIES = ("link", "range", "payload", "damping", "friction", "combined")
 
 
 class LeakageError(AssertionError):
@@ -67,97 +81,39 @@ def assert_unseen(run: Path, test_file: Path, test_configs: list[int]) -> None:
         )
 
 
-def moving_mass(dof: int) -> float:
-    from hybridmech.sim.mechanism import build
+def nominal_fk_error(q_pred: np.ndarray, ee_true: np.ndarray, path: Path) -> np.ndarray:
+    """Per-frame EE error (N, H) in mm of predicted angles (N, H, J) through the forward kinematics of
+    the nominal structure (configuration 0 of ``path``) against the logged end effector (N, H, 3) m."""
+    import torch
 
-    m = build(dof=dof).model
-    return float(sum(m.body_mass[b] for b in range(m.nbody) if m.body_jntnum[b] > 0))
-
-
-def perturbations(dof: int, settings: DisturbanceSettings, train_data: Path | None) -> tuple[list[dict], dict]:
-    """The graded test structures: name, family, signed severity (%) and perturbation strings."""
-    from hybridmech.sim.mechanism import build
-
-    base = build(dof=dof)
-    m = base.model
-    in_loop = {m.body(m.jnt_bodyid[m.joint(j.name).id]).name for j in base.joints if j.loop}
-    loop_links = [link.name for link in base.info.links if link.body in in_loop]
-    link = loop_links[-1] if settings.link == "auto" else settings.link  # the link that closes the loop (the coupler of the 6-dof arm)
-    joint = _most_used_passive(base, train_data) if settings.passive_joint == "auto" else settings.passive_joint
-    mass = moving_mass(dof)
-    out = []
-    for pct in settings.link_pct:
-        for sign in (-1, 1):
-            out.append(
-                {
-                    "name": f"link {link} {sign * pct:+g}%",
-                    "family": "link",
-                    "severity": sign * pct,
-                    "grade": settings.link_pct.index(pct) + 1,
-                    "perturb": [f"link:{link}={1 + sign * pct / 100:g}"],
-                }
-            )
-    for pct in settings.range_pct:
-        out.append(
-            {
-                "name": f"range {joint} −{pct:g}%",
-                "family": "range",
-                "severity": -pct,
-                "grade": settings.range_pct.index(pct) + 1,
-                "perturb": [f"range:{joint}={1 - pct / 100:g}"],
-            }
-        )
-    for pct in settings.payload_pct:
-        out.append(
-            {
-                "name": f"payload +{pct:g}% ({mass * pct / 100:.2f} kg)",
-                "family": "payload",
-                "severity": pct,
-                "grade": settings.payload_pct.index(pct) + 1,
-                "perturb": [f"payload={mass * pct / 100:.4g}"],
-            }
-        )
-    for g, (lp, rp, pp) in enumerate(zip(settings.link_pct, settings.range_pct, settings.payload_pct, strict=True)):
-        out.append(
-            {
-                "name": f"combined grade {g + 1} (link +{lp:g}%, range −{rp:g}%, payload +{pp:g}%)",
-                "family": "combined",
-                "severity": g + 1,
-                "grade": g + 1,
-                "perturb": [f"link:{link}={1 + lp / 100:g}", f"range:{joint}={1 - rp / 100:g}", f"payload={mass * pp / 100:.4g}"],
-            }
-        )
-    return out, {"link": link, "passive_joint": joint, "moving_mass_kg": mass}
-
-
-def _most_used_passive(base, train_data: Path) -> str:
-    """The passive joint whose nominal training motion uses the largest share of its range."""
     from hybridmech.data import open_dataset
+    from hybridmech.learn.kinematics import ForwardKinematics
 
-    passive = [j for j in base.joints if not j.actuated and j.range is not None]
-    with open_dataset(train_data) as ds:
-        names = list(ds.joint_names)
-        q = ds.file["data"]["q_exact"][::50]
-    use = {j.name: np.abs(q[:, names.index(j.name)] - 0.5 * (j.range[0] + j.range[1])).max() / (0.5 * (j.range[1] - j.range[0])) for j in passive}
-    return max(use, key=use.get)
+    with open_dataset(path) as ds:
+        fk = ForwardKinematics.from_mjcf(ds.config_mjcf(0), torch.float64)
+    with torch.no_grad():
+        ee = fk.ee_pos(torch.from_numpy(np.ascontiguousarray(q_pred[..., : fk.nq], dtype=np.float64))).numpy()
+    return np.linalg.norm(ee - ee_true, axis=-1) * 1e3
 
 
 def _eval(task):
     import torch
 
     torch.set_num_threads(1)
-    run, path, stride = task
+    run, path, stride, nominal = task
     d = evaluate_detail(Path(run), [Path(path)], "all", window_stride=stride)
-    return {
+    out = {
         "e": d.e.astype(np.float32),
         "episode": d.episode,
         "config": d.config,
         "t": d.t,
         "ee_pred": d.ee_pred.astype(np.float32),
         "ee_true": d.ee_true.astype(np.float32),
-        "q_true": d.q_true.astype(np.float32),
         "mask": d.mask,
     }
+    if nominal:  # the perturbed file: the same predictions scored through the nominal kinematics
+        out["e_nominal"] = nominal_fk_error(d.q_pred, d.ee_true, Path(path)).astype(np.float32)
+    return out
 
 
 def _test_files(dof: int, test: DisturbanceTest, tests: list[dict]) -> tuple[Path, Path, list[str]]:
@@ -177,94 +133,62 @@ def run(settings: DisturbanceSettings, *, out: Path, quick: bool) -> Result:
     models, seeds, workers = list(settings.models), list(settings.seeds), settings.workers
     settings = with_ablation_data(settings, quick)  # by default the ablation suite's data and budget, so its runs are reused
     train_data = nominal_data(settings.data)
-    budget = settings.budget
     dof = settings.data.dof
     tests, meta = perturbations(dof, settings, train_data)
     test = settings.test
     n_cfg = 1 + len(tests)
     perturbed, twin, ids = _test_files(dof, test, tests)
 
-    runs = train_all(models, seeds, budget, train_data, workers)
-    test_configs = list(range(1, n_cfg))
+    runs = train_all(models, seeds, settings.budget, train_data, workers)
     for run_path in set(runs.values()):  # the guard: no test structure in any run's training data
-        assert_unseen(run_path, perturbed, test_configs)
+        assert_unseen(run_path, perturbed, list(range(1, n_cfg)))
 
     stride = settings.window_stride
-    H = json.loads((runs[(models[0], seeds[0])] / "config.json").read_text())["spec"]["horizon"]
+    spec = json.loads((runs[(models[0], seeds[0])] / "config.json").read_text())["spec"]
+    H = spec["horizon"]
     if H % stride:
         raise UserError(f"disturbance settings: `window_stride` {stride} must divide the horizon {H} (tiled trajectories)")
     keys = sorted({runs[(m, s)] for m in models for s in seeds})
-    tasks = [(str(r), str(p), stride) for r in keys for p in (perturbed, twin)]
+    tasks = [(str(r), str(p), stride, p == perturbed) for r in keys for p in (perturbed, twin)]
     results = dict(zip([(Path(t[0]), t[1]) for t in tasks], pool_map(_eval, tasks, workers), strict=True))
 
-    from hybridmech.data import open_dataset
-
-    with open_dataset(perturbed) as ds:
-        episode_config = ds.episodes.config.copy()
-    n_episodes = len(episode_config)
-    spec = json.loads((runs[(models[0], seeds[0])] / "config.json").read_text())["spec"]
-    binding = _range_binding(perturbed, twin, tests, meta["passive_joint"], dof)
+    binding = range_binding(perturbed, tests, meta["passive_joint"], dof)
     shift = _true_shift(results[(keys[0], str(perturbed))], results[(keys[0], str(twin))], n_cfg)
-
-    rng_seed = settings.bootstrap_seed
-    table, curves = [], {}
-    nominal = {}
-    for m in models:
-        sums_twin = []
-        for s in seeds:
-            r = results[(runs[(m, s)], str(twin))]
-            sums_twin.append(_sums(r, n_episodes))
-        nominal[m] = float(np.mean([rmse_mae(x.sum(0, keepdims=True))[0] for x in sums_twin]))
-    for k, t in enumerate(tests, start=1):
-        counted = [_sums(results[(runs[(m, s)], str(f))], n_episodes)[:, 2] > 0 for m in models for s in seeds for f in (perturbed, twin)]
-        rows_k = np.flatnonzero((episode_config == k) & np.logical_and.reduce(counted))  # episodes valid in both files
-        row = {"perturbation": t["name"], "true EE shift [mm]": f"{shift[k]:.1f}"}
-        if t["family"] in ("range", "combined"):
-            row["range binds [% frames]"] = f"{100 * binding[k]:.1f}"
-        else:
-            row["range binds [% frames]"] = "—"
-        for m in models:
-            pert_sums = np.stack([_sums(results[(runs[(m, s)], str(perturbed))], n_episodes)[rows_k] for s in seeds])  # (S, E, 3)
-            twin_sums = np.stack([_sums(results[(runs[(m, s)], str(twin))], n_episodes)[rows_k] for s in seeds])
-            rp = np.mean([rmse_mae(p)[0] for p in pert_sums])
-            rt = np.mean([rmse_mae(p)[0] for p in twin_sums])
-            ratio = rp / rt
-            lo, hi = _ratio_ci(pert_sums, twin_sums, settings.bootstrap, rng_seed)
-            curves.setdefault(m, {})[t["name"]] = {
-                "family": t["family"],
-                "severity": t["severity"],
-                "rmse_mm": rp,
-                "rmse_twin_mm": rt,
-                "ratio": ratio,
-                "ratio_ci": [lo, hi],
-                "episodes": len(rows_k),
-            }
-            row[f"{m} RMSE [mm]"] = f"{rp:.2f}"
-            row[f"{m} ratio"] = f"{ratio:.2f} [{lo:.2f}, {hi:.2f}]"
-        table.append(row)
-    nominal_row = {"perturbation": "nominal twins (all test episodes)", "true EE shift [mm]": "0.0", "range binds [% frames]": "—"}
-    for m in models:
-        nominal_row[f"{m} RMSE [mm]"] = f"{nominal[m]:.2f}"
-        nominal_row[f"{m} ratio"] = "1"
-    table.insert(0, nominal_row)
+    curves, nominal = _score(models, seeds, runs, results, tests, perturbed, twin, settings)
+    table, summary_rows = _table(models, tests, curves, nominal, shift, binding)
 
     caption = (
         "Structural disturbance (Fig. 8). Models trained on the nominal structure only (the ablation runs); every test structure is unseen "
         "(asserted from each checkpoint's training data by compiled-model hash). RMSE: per-frame Euclidean end-effector error over every "
-        f"{'' if stride == 1 else f'{stride}-th '}window and horizon steps 1..{H}, forward kinematics of each structure's own geometry, mean over {len(seeds)} seed(s). "
+        f"{'' if stride == 1 else f'{stride}-th '}window and horizon steps 1..{H}, mean over {len(seeds)} seed(s). Scoring 'oracle': the predicted "
+        "joint angles through each structure's own forward kinematics; 'nominal' (link rows): through the nominal structure's kinematics, against the "
+        "perturbed structure's logged end effector (what a deployed predictor that does not know of the change reports). "
         "ratio = RMSE on the perturbed episodes / RMSE on their nominal twins (same reference motion, noise and controller, nominal structure), "
-        f"[95 % paired bootstrap CI over the {test.episodes_per_config} episodes per structure]. Payload grades are fractions of the moving mass "
-        f"({meta['moving_mass_kg']:.2f} kg = the summed mass of every body that carries a joint). 'true EE shift' = mean distance between the perturbed and "
-        "twin true end-effector paths (how much the structure change moves the mechanism); 'range binds' = share of frames the restricted joint sits at its new limit (±0.5 %)."
+        f"[95 % paired bootstrap CI over the {test.episodes_per_config} episodes per structure]. Range: {meta['passive_joint']} restricted to the central "
+        "interval of its nominal training motion that leaves out the stated share of frames (combined rows: shifted with the joint's home pose under "
+        f"the link change). Payload grades are fractions of the moving mass ({meta['moving_mass_kg']:.2f} kg = the summed mass of every body that carries a joint); "
+        "damping grades raise every joint's nominal damping; friction is dry friction on each actuated joint, a share of its nominal RMS drive torque. "
+        "'true EE shift' = mean distance between the perturbed and twin true end-effector paths (how much the structure change moves the mechanism); "
+        "'range binds' = share of frames the restricted joint sits at (within 0.5 % of the new width) or beyond its new limit."
     )
     plots = _plots(out, models, tests, curves, results, runs, seeds, perturbed, twin, H, spec["rate_hz"], settings)
-    worst = {m: max(curves[m].values(), key=lambda c: c["ratio"]) for m in models}
+    worst = {m: max(curves[m], key=lambda name: curves[m][name]["ratio"]) for m in models}
     summary = (
-        f"Trained on the nominal 6-dof structure, tested on {len(tests)} unseen structures ({test.episodes_per_config} episodes × {test.duration_s:g} s each, with nominal twins). "
-        + "Largest degradation per model: "
-        + "; ".join(f"{m} ×{worst[m]['ratio']:.2f} ({[t['name'] for t in tests if curves[m][t['name']] is worst[m]][0]})" for m in models)
+        f"Trained on the nominal {dof}-dof structure, tested on {len(tests)} unseen structures ({test.episodes_per_config} episodes × {test.duration_s:g} s each, with nominal twins). "
+        + "Largest degradation per model (each structure's own kinematics): "
+        + "; ".join(f"{m} ×{curves[m][worst[m]]['ratio']:.2f} ({worst[m]})" for m in models)
         + "."
     )
+    if settings.link_pct:
+        link_nominal = {m: max(c["nominal"]["ratio"] for c in curves[m].values() if "nominal" in c) for m in models}
+        summary += (
+            f" Scored through the nominal kinematics, a ±{max(settings.link_pct):g} % change of {meta['link']} costs up to "
+            + ", ".join(f"{m} ×{link_nominal[m]:.1f}" for m in models)
+            + "."
+        )
+    loose = [tests[k - 1]["name"] for k, b in binding.items() if not b["binds"] >= 0.05]
+    if loose:
+        summary += f" Range restrictions binding on < 5 % of their frames (they barely change the motion): {'; '.join(loose)}."
     data = {
         "train_data": str(train_data),
         "test_file": str(perturbed),
@@ -274,18 +198,90 @@ def run(settings: DisturbanceSettings, *, out: Path, quick: bool) -> Result:
         **meta,
         "nominal_twin_rmse_mm": nominal,
         "curves": curves,
+        "summary_rows": summary_rows,
         "true_ee_shift_mm": {tests[k - 1]["name"]: shift[k] for k in range(1, n_cfg)},
-        "range_binding_share": {tests[k - 1]["name"]: binding[k] for k in binding},
+        "range_binding_share": {tests[k - 1]["name"]: b["binds"] for k, b in binding.items()},
+        "range_limits": {tests[k - 1]["name"]: b["limits"] for k, b in binding.items()},
+        "range_overshoot": {tests[k - 1]["name"]: b["overshoot"] for k, b in binding.items()},
         "seeds": seeds,
+        "runs": {m: [str(runs[(m, sd)]) for sd in seeds] for m in models},
         "leakage_check": "passed: no test config_id among the training/validation config_ids of any run",
     }
     return Result("disturbance", summary, {caption: table}, data, plots)
 
 
-def _sums(r: dict, n: int) -> np.ndarray:
-    """(episodes of the file, 3) sums of e², e, count, indexed by episode row."""
+def _score(models, seeds, runs, results, tests, perturbed, twin, settings) -> tuple[dict, dict]:
+    """Per model and structure: RMSE on the perturbed episodes and on their twins, the ratio and its
+    paired bootstrap CI (link rows also through the nominal kinematics) over the episodes valid in
+    both files; and each model's RMSE over every nominal twin."""
+    from hybridmech.data import open_dataset
+
+    with open_dataset(perturbed) as ds:
+        episode_config = ds.episodes.config.copy()
+    n = len(episode_config)
+    sums = {}  # (model, seed, "oracle" | "nominal" | "twin") -> (episodes, 3)
+    for m in models:
+        for sd in seeds:
+            P, T = results[(runs[(m, sd)], str(perturbed))], results[(runs[(m, sd)], str(twin))]
+            sums[(m, sd, "oracle")], sums[(m, sd, "nominal")], sums[(m, sd, "twin")] = _sums(P, n), _sums(P, n, "e_nominal"), _sums(T, n)
+    nominal = {m: float(np.mean([rmse_mae(sums[(m, sd, "twin")])[0] for sd in seeds])) for m in models}
+    counted = np.logical_and.reduce([sums[(m, sd, f)][:, 2] > 0 for m in models for sd in seeds for f in ("oracle", "twin")])
+    curves = {}
+    for k, t in enumerate(tests, start=1):
+        rows = np.flatnonzero((episode_config == k) & counted)  # episodes valid in both files
+        for m in models:
+            twin_sums = np.stack([sums[(m, sd, "twin")][rows] for sd in seeds])  # (S, E, 3)
+            rt = float(np.mean([rmse_mae(p)[0] for p in twin_sums]))
+            scored = {}
+            for scoring in ("oracle", "nominal") if t["family"] == "link" else ("oracle",):
+                pert_sums = np.stack([sums[(m, sd, scoring)][rows] for sd in seeds])
+                rp = float(np.mean([rmse_mae(p)[0] for p in pert_sums]))
+                lo, hi = _ratio_ci(pert_sums, twin_sums, settings.bootstrap, settings.bootstrap_seed)
+                scored[scoring] = {"rmse_mm": rp, "ratio": rp / rt, "ratio_ci": [lo, hi]}
+            curve = {"family": t["family"], "severity": t["severity"], **scored["oracle"], "rmse_twin_mm": rt, "episodes": len(rows)}
+            if "nominal" in scored:
+                curve["nominal"] = scored["nominal"]
+            curves.setdefault(m, {})[t["name"]] = curve
+    return curves, nominal
+
+
+def _table(models, tests, curves, nominal, shift, binding) -> tuple[list[dict], list[dict]]:
+    """The markdown rows (one per structure and scoring, the nominal twins first) and ``summary_rows``."""
+    head = {"perturbation": "nominal twins (all test episodes)", "scoring": "—", "true EE shift [mm]": "0.0", "range binds [% frames]": "—"}
+    table = [{**head, **{k: v for m in models for k, v in ((f"{m} RMSE [mm]", f"{nominal[m]:.2f}"), (f"{m} ratio", "1"))}}]
+    summary_rows = []
+    for k, t in enumerate(tests, start=1):
+        binds = binding[k]["binds"] if k in binding else None
+        for scoring in ("oracle", "nominal") if t["family"] == "link" else ("oracle",):
+            row = {
+                "perturbation": t["name"],
+                "scoring": scoring,
+                "true EE shift [mm]": f"{shift[k]:.1f}" if shift[k] >= 0.1 else f"{shift[k]:.2f}",
+                "range binds [% frames]": "—" if binds is None else f"{100 * binds:.1f}",
+            }
+            for m in models:
+                c = curves[m][t["name"]] if scoring == "oracle" else curves[m][t["name"]]["nominal"]
+                row[f"{m} RMSE [mm]"] = f"{c['rmse_mm']:.2f}"
+                row[f"{m} ratio"] = f"{c['ratio']:.2f} [{c['ratio_ci'][0]:.2f}, {c['ratio_ci'][1]:.2f}]"
+                summary_rows.append(
+                    {
+                        "model": m,
+                        "kind": t["family"],
+                        "severity": float(t["severity"]),
+                        "binds": None if binds is None else float(binds),
+                        "scoring": scoring,
+                        "ratio": float(c["ratio"]),
+                        "ratio_ci": [float(c["ratio_ci"][0]), float(c["ratio_ci"][1])],
+                    }
+                )
+            table.append(row)
+    return table, summary_rows
+
+
+def _sums(r: dict, n: int, key: str = "e") -> np.ndarray:
+    """(episodes of the file, 3) sums of e², e, count of the error ``key``, indexed by episode row."""
     out = np.zeros((n, 3))
-    flat = r["e"].reshape(len(r["e"]), -1).astype(np.float64)
+    flat = r[key].reshape(len(r[key]), -1).astype(np.float64)
     np.add.at(out[:, 0], r["episode"], (flat**2).sum(1))
     np.add.at(out[:, 1], r["episode"], flat.sum(1))
     np.add.at(out[:, 2], r["episode"], flat.shape[1])
@@ -309,45 +305,44 @@ def _true_shift(pert: dict, twin: dict, n_cfg: int) -> dict[int, float]:
     return shift
 
 
-def _range_binding(perturbed: Path, twin: Path, tests: list[dict], joint: str, dof: int) -> dict[int, float]:
-    """Share of frames at which the restricted passive joint is within 0.5 % of its new limits."""
-    from hybridmech.data import open_dataset
-    from hybridmech.sim.mechanism import build
-
-    out = {}
-    with open_dataset(perturbed) as ds:
-        names = list(ds.joint_names)
-        j = names.index(joint)
-        q = ds.file["data"]["q_exact"][:, j]
-        start, length, config = ds.episodes.start, ds.episodes.length, ds.episodes.config
-    for k, t in enumerate(tests, start=1):
-        ranges = [p for p in t["perturb"] if p.startswith("range:")]
-        if not ranges:
-            continue
-        mech = build(dof=dof, perturbations=ranges)
-        lo, hi = next(jj.range for jj in mech.joints if jj.name == joint)
-        tol = 0.005 * (hi - lo)
-        frames = np.concatenate([q[start[e] : start[e] + length[e]] for e in np.flatnonzero(config == k)])
-        out[k] = float(((frames <= lo + tol) | (frames >= hi - tol)).mean())
-    return out
-
-
 def _plots(out, models, tests, curves, results, runs, seeds, perturbed, twin, H, rate, settings) -> list[str]:
     plt = pyplot()
-    families = ["link", "range", "payload", "combined"]
-    fig, axes = plt.subplots(1, 4, figsize=(15, 3.6), sharey=True)
-    for ax, fam in zip(axes, families, strict=True):
-        for m in models:
-            pts = sorted((c["severity"], c["ratio"], *c["ratio_ci"]) for c in curves[m].values() if c["family"] == fam)
-            pts = [(0.0, 1.0, 1.0, 1.0)] + pts if fam != "link" else sorted(pts + [(0.0, 1.0, 1.0, 1.0)])
-            x, y, lo, hi = (np.array(v) for v in zip(*pts, strict=True))
-            ax.errorbar(x, y, yerr=[y - lo, hi - y], marker="o", ms=3, capsize=2, label=m)
+    fig, axes = plt.subplots(1, len(FAMILIES), figsize=(3.4 * len(FAMILIES), 3.6))
+    titles = {
+        "link": "loop-link length",
+        "range": "passive-joint range",
+        "payload": "payload (of moving mass)",
+        "damping": "joint damping",
+        "friction": "dry friction",
+        "combined": "combined",
+    }
+    xlabels = {
+        "link": "length change [%]",
+        "range": "nominal frames cut [%] (negative)",
+        "payload": "payload [%]",
+        "damping": "damping increase [%]",
+        "friction": "of RMS drive torque [%]",
+        "combined": "grade",
+    }
+    for ax, fam in zip(axes, FAMILIES, strict=True):
+        for i, m in enumerate(models):
+            for scoring, style in (("oracle", "-"), ("nominal", "--")):
+                cs = [c if scoring == "oracle" else c.get("nominal") for c in curves[m].values() if c["family"] == fam]
+                if not cs or any(c is None for c in cs):
+                    continue
+                sev = [c["severity"] for c in curves[m].values() if c["family"] == fam]
+                pts = sorted([(x, c["ratio"], *c["ratio_ci"]) for x, c in zip(sev, cs, strict=True)] + [(0.0, 1.0, 1.0, 1.0)])
+                x, y, lo, hi = (np.array(v) for v in zip(*pts, strict=True))
+                label = m if scoring == "oracle" else f"{m} (nominal FK)"
+                ax.errorbar(x, y, yerr=[y - lo, hi - y], fmt=style, marker="o", ms=3, capsize=2, color=f"C{i}", label=label)
         ax.axhline(1.0, color="gray", lw=0.8)
-        ax.set_title({"link": "loop-link length", "range": "passive-joint range", "payload": "payload (of moving mass)", "combined": "combined"}[fam])
-        ax.set_xlabel({"link": "length change [%]", "range": "range change [%]", "payload": "payload [%]", "combined": "grade"}[fam])
+        if fam == "link":
+            ax.set_yscale("log")
+        ax.set_title(titles[fam])
+        ax.set_xlabel(xlabels[fam])
         ax.grid(alpha=0.3)
     axes[0].set_ylabel("RMSE ratio perturbed / nominal twin")
-    axes[-1].legend(fontsize=7)
+    axes[0].legend(fontsize=6)
     fig.tight_layout()
     fig.savefig(out / "disturbance_vs_severity.png", dpi=80)
     plt.close(fig)

@@ -24,7 +24,8 @@ from pathlib import Path
 import numpy as np
 
 from hybridmech.bench.ablation import nominal_data
-from hybridmech.bench.common import bootstrap_ci, evaluate_detail, pool_map, pyplot, train_all
+from hybridmech.bench.cells import train_all
+from hybridmech.bench.common import bootstrap_ci, evaluate_detail, pool_map, pyplot
 from hybridmech.bench.result import Result
 from hybridmech.bench.settings import PhysicsSettings, with_ablation_data
 

@@ -12,7 +12,7 @@ import dataclasses
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from hybridmech.bench.common import Budget
+from hybridmech.bench.cells import Budget
 from hybridmech.core.config import load_toml, read_toml
 from hybridmech.core.errors import UserError
 from hybridmech.core.resources import named_file
@@ -73,16 +73,41 @@ class Data:
 
 
 @dataclass(frozen=True)
+class TestFile:
+    """The ablation's test file: longer episodes, scored after the reference's ramp from rest."""
+
+    episodes: int
+    duration_s: float
+    seed: int
+    skip_s: float = 1.0  # windows whose input starts before this are not scored
+
+
+@dataclass(frozen=True)
 class AblationSettings:
-    """``ablation``: every model on the same data with the same tuning budget, several seeds."""
+    """``ablation``: every model at several horizons under one training rule, several seeds,
+    the commanded track, and a data-scarce study (``bench/ablation.py``)."""
 
     models: tuple[str, ...]
-    seeds: tuple[int, ...]
+    horizons: tuple[int, ...]
+    seeds_per_horizon: tuple[int, ...]  # seeds 0..n-1 at each horizon
     data: Data
+    test: TestFile
+    commanded_horizons: tuple[int, ...] = (50,)
+    commanded_seeds: int = 3
+    scarce_episodes: tuple[int, ...] = (5, 20, 80)  # training episodes (≥ the training split: all of it)
+    scarce_horizon: int = 25
+    scarce_seeds: int = 3
+    scarce_models: tuple[str, ...] = ()  # default: every learned model
     budget: Budget = field(default_factory=Budget)
     workers: int = 2
     bootstrap: int = 2000  # resamples of the test episodes
     bootstrap_seed: int = 0
+
+    def __post_init__(self):
+        if len(self.horizons) != len(self.seeds_per_horizon):
+            raise UserError(
+                f"ablation settings: `seeds_per_horizon` needs one count per horizon ({len(self.horizons)}), not {len(self.seeds_per_horizon)}"
+            )
 
 
 @dataclass(frozen=True)
@@ -102,9 +127,11 @@ class DisturbanceSettings:
     models: tuple[str, ...]
     seeds: tuple[int, ...]
     test: DisturbanceTest
-    link_pct: tuple[float, ...]
-    range_pct: tuple[float, ...]
-    payload_pct: tuple[float, ...]
+    link_pct: tuple[float, ...]  # ± each, of the loop link's length
+    range_pct: tuple[float, ...]  # share of the nominal training frames the restricted range leaves out
+    payload_pct: tuple[float, ...]  # of the moving mass
+    damping_pct: tuple[float, ...]  # increase of every joint's nominal damping
+    friction_pct: tuple[float, ...]  # dry friction of each actuated joint, of its nominal RMS drive torque
     workers: int = 2
     bootstrap: int = 2000
     bootstrap_seed: int = 0

@@ -25,11 +25,17 @@ def bench(
     ],
     quick: Annotated[bool, typer.Option("--quick", help="The few-minute form of the suite.")] = False,
     out: Annotated[Path | None, typer.Option("--out", help="Results folder (default runs/bench).")] = None,
+    cell: Annotated[
+        str | None,
+        typer.Option(
+            "--cell", help="Reproduce one cell of the ablation suite (its name in summary.json's `cells`), e.g. full-h50-forecast-s3-lr0.001."
+        ),
+    ] = None,
 ):
     """Run a benchmark suite; writes SUITE.json and SUITE.md (and plots) into the results folder."""
     from hybridmech import bench as suites
 
     out = out or Path("runs") / "bench"
-    for result in suites.run(suite, quick=quick, out=out):
+    for result in suites.run(suite, quick=quick, out=out, cell=cell):
         console.print(result.summary)
         console.print(f"wrote {out / (result.suite + '.md')} and {out / (result.suite + '.json')}")

@@ -169,7 +169,7 @@ def info(data: Data):
         a = ds.attrs
         console.print(Text.assemble((str(data), "bold"), f": {a['mechanism']} — {a['title']}"))
         console.print(
-            f"format {a['format']} v{a['format_version']}, hybridmech {a['hybridmech_version']}, MuJoCo {a['mujoco_version']}, numpy {a['numpy_version']}"
+            f"format {a['format']} v{a['format_version']}.{int(a.get('format_minor', 0))}, hybridmech {a['hybridmech_version']}, MuJoCo {a['mujoco_version']}, numpy {a['numpy_version']}"
         )
         console.print(
             f"joints (J={ds.joints}): " + ", ".join(f"{n}{'' if act else ' (passive)'}" for n, act in zip(ds.joint_names, ds.actuated, strict=True))

@@ -32,7 +32,8 @@ def train(
         ),
     ] = None,
     track: Annotated[
-        Track | None, typer.Option("--track", help="forecast (past only) or commanded (plus the future commands); default: the recipe's.")
+        Track | None,
+        typer.Option("--track", help="forecast (past only) or commanded (plus the future reference angles q_ref); default: the recipe's."),
     ] = None,
     epochs: Annotated[int | None, typer.Option("--epochs", help="Epochs (default: the recipe's).")] = None,
     device: Annotated[Device | None, typer.Option("--device", help="Where to train (default: the recipe's, auto = cuda where available).")] = None,

@@ -16,6 +16,7 @@ import numpy as np
 
 from hybridmech.core.errors import UserError
 from hybridmech.data.schema import FORMAT, FORMAT_VERSION, REQUIRED_ATTRS, STATUS, h5_reason, metadata_digest
+from hybridmech.sim.channels import REFERENCE_CHANNELS
 
 
 @dataclass
@@ -61,6 +62,16 @@ class Dataset:
     @property
     def joints(self) -> int:
         return len(self.joint_names)
+
+    @property
+    def format_minor(self) -> int:
+        """The file's format minor version (0 for files written before minors existed)."""
+        return int(self.attrs.get("format_minor", 0))
+
+    @property
+    def has_reference(self) -> bool:
+        """Whether the file logs the reference motion (``q_ref``, ``qd_ref``, ``qdd_ref``: format minor 1)."""
+        return all(name in self.file["data"] for name in REFERENCE_CHANNELS)
 
     def channel(self, name: str) -> h5py.Dataset:
         return self.file["data"][name]
@@ -154,7 +165,8 @@ class Dataset:
 
 def open_dataset(path: str | Path) -> Dataset:
     """Open and validate a dataset; a one-line UserError for anything that is not a complete
-    hybridmech file of this format version."""
+    hybridmech file of this format version (any minor: a file of an earlier minor lacks only the
+    channels added since, see ``Dataset.has_reference``)."""
     path = Path(path)
     if not path.exists():
         raise UserError(f"{path}: no such dataset")

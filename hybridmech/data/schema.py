@@ -9,7 +9,10 @@ import h5py
 import numpy as np
 
 FORMAT = "hybridmech.dataset"
-FORMAT_VERSION = 1
+FORMAT_VERSION = 1  # the major version: readers refuse any other
+# the minor version: additions a reader of an earlier minor can ignore (root attribute
+# ``format_minor``, absent in files of minor 0). 1: the reference channels q_ref, qd_ref, qdd_ref
+FORMAT_MINOR = 1
 STATUS = {"pending": 0, "ok": 1, "diverged": 2}
 REASON_BYTES = 240
 FAMILY_BYTES = 32

@@ -33,7 +33,7 @@ import h5py
 import numpy as np
 
 from hybridmech import __version__
-from hybridmech.data.schema import FAMILY_BYTES, FORMAT, FORMAT_VERSION, REASON_BYTES, STATUS, Layout, h5_reason, metadata_digest
+from hybridmech.data.schema import FAMILY_BYTES, FORMAT, FORMAT_MINOR, FORMAT_VERSION, REASON_BYTES, STATUS, Layout, h5_reason, metadata_digest
 from hybridmech.sim.channels import CHANNELS, frame_shape
 from hybridmech.sim.channels import dtype as _dtype
 from hybridmech.sim.episodes import SPLIT_STREAM, seed_sequence, stored_seed
@@ -64,6 +64,7 @@ def create(path: Path, *, mechanism, configs, scenario, episodes: int, command: 
             {
                 "format": FORMAT,
                 "format_version": FORMAT_VERSION,
+                "format_minor": FORMAT_MINOR,
                 "hybridmech_version": __version__,
                 "mujoco_version": mujoco.__version__,
                 "numpy_version": np.__version__,

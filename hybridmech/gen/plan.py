@@ -11,7 +11,7 @@ import json
 
 from hybridmech import __version__
 from hybridmech.core.errors import UserError
-from hybridmech.data.schema import FORMAT_VERSION
+from hybridmech.data.schema import FORMAT_MINOR, FORMAT_VERSION
 from hybridmech.sim.chunk import chunk_memory
 from hybridmech.sim.mechanism import Mechanism, build
 from hybridmech.sim.scenario import Scenario
@@ -84,5 +84,7 @@ def configurations(dof, model, scenario: Scenario) -> list[Mechanism]:
 
 
 def fingerprint(scenario: Scenario, configs: list[Mechanism]) -> str:
-    text = json.dumps({"scenario": scenario.to_json(), "configs": [c.config_id for c in configs], "format": FORMAT_VERSION, "version": __version__})
+    # the format's minor too: a partial file of an earlier minor has another layout (fewer channels)
+    fmt = {"format": FORMAT_VERSION, "format_minor": FORMAT_MINOR}
+    text = json.dumps({"scenario": scenario.to_json(), "configs": [c.config_id for c in configs], **fmt, "version": __version__})
     return hashlib.sha256(text.encode()).hexdigest()[:20]

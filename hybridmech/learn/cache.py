@@ -156,7 +156,7 @@ class WindowCache:
             "meta": torch.cat([meta, (end - self.per_episode["start"][episode])[:, None]], 1),  # (B, 4)
         }
         if "cmd" in f:
-            batch["cmd"] = take("cmd", future - 1)
+            batch["cmd"] = take("cmd", future)  # the normalized reference angles of the future frames
         if "time" in f:
             stencil = torch.cat([end[:, None], future], 1)  # (B, H+1)
             batch["times"] = (take("time", stencil) - take("time", end)[:, None]).float()
@@ -173,14 +173,14 @@ class WindowCache:
 def estimated_bytes(layout: Layout, spec: WindowSpec, split: str, fields: tuple[str, ...], window_major: bool = False) -> int:
     """What a ``WindowCache`` of the split would hold, from the episode lengths alone."""
     J = layout.joints
-    per_frame = J * (3 + 3) + (J if spec.track == "commanded" else 0)  # x, q, qd, q_exact (+ cmd)
+    per_frame = J * (3 + 3) + (J if spec.track == "commanded" else 0)  # x, q, qd, q_exact (+ cmd: the reference q_ref)
     if "physics" in fields:
         per_frame += J + 3  # tau_bar, time (float64), stencil_weight
     if "kinematics" in fields:
         per_frame += 3 + 4 + 3 * J
     frames = windows = 0
     for src in layout.sources:
-        rows = src.episodes_of(split, spec.holdout_configs)
+        rows = src.rows(split, spec)
         n = (src.episode_length[rows] - 1) // src.decimation(spec.rate_hz) + 1
         frames += int(n.sum())
         windows += int(np.maximum(n - spec.t_in - spec.horizon + 1, 0).sum())

@@ -35,12 +35,14 @@ the model (``Dynamics``) and the known actuation: it can be evaluated where no l
    N → N·R). ``consistency_loss`` = mean (ẑ·Δ²/scale)², Δ = 1/rate, the position step per frame
    the misfit implies, in units of the output scale ``scale`` like the MSE term.
 
-4. ``loop_gap_loss``: the mean squared loop gap of q̂ in mm² (``LOOP_GAP_SCALE``;
-   ``ForwardKinematics.loop_gaps``), the holonomic part of the constraint that the projection
-   above does not see. A millimetre is the scale of the position errors the MSE term weighs
-   (the end-effector error of constant-velocity extrapolation at H = 10 is ~1 mm); counted in
-   units of 0.1 mm the term outweighed the MSE 40-fold and the trained model's end-effector
-   error tripled (1.21 mm against 0.38 mm on the default dataset).
+4. ``loop_gap_loss``: the mean squared loop gap of q̂ (``ForwardKinematics.loop_gaps``), the
+   holonomic part of the constraint that the projection above does not see, in units of
+   ``scale`` metres. ``PhysicsPrior`` sets the scale to the gap that an angle error of the output
+   scale would open, ``lever × scale`` (``ForwardKinematics.loop_lever``: the RMS distance of the
+   closure sites from the joint anchors), so both terms count errors in the MSE's units at every
+   horizon. Counted in fixed millimetres, the term held at H = 10 (the constant-velocity
+   end-effector error is ~1 mm there) but outweighed the MSE ~10-fold at H = 50, where errors are
+   ten times larger, and the trained model's end-effector error doubled (19.3 against 8.9 mm).
 
 Measured (float64, the test datasets of ``tests/learn/conftest.py``: 10 episodes × 3 s, default
 scenario; configuration 0, windows of 25 frames at 100 Hz anchored at the exact q(t), q_exact
@@ -67,8 +69,6 @@ import torch
 from hybridmech.learn.dynamics import Dynamics
 from hybridmech.learn.kinematics import ForwardKinematics
 from hybridmech.learn.physics import second_difference, stencil_average
-
-LOOP_GAP_SCALE = 1e-3  # m: the loop-gap loss counts gaps in millimetres
 
 
 def coarse_torque(raw: dict[str, np.ndarray], step: int, n: int) -> np.ndarray:
@@ -131,11 +131,11 @@ def consistency_loss(
     return ((z / (rate_hz**2 * scale)) ** 2).mean()
 
 
-def loop_gap_loss(fk: ForwardKinematics, q_hat: torch.Tensor) -> torch.Tensor:
-    """Mean squared loop gap of q_hat (..., J) in mm² (``ForwardKinematics.loop_gaps``: the site-form
-    connects, as the built-in family closes its loops; body-form connects and welds are not in
-    it); 0 without loops."""
+def loop_gap_loss(fk: ForwardKinematics, q_hat: torch.Tensor, scale: float = 1e-3) -> torch.Tensor:
+    """Mean squared loop gap of q_hat (..., J) in units of ``scale`` metres (default: mm²;
+    ``ForwardKinematics.loop_gaps``: the site-form connects, as the built-in family closes its
+    loops; body-form connects and welds are not in it); 0 without loops."""
     gaps = fk.loop_gaps(q_hat)
     if not gaps.shape[-1]:
         return gaps.sum()
-    return ((gaps / LOOP_GAP_SCALE) ** 2).mean()
+    return ((gaps / scale) ** 2).mean()

@@ -9,7 +9,8 @@ Item ``i`` is one window (see ``hybridmech.learn.windows``): ``x`` (T, J, 3) nor
 angle, velocity and torque; ``q_hist`` (T, J), ``q_last`` (J,), ``qd_last`` (J,) raw measured
 angles and velocities; ``y`` (H, J) the exact future angles [rad]; ``mask`` (J,), ``dq_scale``
 (J,) and ``meta`` (4,) = (file, configuration, episode row, end frame). On the commanded track
-``cmd`` (H, J); with ``fields=("kinematics",)`` ``ee`` (H, 3) and ``anchors`` (H, J, 3); with
+``cmd`` (H, J), the normalized reference angles ``q_ref`` of the predicted frames (0 on passive
+joints; the file must log ``q_ref``: dataset format 1.1); with ``fields=("kinematics",)`` ``ee`` (H, 3) and ``anchors`` (H, J, 3); with
 ``"physics"`` what the physics loss needs. Batches of ``collate_windows`` are exactly the batches
 ``WindowStream`` (the training fast path) and every hybridmech model take, so a hybridmech model
 or ``Predictor.predict`` accepts them as they are.
@@ -74,7 +75,7 @@ class WindowDataset(torch.utils.data.Dataset):
         config_offset = 0
         for k, src in enumerate(self.layout.sources):
             step = src.decimation(self.spec.rate_hz)
-            for row in src.episodes_of(split, self.spec.holdout_configs):
+            for row in src.rows(split, self.spec):
                 n = (int(src.episode_length[row]) - 1) // step + 1
                 end = np.arange(self.spec.t_in - 1, n - self.spec.horizon)  # every window; none cross the episode
                 files.append(np.full(len(end), k))

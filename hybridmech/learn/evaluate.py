@@ -19,7 +19,7 @@ import torch
 from hybridmech.core.errors import UserError
 from hybridmech.learn import checkpoint
 from hybridmech.learn.kinematics import ForwardKinematics, matrix_to_quat
-from hybridmech.learn.windows import Layout, Normalizer, Source, WindowSpec, WindowStream
+from hybridmech.learn.windows import Layout, Normalizer, Source, WindowSpec, WindowStream, check_commanded
 
 DEFINITIONS = {
     "ee_rmse_mm": "end-effector position error e = ‖p̂ − p‖ (Euclidean, per frame); RMSE = sqrt(mean e²) over all windows and horizon steps 1..H",
@@ -224,6 +224,8 @@ def eval_layout(ckpt: dict, data: list[str] | None, spec: WindowSpec) -> Layout:
     error when a file's joints differ from every training file's and the model cannot handle it."""
     trained = ckpt["data"]["files"]
     normalizers = [Normalizer(**n) for n in ckpt["data"]["normalizers"]]
+    for n in normalizers:
+        check_commanded(n, spec, ckpt.get("path", "checkpoint"))
     paths = data or [f["path"] for f in trained]
     sources = [Source.open(p) for p in paths]
     slots, norms = [], []

@@ -182,6 +182,21 @@ class ForwardKinematics(nn.Module):
     def ee_pos(self, q: torch.Tensor) -> torch.Tensor:
         return self.forward(q)["sites"][..., self.ee_site, :]
 
+    def loop_lever(self) -> float:
+        """The gap one radian of joint error opens (m): the RMS, over the joints that move a loop
+        closure's two sites apart, of ‖∂(site_a − site_b)/∂q_j‖ at ``qpos0``; 0 without loops."""
+        if not self.loop_pairs:
+            return 0.0
+
+        def separation(q):  # (nq,) -> (L, 3)
+            sites = self.forward(q)["sites"]
+            return torch.stack([sites[i] - sites[k] for i, k in self.loop_pairs])
+
+        jac = torch.autograd.functional.jacobian(separation, self.qpos0.detach().clone())  # (L, 3, nq)
+        per_joint = jac.norm(dim=1)  # (L, nq)
+        moving = per_joint[per_joint > 1e-9]
+        return float(moving.pow(2).mean().sqrt()) if len(moving) else 0.0
+
     def loop_gaps(self, q: torch.Tensor, out: dict | None = None) -> torch.Tensor:
         """Distance between the two sites of every loop closure, (..., L) metres."""
         sites = (out or self.forward(q))["sites"]

@@ -3,6 +3,7 @@
     predictor = hybridmech.load_predictor("runs/full")
     q_future = predictor.predict(q, qd, tau)        # (T_in, J) rad, rad/s, N·m -> (H, J) rad
     q_future = predictor.predict(Q, QD, TAU)        # a batch: (B, T_in, J) -> (B, H, J)
+    q_future = predictor.predict(q, qd, tau, future_ref=q_ref)  # commanded track: + the next H reference angles
     q_future = predictor.predict(batch)             # a batch of hybridmech.WindowDataset -> (B, H, J) tensor
     ee_future = predictor.fk(q_future, config=k)    # (H, 3) m, with configuration k's own kinematics
     errors = predictor.episode_errors("data/dof6.h5", row)  # an episode's EE error in mm, as eval computes it
@@ -28,7 +29,7 @@ import torch
 from hybridmech.core.errors import UserError
 from hybridmech.learn import checkpoint
 from hybridmech.learn.kinematics import ForwardKinematics
-from hybridmech.learn.windows import Normalizer, WindowSpec
+from hybridmech.learn.windows import Normalizer, WindowSpec, check_commanded
 
 EPISODE_BATCH = 512  # windows per forward pass in ``episode_errors`` (eval's batch size)
 
@@ -42,7 +43,10 @@ class Predictor:
         first = ckpt["data"]["files"][0]
         self.joint_names: list[str] = list(first["joint_names"])
         self.config_mjcf: list[str] = list(first["config_mjcf"])  # the training file's configurations
-        self.normalizer = Normalizer(**ckpt["data"]["normalizers"][0]).arrays()
+        normalizer = Normalizer(**ckpt["data"]["normalizers"][0])
+        check_commanded(normalizer, self.spec, ckpt.get("path", "checkpoint"))
+        self.normalizer = normalizer.arrays()
+        self.actuated = np.array(first["actuated"], bool)  # (J,) the joints with a reference (q_ref's columns)
         self.joints_padded = int(ckpt["model"]["args"]["joints"])
         self._kinematics: dict[str, ForwardKinematics] = {}
 
@@ -79,11 +83,13 @@ class Predictor:
         return self._kinematics[mjcf]
 
     @torch.no_grad()
-    def predict(self, q, qd=None, tau=None, future_cmd=None):
+    def predict(self, q, qd=None, tau=None, future_ref=None):
         """Raw windows of measured angle [rad], velocity [rad/s] and torque [N·m], (T_in, J) or a
-        batch (B, T_in, J) -> the next H joint angles, (H, J) or (B, H, J) [rad]. ``future_cmd``
-        (H, J) or (B, H, J) joint-space motor commands [N·m] is required on the commanded track
-        (0 on passive joints). A batch of ``hybridmech.WindowDataset`` (a dict of tensors, already
+        batch (B, T_in, J) -> the next H joint angles, (H, J) or (B, H, J) [rad]. On the commanded
+        track ``future_ref`` is required: the reference angles [rad] of the next H frames (the
+        dataset's ``q_ref`` at those frames), (H, A) or (B, H, A) over the actuated joints in joint
+        order (q_ref's columns), or (H, J) / (B, H, J) over all joints (passive joints' entries
+        are ignored). A batch of ``hybridmech.WindowDataset`` (a dict of tensors, already
         normalized) may be passed alone: it returns the (B, H, J) tensor of predicted angles."""
         if isinstance(q, Mapping):
             batch = {k: v.to(self.device) for k, v in q.items()}
@@ -111,15 +117,26 @@ class Predictor:
             "meta": torch.zeros(B, 4, dtype=torch.int64),
         }
         if self.spec.track == "commanded":
-            want = (self.horizon, J) if single else (B, self.horizon, J)
-            if future_cmd is None or np.shape(future_cmd) != want:
-                raise UserError(f"this predictor is on the commanded track: pass future_cmd of shape {want}")
-            cmd = (np.asarray(future_cmd, np.float64).reshape(B, self.horizon, J) - self.normalizer["cmd_mean"]) / self.normalizer["cmd_std"]
-            batch["cmd"] = torch.from_numpy(np.pad(cmd, ((0, 0), (0, 0), (0, Jp - J))).astype(np.float32))
+            batch["cmd"] = torch.from_numpy(np.pad(self._reference(future_ref, single, B), ((0, 0), (0, 0), (0, Jp - J))).astype(np.float32))
         batch = {k: v.to(self.device) for k, v in batch.items()}
         dq = self.model(batch)[:, :, :J].double().cpu().numpy()
         out = hist[:, -1, None, :, 0] + dq
         return out[0] if single else out
+
+    def _reference(self, future_ref, single: bool, B: int) -> np.ndarray:
+        """``future_ref`` as the commanded track's normalized (B, H, J) input: joint space, 0 on passive joints."""
+        H, J, act = self.horizon, len(self.joint_names), self.actuated
+        lead = () if single else (B,)
+        shape = np.shape(future_ref) if future_ref is not None else None
+        if shape not in ((*lead, H, int(act.sum())), (*lead, H, J)):
+            got = "none" if shape is None else f"shape {shape}"
+            raise UserError(
+                f"this predictor is on the commanded track: pass future_ref, the reference angles of the next {H} frames, of shape {(*lead, H, int(act.sum()))} (actuated joints) or {(*lead, H, J)} (all joints), not {got}"
+            )
+        given = np.asarray(future_ref, np.float64).reshape(B, H, shape[-1])
+        ref = np.zeros((B, H, J))
+        ref[..., act] = given[..., act] if shape[-1] == J else given
+        return ((ref - self.normalizer["cmd_mean"]) / self.normalizer["cmd_std"]) * act
 
     def fk(self, q, config: int | str | None = None) -> np.ndarray:
         """End-effector positions (..., 3) [m] of joint angles (..., J), with the kinematics of

@@ -11,8 +11,9 @@ configuration of the training files and scores a batch of predicted angles with
   integrator applied it, projected on the loop-consistent directions N(q̂) so the unknown
   constraint forces drop out, and expressed as the position misfit it implies over one frame in
   units of the file's output scale (the MSE term's units).
-- L_loop, the holonomic constraint (``consistency.loop_gap_loss``): the squared gap, in mm², of
-  every loop closure at the predicted angles.
+- L_loop, the holonomic constraint (``consistency.loop_gap_loss``): the squared gap of every loop
+  closure at the predicted angles, in units of the gap an angle error of the output scale opens
+  (lever × output scale), so it weighs like the MSE at every horizon.
 
 Neither term reads a future state label: τ̄ is the known actuation of the horizon. Each window is
 scored with the dynamics of its own configuration (training knows which structure produced its
@@ -44,6 +45,7 @@ class PhysicsPrior(nn.Module):
             float(sum(n.dq_scale) / len(n.dq_scale)) for src, n in zip(layout.sources, layout.normalizers, strict=True) for _ in src.config_mjcf
         ]
         self.register_buffer("scale", torch.tensor(scales, dtype=dtype), persistent=False)
+        self.loop_scale = [fk.loop_lever() * s for fk, s in zip(self.kinematics, scales, strict=True)]  # metres
 
     def terms(self, q_pred: torch.Tensor, batch: dict[str, torch.Tensor], *, one_config: bool = False) -> tuple[torch.Tensor, torch.Tensor]:
         """(L_eom, L_loop) of predicted angles q_pred (B, H, J): means over the windows.
@@ -73,5 +75,5 @@ class PhysicsPrior(nn.Module):
                 weight[rows].to(q.dtype),
                 scale=float(self.scale[c]),
             )
-            loop = loop + share * loop_gap_loss(fk, q)
+            loop = loop + share * loop_gap_loss(fk, q, scale=self.loop_scale[c] or 1.0)
         return eom, loop

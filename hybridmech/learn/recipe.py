@@ -38,7 +38,8 @@ class TrainConfig:
     lambda_mse: float = 1.0  # λ1 of eq. 15
     lambda_phy: float = 0.5  # λ2 of eq. 15 (models with the physics loss only)
     seed: int = 0
-    lambda_loop: float = 1.0  # weight of the loop-closure term of the physics loss (physics.py)
+    physics_rows: int = 0  # score the physics loss on the batch's first N rows only (a random subset: batches are shuffled); 0 = all
+    lambda_loop: float = 100.0  # weight of the loop-closure term of the physics loss (prior.py): equal to the fixed-mm weighting at H = 10
     device: str = "auto"  # auto | cpu | cuda
     precision: str = "fp32"  # fp32 | bf16 (bf16 autocast on CUDA only)
     compile: bool = False  # torch.compile the model's forward
@@ -62,6 +63,7 @@ class TrainConfig:
             "group_episodes": 1,
             "patience": 1,
             "warmup_steps": 0,
+            "physics_rows": 0,
             "threads": 0,
             "workers": 0,
         }

@@ -357,7 +357,8 @@ def train_step(run: Run, batch: dict) -> tuple[float, float, int]:
     loss = config.lambda_mse * masked_mse(q_pred, batch)
     loss_phy = None
     if run.prior is not None:
-        residual, loop = run.prior.terms(q_pred, batch, one_config=True)
+        rows = slice(0, config.physics_rows or None)  # the physics loss is the step's costliest part: an unbiased subset
+        residual, loop = run.prior.terms(q_pred[rows], {k: v[rows] for k, v in batch.items()}, one_config=True)
         loss_phy = residual + config.lambda_loop * loop
         loss = loss + config.lambda_phy * loss_phy
     if not torch.isfinite(loss):

@@ -2,10 +2,11 @@
 
 A *window* ends at decimated frame ``t`` of one episode: the model sees the past ``t_in`` frames of
 measured (angle, velocity, torque) per joint, frames ``t - t_in + 1 .. t``, and predicts the exact
-joint angles of frames ``t + 1 .. t + horizon``. On the *commanded* track it also sees the motor
-commands issued over the horizon. Frames are decimated from the 1 kHz log to ``rate_hz`` (every
-``cycle_rate / rate_hz``-th frame, the instants the drives sampled); windows never cross an
-episode, so they never cross a split.
+joint angles of frames ``t + 1 .. t + horizon``. On the *commanded* track it also sees the
+reference angles of those frames (``q_ref``: what a planner knows in advance; never the future
+closed-loop command ``ctrl_cmd``, which is computed from future measurements). Frames are
+decimated from the 1 kHz log to ``rate_hz`` (every ``cycle_rate / rate_hz``-th frame, the
+instants the drives sampled); windows never cross an episode, so they never cross a split.
 
 How reading works, and why it stays fast and bounded in memory:
 
@@ -41,6 +42,7 @@ from hybridmech.data.reader import bulk
 MODALITIES = ("q", "qd", "tau")  # the paper's three input modes: angle, velocity, torque
 TRACKS = ("forecast", "commanded")
 MIN_STD = 1e-8  # below this a channel is constant (passive-joint torque): it is centred, not scaled
+COMMANDED_INPUT = "q_ref"  # the channel the commanded track's ``cmd`` carries (``Normalizer.cmd_channel``)
 
 
 @dataclass
@@ -52,14 +54,19 @@ class WindowSpec:
     rate_hz: float = 100.0  # training rate (the log is 1 kHz)
     track: str = "forecast"  # "forecast" | "commanded"
     holdout_configs: list[int] = field(default_factory=list)  # structural configurations kept out of train/val/test ("ood" split)
+    train_episodes: int = 0  # train on the first N training episodes of each file only (data-scarce studies); 0 = all
 
     def __post_init__(self):
         if self.track not in TRACKS:
             raise UserError(f"unknown track {self.track!r}; choose one of: {', '.join(TRACKS)}")
-        for name, low in (("t_in", 2), ("horizon", 3)):  # the physics residual differences 3 predicted frames
+        for name, low, unit in (
+            ("t_in", 2, " frames"),
+            ("horizon", 3, " frames"),
+            ("train_episodes", 0, ""),
+        ):  # the physics residual differences 3 predicted frames
             value = getattr(self, name)
             if not isinstance(value, int) or isinstance(value, bool) or value < low:
-                raise UserError(f"`{name}` must be an integer ≥ {low} frames, not {value!r}")
+                raise UserError(f"`{name}` must be an integer ≥ {low}{unit}, not {value!r}")
         if not isinstance(self.rate_hz, int | float) or not 0 < self.rate_hz < float("inf"):
             raise UserError(f"`rate_hz` must be a finite number > 0, not {self.rate_hz!r}")
 
@@ -114,6 +121,12 @@ class Source:
             raise UserError(f"{self.path}: a training rate of {rate_hz:g} Hz does not divide the {1 / self.cycle_s:g} Hz log; choose a divisor of it")
         return factor
 
+    def rows(self, split: str, spec: WindowSpec) -> np.ndarray:
+        """``episodes_of`` under ``spec``: its held-out configurations, and on the train split only
+        its first ``spec.train_episodes`` episodes where it sets that."""
+        rows = self.episodes_of(split, spec.holdout_configs)
+        return rows[: spec.train_episodes] if split == "train" and spec.train_episodes else rows
+
     def episodes_of(self, split: str, holdout: list[int]) -> np.ndarray:
         """Episode rows of a split: train/val/test (minus held-out configurations), ood (the held-out
         configurations), config:K (every episode of configuration K), all."""
@@ -138,10 +151,11 @@ class Source:
 
 def read_episode(src: Source, row: int, spec: WindowSpec, fields: set[str]) -> dict[str, np.ndarray]:
     """Decimated arrays of one episode: ``q, qd, tau, q_exact`` (n, J) always; ``cmd`` (n, J) on the
-    commanded track; with "physics": ``time`` (n,), ``tau_bar`` (n, J), the applied torque
-    averaged over each frame's difference stencil, and ``stencil_weight`` (n,), the stencil's
-    weight sum (``consistency.coarse_torque``, ``coarse_weight``); with "kinematics":
-    ``ee`` (n, 3), ``ee_quat`` (n, 4) and ``anchors`` (n, J, 3)."""
+    commanded track, the reference angle ``q_ref`` of each frame (0 on passive joints); with
+    "physics": ``time`` (n,), ``tau_bar`` (n, J), the applied torque averaged over each frame's
+    difference stencil, and ``stencil_weight`` (n,), the stencil's weight sum
+    (``consistency.coarse_torque``, ``coarse_weight``); with "kinematics": ``ee`` (n, 3),
+    ``ee_quat`` (n, 4) and ``anchors`` (n, J, 3)."""
     f = bulk(src.path)
     s, length = int(src.episode_start[row]), int(src.episode_length[row])
     step = src.decimation(spec.rate_hz)
@@ -149,12 +163,14 @@ def read_episode(src: Source, row: int, spec: WindowSpec, fields: set[str]) -> d
     pick = slice(s, s + (n - 1) * step + 1, step)
     out = {name: f[name][pick].astype(np.float32) for name in ("q", "qd", "tau", "q_exact")}
     if spec.track == "commanded":
-        # the mean command over each decimated interval [i, i + 1): what the drives were told to do
-        raw = f["ctrl_cmd"][s : s + length]
-        raw = np.concatenate([raw, np.repeat(raw[-1:], n * step - length, 0)])  # pad the last interval with the last command
-        blocks = raw.reshape(n, step, -1).mean(1)
+        # the reference angle the controller tracked at each frame, sampled like q: known in
+        # advance, unlike the closed-loop command (computed from the measurements it reacts to)
+        if COMMANDED_INPUT not in f:
+            raise UserError(
+                f"{src.path}: no reference channel {COMMANDED_INPUT} (a file of dataset format 1.0); the commanded track needs it: regenerate the dataset with this version of hybridmech"
+            )
         cmd = np.zeros((n, src.joints), np.float32)
-        cmd[:, [src.joint_names.index(name) for name in src.actuator_joints]] = blocks
+        cmd[:, [src.joint_names.index(name) for name in src.actuator_joints]] = f[COMMANDED_INPUT][pick]
         out["cmd"] = cmd
     if "physics" in fields:
         from hybridmech.learn.consistency import coarse_torque, coarse_weight
@@ -181,8 +197,11 @@ class Normalizer:
     mean: list[list[float]]  # (3, J) of q, qd, tau
     std: list[list[float]]  # (3, J); 1 where a channel is constant
     dq_scale: list[float]  # (J,) RMS of q_exact[t+H] − (q[t] + H·Δt·qd[t]) on train: the output scale of every learned model
-    cmd_mean: list[float]  # (J,)
-    cmd_std: list[float]  # (J,)
+    cmd_mean: list[float]  # (J,) of the commanded track's input, the reference angle q_ref (0 on passive joints)
+    cmd_std: list[float]  # (J,); 1 where constant (passive joints, and every joint off the commanded track)
+    # the channel cmd_mean/cmd_std describe: q_ref; a checkpoint without the field was fit on the
+    # earlier commanded track's ctrl_cmd (``check_commanded`` refuses it on the commanded track)
+    cmd_channel: str = "ctrl_cmd"
 
     @classmethod
     def fit(cls, src: Source, rows: np.ndarray, spec: WindowSpec) -> Normalizer:
@@ -213,14 +232,23 @@ class Normalizer:
         cmd_mean = cmd_sum / count
         cmd_std = np.sqrt(np.maximum(cmd_sq / count - cmd_mean**2, 0))
         cmd_std = np.where(cmd_std < MIN_STD * (1 + np.abs(cmd_mean)), 1.0, cmd_std)
-        return cls(mean.tolist(), std.tolist(), dq_scale.tolist(), cmd_mean.tolist(), cmd_std.tolist())
+        return cls(mean.tolist(), std.tolist(), dq_scale.tolist(), cmd_mean.tolist(), cmd_std.tolist(), COMMANDED_INPUT)
 
     def arrays(self) -> dict[str, np.ndarray]:
         """The statistics as float32 arrays, made once: the loader asks for them per episode and
         batch, and converting the nested lists each time cost more than a small model's step."""
         if "_arrays" not in self.__dict__:
-            self.__dict__["_arrays"] = {k: np.asarray(v, np.float32) for k, v in asdict(self).items()}
+            self.__dict__["_arrays"] = {k: np.asarray(v, np.float32) for k, v in asdict(self).items() if k != "cmd_channel"}
         return self.__dict__["_arrays"]
+
+
+def check_commanded(normalizer: Normalizer, spec: WindowSpec, where: str) -> None:
+    """A one-line UserError for a run of the commanded track trained before it fed ``q_ref`` (its
+    model learned from future ``ctrl_cmd``, which this version no longer reads)."""
+    if spec.track == "commanded" and normalizer.cmd_channel != COMMANDED_INPUT:
+        raise UserError(
+            f"{where}: this run was trained on the earlier commanded track (future {normalizer.cmd_channel}); the commanded track now takes the future reference {COMMANDED_INPUT}: retrain it with this version"
+        )
 
 
 # ---------------------------------------------------------------------------------------------
@@ -284,7 +312,7 @@ def collate(
         mask[rows, :n_j] = True
         dq_scale[rows, :n_j] = norm["dq_scale"]
         if cmd is not None:
-            cmd[rows, :, :n_j] = (ep["cmd"][fu - 1] - norm["cmd_mean"]) / norm["cmd_std"]
+            cmd[rows, :, :n_j] = (ep["cmd"][fu] - norm["cmd_mean"]) / norm["cmd_std"]
         if physics:
             t0 = ep["time"][ends[rows]]
             times[rows] = (ep["time"][np.concatenate([ends[rows, None], fu], 1)] - t0[:, None]).astype(np.float32)
@@ -306,7 +334,7 @@ def collate(
         "meta": torch.from_numpy(np.concatenate([meta, ends[:, None]], 1)),  # (B, 4) file, config, episode, t
     }
     if cmd is not None:
-        batch["cmd"] = torch.from_numpy(cmd)  # (B, H, J) normalized future commands
+        batch["cmd"] = torch.from_numpy(cmd)  # (B, H, J) normalized reference angles q_ref of the future frames
     if physics:
         batch |= {
             "times": torch.from_numpy(times),  # (B, H+1) s since frame t, with the fieldbus jitter
@@ -327,7 +355,7 @@ def split_episodes(layout: Layout, spec: WindowSpec, split: str) -> tuple[list[t
         config_offsets.append(config_offset)
         config_offset += len(src.config_mjcf)
         step = src.decimation(spec.rate_hz)
-        for row in src.episodes_of(split, spec.holdout_configs):
+        for row in src.rows(split, spec):
             n = (int(src.episode_length[row]) - 1) // step + 1
             windows = n - spec.t_in - spec.horizon + 1
             if windows > 0:
@@ -454,5 +482,5 @@ def build_layout(paths: list[str | Path], spec: WindowSpec) -> Layout:
     if twice:
         raise UserError(f"{twice[0]} is given twice; give each dataset once (a file given twice would count its windows twice)")
     sources = [Source.open(p) for p in paths]
-    normalizers = [Normalizer.fit(src, src.episodes_of("train", spec.holdout_configs), spec) for src in sources]
+    normalizers = [Normalizer.fit(src, src.rows("train", spec), spec) for src in sources]
     return Layout(sources, normalizers)

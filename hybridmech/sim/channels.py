@@ -3,7 +3,8 @@
 One table serves the simulator (what it logs), the HDF5 writer (what it stores and describes
 in the file) and ``docs/format.md``. Shapes use J (joints), A (actuators), L (loops).
 All channels of one frame describe the same instant: the state at the start of the cycle,
-the forces and accelerations MuJoCo computes at that state, and the command applied during it.
+the forces and accelerations MuJoCo computes at that state, the command applied during it, and
+the reference motion the cycle's controller computed its command from.
 """
 
 from dataclasses import dataclass
@@ -40,7 +41,16 @@ CHANNELS: tuple[Channel, ...] = (
     Channel("joint_pos", ("J", 3), "m", "world position of every joint's anchor"),
     Channel("loop_gap", ("L",), "m", "distance between the two sites of each loop closure"),
     Channel("dropped", (), "bool", "the command frame of this cycle was dropped; the drive held its last command"),
+    # the reference motion as the controller read it in the cycle that computed this frame's ctrl_cmd
+    # (format minor 1: files written before have none of these three)
+    Channel("q_ref", ("A",), "rad|m", "reference position of each actuated joint the controller tracked this cycle (θ_ref of ctrl_cmd)"),
+    Channel("qd_ref", ("A",), "rad/s|m/s", "reference velocity of each actuated joint the controller tracked this cycle (θ̇_ref of ctrl_cmd)"),
+    Channel(
+        "qdd_ref", ("A",), "rad/s²|m/s²", "reference acceleration of each actuated joint this cycle (θ̈_ref of the inverse-dynamics feed-forward)"
+    ),
 )
+# the channels added by format minor 1; a file without them is read for everything else
+REFERENCE_CHANNELS = ("q_ref", "qd_ref", "qdd_ref")
 BY_NAME = {c.name: c for c in CHANNELS}
 
 

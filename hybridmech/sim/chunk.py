@@ -8,7 +8,8 @@ model fields, expanded per simulation). Both log the same bits. Per cycle k:
 1. sample the exact state (time, q, q̇) — the start of the cycle;
 2. the drive measures: q quantized to the encoder grid, q̇ as the difference of quantized
    positions over a window, by timestamps;
-3. the controller computes τ_cmd = τ_ff + Kp(θ_ref − θ_meas) + Kd(θ̇_ref − θ̇_meas), clipped;
+3. the controller computes τ_cmd = τ_ff + Kp(θ_ref − θ_meas) + Kd(θ̇_ref − θ̇_meas), clipped, and
+   logs it with the reference it read (θ_ref, θ̇_ref, θ̈_ref: ``q_ref``, ``qd_ref``, ``qdd_ref``);
 4. the fieldbus delivers τ_cmd[k − latency] unless this cycle's frame is dropped (the drive then
    holds its last command);
 5. MuJoCo steps for this cycle's (jittered) duration; the forces, accelerations and kinematics it
@@ -220,6 +221,7 @@ def _block_logs(inp: ChunkInput) -> dict[str, np.ndarray]:
     model, n, na = inp.model, inp.n, inp.na
     nv, B = model.nv, min(inp.cycles, BLOCK_CYCLES)
     shapes = {"time": (), "q_exact": (nv,), "qd_exact": (nv,), "ctrl_cmd": (na,), "ctrl_applied": (na,), "qacc": (nv,)}
+    shapes |= {name: (na,) for name in ("q_ref", "qd_ref", "qdd_ref")}  # the reference each cycle's controller read
     shapes |= {name: (nv,) for name in ("qfrc_bias", "qfrc_passive", "qfrc_constraint", "qfrc_actuator")}
     shapes |= {"M": (model.nC,), "site_xpos": (model.nsite, 3), "xanchor": (model.njnt, 3), "ee_xmat": (9,)}
     return {name: scratch(name, (n, B) + shape) for name, shape in shapes.items()}

@@ -101,12 +101,12 @@ class NumpyCycles:
         after the last when ``check``."""
         a, W, L, act = self.a, self.W, self.L, self.act
         time, qpos, qvel, ctrl, timestep, batch = self.time, self.qpos, self.qvel, self.ctrl, self.timestep, self.batch
-        log_time, log_q, log_qd, log_cmd, log_applied = (
-            self.logs[name].swapaxes(0, 1) for name in ("time", "q_exact", "qd_exact", "ctrl_cmd", "ctrl_applied")
+        log_time, log_q, log_qd, log_cmd, log_applied, log_ref, log_dref, log_ddref = (
+            self.logs[name].swapaxes(0, 1) for name in ("time", "q_exact", "qd_exact", "ctrl_cmd", "ctrl_applied", "q_ref", "qd_ref", "qdd_ref")
         )
         res, inv_res, kp, kd, limit, inv_gear, applied = (a[name] for name in ("res", "inv_res", "kp", "kd", "limit", "inv_gear", "applied"))
         q_ring, t_ring, cmd_ring, drop, any_drop = a["q_ring"], a["t_ring"], a["cmd_ring"], a["drop"].view(bool), self.any_drop
-        ref, dref, substep = a["ref"], a["dref"], a["substep"]
+        ref, dref, ddref, substep = a["ref"], a["dref"], a["ddref"], a["substep"]
         low = -limit
         ids = None if alive.all() else np.flatnonzero(alive)
         failed: dict[int, tuple[int, str | None]] = {}
@@ -137,6 +137,10 @@ class NumpyCycles:
             cmd = cmd_ring[k % (L + 1)]
             np.multiply(tau, inv_gear, out=cmd)
             log_cmd[j] = cmd
+            # the reference this cycle's command was computed from (ddref: the feed-forward's, in tff)
+            log_ref[j] = ref[:, k]
+            log_dref[j] = dref[:, k]
+            log_ddref[j] = ddref[:, k]
             # the bus: the command of cycle k - L arrives, unless this frame is dropped
             fresh = cmd_ring[(k - L) % (L + 1)] if k >= L else applied
             if any_drop[k]:

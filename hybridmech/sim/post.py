@@ -82,6 +82,9 @@ class BlockPost:
             "joint_pos": raw["xanchor"],
             "loop_gap": gap,
             "dropped": self.drop[sel, b0 : b0 + b].view(np.uint8),
+            "q_ref": raw["q_ref"],
+            "qd_ref": raw["qd_ref"],
+            "qdd_ref": raw["qdd_ref"],
         }
 
     def _velocity(self, q, time, b0, rows):
@@ -162,7 +165,7 @@ CHECKED = tuple(c.name for c in CHANNELS if c.name not in ("q", "qd", "tau", "dr
 FROM_LOG = {
     "time": "time", "q_exact": "q_exact", "qd_exact": "qd_exact", "qdd_exact": "qacc", "tau_exact": "qfrc_actuator",
     "ctrl_cmd": "ctrl_cmd", "ctrl_applied": "ctrl_applied", "qfrc_bias": "qfrc_bias", "qfrc_passive": "qfrc_passive",
-    "qfrc_constraint": "qfrc_constraint", "joint_pos": "xanchor",
+    "qfrc_constraint": "qfrc_constraint", "joint_pos": "xanchor", "q_ref": "q_ref", "qd_ref": "qd_ref", "qdd_ref": "qdd_ref",
 }  # fmt: skip
 
 

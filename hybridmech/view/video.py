@@ -109,7 +109,11 @@ def replay(
     config = int(ds.episodes.config[row])
     names = ["time", "q_exact", "ee_pos"] + (["q", "qd", "tau"] if predictor is not None else [])
     if _commanded(predictor):
-        names.append("ctrl_cmd")
+        if not ds.has_reference:
+            raise UserError(
+                f"{ds.path} has no reference channel q_ref (dataset format 1.0), which a commanded-track run needs; regenerate the dataset with this version"
+            )
+        names.append("q_ref")
     ep = ds.episode(row, names)
     picks = sample_frames(ep["time"], fps, seconds)
     model = ds.config_model(config)
@@ -205,22 +209,20 @@ class _Forecast:
         self.need_s = (self.past + self.future) * float(ds.attrs["cycle_s"])
         self.joints = ep["q"].shape[1]
         self.checked = False
-        self.cmd_sums = None
-        if _commanded(predictor):  # joint-space commands (0 on passive joints), summed for block means
-            cmd = np.zeros((len(ep["time"]), self.joints))
-            cmd[:, [list(ds.joint_names).index(name) for name in json.loads(ds.attrs["actuator_joints"])]] = ep["ctrl_cmd"]
-            self.cmd_sums = np.concatenate([np.zeros((1, self.joints)), np.cumsum(cmd, axis=0)])
+        self.reference = None
+        if _commanded(predictor):  # joint-space reference angles (0 on passive joints)
+            self.reference = np.zeros((len(ep["time"]), self.joints))
+            self.reference[:, [list(ds.joint_names).index(name) for name in json.loads(ds.attrs["actuator_joints"])]] = ep["q_ref"]
 
     def at(self, k: int, line: float, radius: float):
         """Overlay geoms, text lines and mean error (mm) at logged frame ``k``."""
         if k < self.past or k + self.future >= len(self.ep["time"]):
             return [], [("prediction: needs more past/future frames here", (90, 90, 90))], None
         window = slice(k - self.past, k + 1, self.step)
-        future_cmd = None
-        if self.cmd_sums is not None:  # what the drives were told over each future input interval, as in training
-            edges = k + self.step * np.arange(int(self.p.horizon) + 1)
-            future_cmd = (self.cmd_sums[edges[1:]] - self.cmd_sums[edges[:-1]]) / self.step
-        q_pred = self._predict(self.ep["q"][window], self.ep["qd"][window], self.ep["tau"][window], future_cmd)
+        future_ref = None
+        if self.reference is not None:  # the reference angles of the predicted frames, as in training
+            future_ref = self.reference[k + self.step * np.arange(1, int(self.p.horizon) + 1)]
+        q_pred = self._predict(self.ep["q"][window], self.ep["qd"][window], self.ep["tau"][window], future_ref)
         ee_pred = self.fk(q_pred)
         truth_idx = np.arange(k + self.step, k + self.future + 1, self.step)
         err = np.linalg.norm(ee_pred - self.ep["ee_pos"][truth_idx], axis=1) * 1e3
@@ -248,8 +250,8 @@ class _Forecast:
             out[h] = self.fk_data.site_xpos[self.ee_site]
         return out
 
-    def _predict(self, q, qd, tau, future_cmd=None) -> np.ndarray:
-        args = (q, qd, tau) if future_cmd is None else (q, qd, tau, future_cmd)
+    def _predict(self, q, qd, tau, future_ref=None) -> np.ndarray:
+        args = (q, qd, tau) if future_ref is None else (q, qd, tau, future_ref)
         if self.checked:
             return np.asarray(self.p.predict(*args), float)
         try:  # the first call tells whether the run fits this dataset at all
@@ -265,7 +267,7 @@ class _Forecast:
 
 
 def _commanded(predictor) -> bool:
-    """Whether ``predictor`` also takes the future commands (a run trained with `track` commanded)."""
+    """Whether ``predictor`` also takes the future reference angles (a run trained with `track` commanded)."""
     return getattr(getattr(predictor, "spec", None), "track", "forecast") == "commanded"
 
 

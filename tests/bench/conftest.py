@@ -12,4 +12,14 @@ def bench_work(tmp_path_factory, monkeypatch):
 
 
 TINY_DATA = {"episodes": 20, "duration_s": 1.5, "seed": 3}
-TINY_BUDGET = {"recipe": "cpu-small", "epochs": 1, "window_stride": 20, "batch_size": 32, "warmup_steps": 2, "threads": 1}
+TINY_BUDGET = {
+    "recipe": "cpu-small",
+    "max_epochs": 2,
+    "patience": 1,
+    "window_stride": 20,
+    "batch_size": 32,
+    "warmup_steps": 2,
+    "threads": 1,
+    "lrs": (1e-3,),
+    "sweep_horizon": 10,
+}

@@ -1,18 +1,19 @@
 """Suite mechanics on tiny settings: the leakage guard, the result-file header, a small ablation,
 the strict settings files."""
 
-import dataclasses
 import json
 import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from hybridmech.bench import Result, write
-from hybridmech.bench.common import Budget, dataset, train_all
-from hybridmech.bench.disturbance import LeakageError, assert_unseen, perturbations
-from hybridmech.bench.settings import SETTINGS, AblationSettings, Data, GenSettings, LoaderSettings, load
+from hybridmech.bench.cells import Budget, train_all
+from hybridmech.bench.common import dataset
+from hybridmech.bench.disturbance import LeakageError, assert_unseen
+from hybridmech.bench.settings import SETTINGS, AblationSettings, Data, GenSettings, LoaderSettings, TestFile, load
 from hybridmech.core.errors import UserError
 
 from .conftest import TINY_BUDGET, TINY_DATA
@@ -38,17 +39,6 @@ def test_leakage_guard_passes_for_nominal_training():
         assert_unseen(_trivial_run(train), test, [0, 1])
 
 
-def test_disturbance_grid_has_every_grade():
-    grid = dataclasses.replace(
-        load("disturbance", quick=True), link_pct=(1, 2, 5), range_pct=(10, 25, 50), payload_pct=(10, 25, 50), passive_joint="elbow_p"
-    )
-    tests, meta = perturbations(6, grid, None)
-    families = [t["family"] for t in tests]
-    assert families.count("link") == 6 and families.count("range") == 3 and families.count("payload") == 3 and families.count("combined") == 3
-    assert meta["link"] == "coupler" and meta["moving_mass_kg"] > 1
-    assert tests[-1]["perturb"] == ["link:coupler=1.05", "range:elbow_p=0.5", f"payload={meta['moving_mass_kg'] * 0.5:.4g}"]
-
-
 def test_result_files_start_with_command_versions_and_machine(tmp_path, monkeypatch):
     monkeypatch.setattr("sys.argv", ["hybridmech", "bench", "demo", "--quick"])
     write(Result("demo", "a summary", {"caption": [{"a": 1}]}, {"x": 1}, []), tmp_path, quick=True)
@@ -61,34 +51,82 @@ def test_result_files_start_with_command_versions_and_machine(tmp_path, monkeypa
     assert md[4].startswith("Machine: cpu ") and "torch" in md[4] and "mujoco" in md[4]
 
 
-def test_tiny_ablation_end_to_end(tmp_path):
-    from hybridmech.bench import ablation
+def _tiny_ablation(**overrides) -> AblationSettings:
+    settings = {
+        "models": ("zero-velocity", "constant-velocity", "linear"),
+        "horizons": (10, 25),
+        "seeds_per_horizon": (2, 1),
+        "commanded_horizons": (),
+        "scarce_episodes": (4, 100),
+        "scarce_horizon": 10,
+        "scarce_seeds": 1,
+        "workers": 1,
+        "bootstrap": 200,
+        "data": Data(**TINY_DATA),
+        "test": TestFile(episodes=4, duration_s=2.0, seed=5, skip_s=0.5),
+        "budget": Budget(**TINY_BUDGET),
+    }
+    return AblationSettings(**(settings | overrides))
 
-    settings = AblationSettings(
-        models=("zero-velocity", "constant-velocity", "linear"),
-        seeds=(0, 1),
-        workers=1,
-        bootstrap=200,
-        data=Data(**TINY_DATA),
-        budget=Budget(**TINY_BUDGET),
-    )
+
+def test_tiny_ablation_end_to_end(tmp_path):
+    from hybridmech.bench import ablation, summary
+
+    settings = _tiny_ablation()
     result = ablation.run(settings, out=tmp_path, quick=True)
     write(result, tmp_path, quick=True)
     caption, rows = next(iter(result.tables.items()))
-    assert "per frame" in caption and "k = 1..10" in caption and "bootstrap over the" in caption
-    assert [r["model"] for r in rows] == list(settings.models)
-    assert all(r["paper RMSE / MAE [mm]"] == "—" for r in rows)
-    models = result.data["models"]
-    assert models["zero-velocity"]["rmse"] > models["constant-velocity"]["rmse"]  # the task is not trivial
-    assert models["linear"]["rmse_ci"][0] <= models["linear"]["rmse"] <= models["linear"]["rmse_ci"][1]
-    (paired,) = result.data["paired"]  # of the five pairs only linear − constant-velocity is in this run
-    assert (paired["a"], paired["b"]) == ("linear", "constant-velocity")
-    assert paired["diff_mm"] == pytest.approx(models["linear"]["rmse"] - models["constant-velocity"]["rmse"])
-    assert paired["ci"][0] <= paired["diff_mm"] <= paired["ci"][1]
+    assert "per frame" in caption and "after the first 0.5 s" in caption and "bootstrap over" in caption
+    assert [(r["H"], r["model"]) for r in rows] == [(H, m) for H in (10, 25) for m in settings.models]
+    rows = result.data["summary"]["ablation"]
+    by = {(r["model"], r["horizon"]): r for r in rows}
+    assert by[("zero-velocity", 10)]["ee_rmse_mm"] > by[("constant-velocity", 10)]["ee_rmse_mm"]  # the task is not trivial
+    assert by[("linear", 25)]["ee_rmse_mm"] > by[("linear", 10)]["ee_rmse_mm"]  # further ahead is harder
+    for r in rows:
+        assert r["ee_rmse_ci"][0] <= r["ee_rmse_mm"] <= r["ee_rmse_ci"][1] and r["track"] == "forecast"
+    assert by[("linear", 10)]["seeds"] == 2 and by[("linear", 25)]["seeds"] == 1
+    assert by[("linear", 10)]["stopped"] in ("patience", "max_steps") and by[("zero-velocity", 10)]["stopped"] is None
+    paired = result.data["summary"]["paired"]  # of the five pairs only linear − constant-velocity is in this run, at each horizon
+    assert [(p["a"], p["b"], p["horizon"]) for p in paired] == [("linear", "constant-velocity", 10), ("linear", "constant-velocity", 25)]
+    p10 = paired[0]
+    assert p10["diff_mm"] == pytest.approx(np.mean(by[("linear", 10)]["per_seed_rmse_mm"]) - by[("constant-velocity", 10)]["ee_rmse_mm"])
+    assert p10["ci"][0] <= p10["diff_mm"] <= p10["ci"][1]
+    scarce = {r["episodes"]: r for r in result.data["summary"]["data_scarce"]}
+    assert set(scarce) == {4, 100} and scarce[100]["ee_rmse_mm"] == by[("linear", 10)]["per_seed_rmse_mm"][0]  # all of it: the H = 10 cell
     for plot in result.plots:
         assert (tmp_path / plot).stat().st_size > 1000
-    again = ablation.run(settings, out=tmp_path, quick=True)  # cached runs: identical numbers
-    assert again.data["models"]["linear"]["rmse"] == models["linear"]["rmse"]
+    summary.update(tmp_path / "summary.json", result)
+    written = json.loads((tmp_path / "summary.json").read_text())
+    assert set(written) >= {"ablation", "paired", "data_scarce"} and written["ablation"] == json.loads(json.dumps(rows))
+    again = ablation.run(settings, out=tmp_path, quick=True)  # cached cells and evaluations: identical numbers
+    assert again.data["summary"] == result.data["summary"]
+
+
+def test_one_published_cell_reproduces_in_a_fresh_work_folder(tmp_path, monkeypatch):
+    from hybridmech.bench import ablation
+
+    settings = _tiny_ablation(horizons=(10,), seeds_per_horizon=(1,), scarce_episodes=())
+    first = {r["model"]: r for r in ablation.run(settings, out=tmp_path, quick=True).data["summary"]["ablation"]}
+    monkeypatch.setenv("HYBRIDMECH_BENCH_WORK", str(tmp_path / "elsewhere"))
+    (cell,) = first["linear"]["cells"]
+    again = ablation.run(settings, out=tmp_path, quick=True, only=cell).data["summary"]["ablation"]
+    assert [r["model"] for r in again] == ["linear"] and again[0]["ee_rmse_mm"] == first["linear"]["ee_rmse_mm"]  # deterministic training
+    with pytest.raises(UserError, match="no cell 'nope'"):
+        ablation.run(settings, out=tmp_path, quick=True, only="nope")
+
+
+def test_an_interrupted_cell_resumes_from_its_last_checkpoint():
+    from hybridmech.bench import cells
+
+    data = dataset("nominal", episodes=TINY_DATA["episodes"], duration_s=TINY_DATA["duration_s"], seed=TINY_DATA["seed"])
+    budget = Budget(**(TINY_BUDGET | {"max_epochs": 3, "patience": 3}))
+    cell = cells.Cell("linear", 10, 7, 1e-3)
+    done = cells.train_cell((cell, budget, data))
+    run = Path(done["run"])
+    (run / "summary.json").unlink()  # killed after its last epoch's checkpoint, before the summary
+    again = cells.train_cell((cell, budget, data))
+    assert again["resumed"] and not again["cached"] and again["best_val_ee_rmse_mm"] == done["best_val_ee_rmse_mm"]
+    assert cells.train_cell((cell, budget, data))["cached"]
 
 
 def test_all_runs_every_suite_and_every_suite_has_both_forms():
@@ -97,9 +135,10 @@ def test_all_runs_every_suite_and_every_suite_has_both_forms():
     assert list(_suites()) == ["gen", "loader", "train", "ablation", "disturbance", "physics", "latency"] == list(SETTINGS)
     for name in _suites():
         assert isinstance(load(name, quick=True), SETTINGS[name]) and isinstance(load(name, quick=False), SETTINGS[name])
-    ablation = load("ablation", quick=True)
-    assert len(ablation.seeds) >= 3 and len(load("ablation", quick=False).seeds) == 5
-    assert ablation.budget == Budget(epochs=2) and ablation.data == Data(episodes=100, duration_s=3.0, seed=11, dof=6)
+    full = load("ablation", quick=False)
+    assert dict(zip(full.horizons, full.seeds_per_horizon, strict=True)) == {10: 3, 25: 3, 50: 5}  # issue #19's matrix
+    assert full.commanded_horizons == (50,) and len(full.scarce_episodes) >= 3 and len(full.budget.lrs) >= 3
+    assert len(full.models) == 9 and load("ablation", quick=True).horizons == full.horizons
 
 
 def _misspelt(tmp_path: Path, suite: str, old: str, new: str) -> Path:
@@ -116,8 +155,8 @@ def test_a_misspelt_key_in_a_settings_file_is_refused_in_one_line(tmp_path):
     with pytest.raises(UserError, match=r"\[full\]: unknown key 'repeatz'; known keys are dofs, episodes, duration_s"):
         load(str(path), quick=False)
     assert load(str(path), quick=True) == load("gen", quick=True)  # [quick] is untouched
-    nested = _misspelt(tmp_path, "ablation", "warmup_steps = 10", "warmup_stepz = 10")
-    with pytest.raises(UserError, match=r"\[quick\] \[budget\]: unknown key 'warmup_stepz'; known keys are recipe, epochs"):
+    nested = _misspelt(tmp_path, "ablation", "warmup_steps = 20", "warmup_stepz = 20")
+    with pytest.raises(UserError, match=r"\[quick\] \[budget\]: unknown key 'warmup_stepz'; known keys are recipe, batch_size"):
         load(str(nested), quick=True)
     wrong_type = _misspelt(tmp_path, "loader", "\nsteps = 20", '\nsteps = "20"')
     with pytest.raises(UserError, match="steps must be a int"):

@@ -3,6 +3,10 @@ writes arrays bit-identical to what commit d70fb07 wrote, with the compiled loop
 numpy one. A SHA-256 per group (every /data channel, /episodes, /splits) is stored beside this
 file, in reference_digests.json.
 
+The reference channels that format minor 1 added (``q_ref``, ``qd_ref``, ``qdd_ref``) are left
+out of the ``data`` digest, which stays d70fb07's, and have a digest of their own (``reference``),
+first stored when they were added.
+
 A deliberate change of the data (a new channel, another draw order) changes these digests: say
 so in the commit and store the new ones, computed by ``digest()`` below."""
 
@@ -15,6 +19,7 @@ import h5py
 import numpy as np
 import pytest
 
+from hybridmech.sim.channels import REFERENCE_CHANNELS
 from tests.helpers.cli import run_cli
 
 REFERENCE = json.loads(Path(__file__).with_name("reference_digests.json").read_text())
@@ -23,16 +28,18 @@ GROUPS = ("data", "episodes", "splits")
 
 def digest(path: Path) -> dict[str, str]:
     """SHA-256 of each group: for every array in name order, its name, dtype and shape, then its
-    bytes in C order."""
+    bytes in C order; ``data`` without the reference channels, which ``reference`` digests."""
     out = {}
     with h5py.File(path, "r") as f:
-        for group in GROUPS:
+        parts = {group: (group, sorted(set(f[group]) - set(REFERENCE_CHANNELS))) for group in GROUPS}
+        parts["reference"] = ("data", list(REFERENCE_CHANNELS))
+        for key, (group, names) in parts.items():
             h = hashlib.sha256()
-            for name in sorted(f[group]):
+            for name in names:
                 a = np.asarray(f[group][name][()])
                 h.update(f"{name} {a.dtype.str} {a.shape}".encode())
                 h.update(np.ascontiguousarray(a).tobytes())
-            out[group] = h.hexdigest()
+            out[key] = h.hexdigest()
     return out
 
 

@@ -1,7 +1,11 @@
 """The simulation of a chunk, real MuJoCo: the measured signals follow the fieldbus model, frames
-drop and are flagged, a plain mj_step replay gives the logged states bit for bit, the loops run
+drop and are flagged, the logged reference is the motion family's and the one each cycle's
+controller used, a plain mj_step replay gives the logged states bit for bit, the loops run
 without MuJoCo's profiler, and streamed blocks join into whole episodes. (The two loops against
 each other, bit for bit: test_fieldbus.py.)"""
+
+import dataclasses
+import json
 
 import h5py
 import mujoco
@@ -12,7 +16,11 @@ from hybridmech.data import open_dataset
 from hybridmech.gen import generate
 from hybridmech.gen.plan import configurations
 from hybridmech.sim.chunk import simulate_chunk
-from hybridmech.sim.episodes import tasks_for
+from hybridmech.sim.control import pd_gains
+from hybridmech.sim.episodes import episode_rng, tasks_for
+from hybridmech.sim.motion import reference
+from hybridmech.sim.native import fieldbus
+from hybridmech.sim.scenario import from_json
 from tests.helpers.gen import small
 
 
@@ -46,6 +54,68 @@ def test_measured_signals_follow_the_fieldbus_model(dof6):
             W = fb.velocity_window_cycles
             k = len(ep["time"]) // 2
             np.testing.assert_allclose(ep["qd"][k], (ep["q"][k] - ep["q"][k - W]) / (ep["time"][k] - ep["time"][k - W]), rtol=1e-12)
+
+
+def test_the_logged_reference_is_the_motion_familys_at_the_logged_cycle_times(dof6):
+    """q_ref, qd_ref, qdd_ref (A) of a generated file: the family's reference (``motion.reference``,
+    drawn from the episode's own stream after the jitter, as ``DRAW_ORDER`` says) at the logged
+    sample times, over the actuated joints; qd_ref and qdd_ref its derivatives."""
+    with open_dataset(dof6) as ds:
+        assert ds.has_reference and ds.format_minor == 1
+        sc = from_json(ds.attrs["scenario"])
+        act = [ds.joint_names.index(name) for name in json.loads(ds.attrs["actuator_joints"])]
+        units = {c["name"]: c["unit"] for c in ds.schema if c["name"] in ("q_ref", "qd_ref", "qdd_ref")}
+        assert units == {"q_ref": "rad|m", "qd_ref": "rad/s|m/s", "qdd_ref": "rad/s²|m/s²"}
+        families = set()
+        for row in range(len(ds.episodes.index)):
+            ep = ds.episode(row, ["time", "q_ref", "qd_ref", "qdd_ref"])
+            assert all(ep[name].shape == (ds.frames_per_episode, len(act)) for name in ("q_ref", "qd_ref", "qdd_ref"))
+            config, family = int(ds.episodes.config[row]), ds.episodes.family[row]
+            families.add(family)
+            model = ds.config_model(config, source="mjb")
+            home = ds.file["configs"][str(config)]["home"][:]
+            lo, hi = model.jnt_range[act].T
+            limited = model.jnt_limited[act].astype(bool)
+            rng = episode_rng(sc, int(ds.episodes.index[row]))
+            if sc.fieldbus.jitter_std_s > 0:
+                rng.normal(0.0, sc.fieldbus.jitter_std_s, ds.frames_per_episode)  # the jitter's draws come first
+            expected = reference(family, ep["time"], home[act], np.where(limited, lo, -np.inf), np.where(limited, hi, np.inf), sc.motion, rng)
+            for name, want in zip(("q_ref", "qd_ref", "qdd_ref"), expected, strict=True):
+                # the logged times are MuJoCo's sum of the jittered steps, the reference's their cumsum: equal to rounding
+                np.testing.assert_allclose(ep[name], want, rtol=0, atol=1e-11, err_msg=f"{row} {name}")
+            # the derivatives: central differences over the (jittered) logged times
+            t = ep["time"]
+            for x, dx in (("q_ref", "qd_ref"), ("qd_ref", "qdd_ref")):
+                fd = (ep[x][2:] - ep[x][:-2]) / (t[2:] - t[:-2])[:, None]
+                scale = np.abs(ep[dx]).max()
+                assert scale > 0, (row, dx)
+                assert np.abs(fd - ep[dx][1:-1]).max() < 2e-3 * scale, (row, dx)
+        assert len(families) > 1  # the file runs more than one family (episode i: family i // configurations)
+
+
+def test_each_cycle_logs_the_reference_its_controller_used():
+    """ctrl_cmd[k] is the PD command of q_ref[k] and qd_ref[k] against that cycle's measurement,
+    whatever the latency and the drops do to what the drive applies: with no feed-forward,
+    recomputing it from the logged channels gives the logged command (a reference one cycle off
+    misses it by tens of N·m)."""
+    sc = small(episodes=3, duration_s=1.2, chunk_episodes=3)
+    sc = sc.replace(
+        fieldbus=dataclasses.replace(sc.fieldbus, latency_cycles=3, drop_probability=0.2),
+        controller=dataclasses.replace(sc.controller, feedforward="none"),
+    )
+    configs = configurations(6, None, sc)
+    tasks = tasks_for(sc)
+    for compiled in (False, True) if fieldbus.library() else (False,):
+        for task, result in zip(tasks, simulate_chunk(configs, tasks, sc, compiled=compiled), strict=True):
+            assert result["status"] == "ok"
+            ch, mech = result["channels"], configs[task.config]
+            act = mech.actuated_dofs
+            kp, kd = pd_gains(mech, sc.controller)
+            tau = 0.0 + kp * (ch["q_ref"] - ch["q"][:, act]) + kd * (ch["qd_ref"] - ch["qd"][:, act])  # 0: no feed-forward
+            limit = mech.torque_limit
+            cmd = np.minimum(np.maximum(tau, -limit), limit) * (1.0 / mech.gear)
+            assert np.array_equal(ch["ctrl_cmd"], cmd), compiled  # bit for bit: the loop's operations, in its order
+            assert ch["dropped"].any() and not np.array_equal(ch["ctrl_applied"], ch["ctrl_cmd"])
 
 
 def test_some_frames_are_dropped_and_flagged(tmp_path):

@@ -108,8 +108,8 @@ def test_render_run_overlay_cli(small_data, tmp_path):
 
 @pytest.mark.skipif(not learn_ready(), reason="hybridmech.load_predictor (the training package) is not there yet: no run for --run to load")
 def test_render_run_overlay_of_a_commanded_track_run(small_data, tmp_path):
-    """A run trained on the commanded track also needs the future commands: render gives it the
-    logged ones, averaged over each input interval as in training, and draws its forecast."""
+    """A run trained on the commanded track also needs the future reference angles: render gives
+    it the logged q_ref of the predicted frames, as in training, and draws its forecast."""
     run = tmp_path / "run"
     trained = run_cli("train", small_data, "--model", "linear", "--track", "commanded", "--epochs", "1", "--out", run)
     assert trained.returncode == 0, trained.stderr

@@ -251,6 +251,10 @@ static int run_episode(const Chunk* c, int i, int k0, int k1, int b0) {
       cmd[a] = tau * inv_gear[a];
     }
     copy(c->cmd + f * na, cmd, na);
+    // the reference this cycle's command was computed from, as the controller read it
+    copy(c->ref_log + f * na, ref, na);
+    copy(c->dref_log + f * na, dref, na);
+    copy(c->ddref_log + f * na, ddref, na);
 
     // the bus: the command of cycle k - L arrives, unless this frame is dropped
     if (!c->drop[(size_t)i * c->cycles + k]) {

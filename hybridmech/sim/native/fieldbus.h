@@ -69,6 +69,7 @@
   F(double*, time) F(double*, q) F(double*, qd) F(double*, cmd) F(double*, applied_log)             \
   F(double*, qacc) F(double*, bias) F(double*, passive) F(double*, constraint)                      \
   F(double*, actuation) F(double*, M) F(double*, site_xpos) F(double*, xanchor) F(double*, ee_xmat) \
+  F(double*, ref_log) F(double*, dref_log) F(double*, ddref_log) /* (n, B, na) reference read */    \
   /* the latest sample of the fields the feed-forward reads, (n, ...) */                            \
   F(double*, s_site_xpos) F(double*, s_xpos) F(double*, s_xmat) F(double*, s_xaxis)                 \
   F(double*, s_xanchor) F(double*, s_bias) F(double*, s_passive) F(double*, s_M)

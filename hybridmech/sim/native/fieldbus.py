@@ -72,7 +72,7 @@ class Chunk(ctypes.Structure):
             for name in (
                 "passive_dofs", "end_site", "end_body", "end_anchor", "end_sign", "is_hinge", "m_index", "ddref", "ff_bias", "reduced",
                 "time", "q", "qd", "cmd", "applied_log", "qacc", "bias", "passive", "constraint", "actuation",
-                "M", "site_xpos", "xanchor", "ee_xmat",
+                "M", "site_xpos", "xanchor", "ee_xmat", "ref_log", "dref_log", "ddref_log",
                 "s_site_xpos", "s_xpos", "s_xmat", "s_xaxis", "s_xanchor", "s_bias", "s_passive", "s_M",
             )
         ),
@@ -334,6 +334,7 @@ _LOG_SLOTS = {
     "time": "time", "q_exact": "q", "qd_exact": "qd", "ctrl_cmd": "cmd", "ctrl_applied": "applied_log", "qacc": "qacc",
     "qfrc_bias": "bias", "qfrc_passive": "passive", "qfrc_constraint": "constraint", "qfrc_actuator": "actuation",
     "M": "M", "site_xpos": "site_xpos", "xanchor": "xanchor", "ee_xmat": "ee_xmat",
+    "q_ref": "ref_log", "qd_ref": "dref_log", "qdd_ref": "ddref_log",
 }  # fmt: skip
 
 
