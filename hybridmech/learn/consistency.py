@@ -40,9 +40,9 @@ the model (``Dynamics``) and the known actuation: it can be evaluated where no l
    ``scale`` metres. ``PhysicsPrior`` sets the scale to the gap that an angle error of the output
    scale would open, ``lever × scale`` (``ForwardKinematics.loop_lever``: the RMS distance of the
    closure sites from the joint anchors), so both terms count errors in the MSE's units at every
-   horizon. Counted in fixed millimetres, the term held at H = 10 (the constant-velocity
-   end-effector error is ~1 mm there) but outweighed the MSE ~10-fold at H = 50, where errors are
-   ten times larger, and the trained model's end-effector error doubled (19.3 against 8.9 mm).
+   horizon (ℓ·s = 1.2 mm at H = 10 and 24 mm at H = 50 on the default dataset). Counted in fixed
+   millimetres, the term held at H = 10 but outweighed the MSE ~10-fold at H = 50, where errors
+   are ten times larger, and the trained model's end-effector error doubled (19.3 against 8.9 mm).
 
 Measured (float64, the test datasets of ``tests/learn/conftest.py``: 10 episodes × 3 s, default
 scenario; configuration 0, windows of 25 frames at 100 Hz anchored at the exact q(t), q_exact

@@ -39,7 +39,7 @@ class TrainConfig:
     lambda_phy: float = 0.5  # λ2 of eq. 15 (models with the physics loss only)
     seed: int = 0
     physics_rows: int = 0  # score the physics loss on the batch's first N rows only (a random subset: batches are shuffled); 0 = all
-    lambda_loop: float = 100.0  # weight of the loop-closure term of the physics loss (prior.py): equal to the fixed-mm weighting at H = 10
+    lambda_loop: float = 1.0  # weight of the loop-closure term of the physics loss (prior.py), in the MSE's units
     device: str = "auto"  # auto | cpu | cuda
     precision: str = "fp32"  # fp32 | bf16 (bf16 autocast on CUDA only)
     compile: bool = False  # torch.compile the model's forward

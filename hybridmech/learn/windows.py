@@ -437,14 +437,14 @@ class WindowStream(torch.utils.data.IterableDataset):
         for b, parts in enumerate(self.plan()):
             if b < self.skip_batches or b % workers != worker:
                 continue
+            needed = {g for g, _ in parts}
+            for g in [g for g in cache if g not in needed]:  # memory: the groups of this batch only (a batch may span several small ones)
+                del cache[g]
             pieces = []
             for g, local in parts:
                 if g not in cache:
-                    if len(cache) >= 2:  # a batch touches at most two consecutive groups
-                        cache.pop(min(cache))
                     cache[g] = self._load_group(groups[g])
-                episodes, file_of, index, members = cache[g]
-                pieces.append((g, local, index))
+                pieces.append((g, local, cache[g][2]))
             yield self._collate(pieces, cache)
 
     def _collate(self, pieces, cache):

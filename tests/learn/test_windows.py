@@ -84,6 +84,20 @@ def test_batches_do_not_depend_on_workers_and_resume_mid_epoch(data6):
     assert not torch.equal(next(iter(other_epoch))["meta"], inline[0])  # epochs are shuffled differently
 
 
+def test_a_batch_may_span_many_small_episode_groups(data6):
+    """A batch larger than several groups' windows (a sparse stride, one episode per group) holds
+    every window once, the same as small batches do."""
+    layout = build_layout([data6], SPEC)
+
+    def metas(batch_size):
+        s = WindowStream(layout, SPEC, "train", batch_size=batch_size, shuffle=False, group_episodes=1, window_stride=25)
+        return torch.cat([b["meta"] for b in s])
+
+    small, large = metas(3), metas(64)
+    assert len({tuple(m) for m in large.tolist()}) == len(large) == len(small)
+    assert torch.equal(small, large)
+
+
 def test_held_out_configurations(data6):
     spec = WindowSpec(t_in=20, horizon=10, holdout_configs=[2])
     layout = build_layout([data6], spec)
