@@ -40,10 +40,10 @@ def _train_episodes(data: Path) -> int:
 
 def plan(settings: AblationSettings, lrs: dict, n_train: int) -> dict[str, list[tuple]]:
     """Every cell of the suite by section: (horizon, track, model, seed, cell) rows."""
-    learned = [m for m in settings.models if m not in TRIVIAL]
+    learned = [m for m in settings.models if m not in TRIVIAL and m not in settings.slow_models]
     rows = {"forecast": [], "commanded": [], "scarce": []}
     for H, n_seeds in zip(settings.horizons, settings.seeds_per_horizon, strict=True):
-        for m in settings.models:
+        for m in [m for m in settings.models if m not in settings.slow_models or H in settings.slow_horizons]:
             for s in range(n_seeds):
                 rows["forecast"].append((H, "forecast", m, s, cellmod.cell(m, H, s, lrs)))
     for H in settings.commanded_horizons:
@@ -65,16 +65,18 @@ def run(settings: AblationSettings, *, out: Path, quick: bool, only: str | None 
     t = settings.test
     test = dataset("test", dof=settings.data.dof, episodes=t.episodes, duration_s=t.duration_s, seed=t.seed)
     skip = round(t.skip_s * _rate(budget))
-    lrs = cellmod.chosen_lrs(list(settings.models), budget, data, workers)
+    if only is None:
+        lrs = cellmod.chosen_lrs(list(settings.models), budget, data, workers)
+    else:  # one published cell, reproduced from its name (summary.json's `cells`): its learning rate is in it, no sweep
+        lrs = {m: {"lr": cellmod.Cell.parse(only).lr, "val_ee_rmse_mm": {}} for m in settings.models}
     sections = plan(settings, lrs, _train_episodes(data))
     every = [row for rows in sections.values() for row in rows]
-    if only is not None:  # one published cell, reproduced (its name as summary.json records it)
+    if only is not None:
         every = [row for row in every if row[4].name == only]
         if not every:
             from hybridmech.core.errors import UserError
 
-            names = sorted({row[4].name for rows in sections.values() for row in rows})
-            raise UserError(f"no cell {only!r} in these settings; cells are named like {names[0]!r} (see summary.json's `cell`)")
+            raise UserError(f"no cell {only!r} in these settings: give a name from summary.json's `cells`, e.g. full-h50-forecast-s0-lr0.001")
         sections = {k: [r for r in v if r in every] for k, v in sections.items()}
     trained = cellmod.train_cells([row[4] for row in every], budget, data, workers)
     evals = cellmod.evaluate_cells([Path(trained[row[4]]["run"]) for row in every], test, skip, workers)

@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import re
 import shutil
 import time
 from dataclasses import dataclass
@@ -60,6 +61,17 @@ class Cell:
     lr: float
     track: str = "forecast"
     train_episodes: int = 0  # the first N training episodes only (0: all)
+
+    @classmethod
+    def parse(cls, name: str) -> Cell:
+        """The cell a ``name`` names (the inverse of ``name``)."""
+        match = re.fullmatch(r"(?P<model>.+)-h(?P<h>\d+)-(?P<track>forecast|commanded)-s(?P<seed>\d+)-lr(?P<lr>[0-9.e+-]+?)(?:-e(?P<e>\d+))?", name)
+        if match is None:
+            from hybridmech.core.errors import UserError
+
+            raise UserError(f"{name!r} is no cell name; they read MODEL-hH-TRACK-sSEED-lrLR[-eEPISODES], e.g. full-h50-forecast-s0-lr0.001")
+        g = match.groupdict()
+        return cls(g["model"], int(g["h"]), int(g["seed"]), float(g["lr"]), g["track"], int(g["e"] or 0))
 
     @property
     def name(self) -> str:

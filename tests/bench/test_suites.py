@@ -98,6 +98,13 @@ def test_tiny_ablation_end_to_end(tmp_path):
     summary.update(tmp_path / "summary.json", result)
     written = json.loads((tmp_path / "summary.json").read_text())
     assert set(written) >= {"ablation", "paired", "data_scarce"} and written["ablation"] == json.loads(json.dumps(rows))
+    readme = tmp_path / "README.md"
+    readme.write_text(f"intro\n{summary.BEGIN}\nstale\n{summary.END}\nrest\n")
+    summary.rewrite_readme(tmp_path / "summary.json", readme)
+    text = readme.read_text()
+    assert "stale" not in text and text.startswith("intro\n") and text.endswith("rest\n")
+    assert "| model | H = 10 forecast | H = 25 forecast | seeds | lr |" in text
+    assert f"| linear | {by[('linear', 10)]['ee_rmse_mm']:.3f} [" in text and "| 2/1 | 0.001 |" in text
     again = ablation.run(settings, out=tmp_path, quick=True)  # cached cells and evaluations: identical numbers
     assert again.data["summary"] == result.data["summary"]
 
@@ -111,8 +118,10 @@ def test_one_published_cell_reproduces_in_a_fresh_work_folder(tmp_path, monkeypa
     (cell,) = first["linear"]["cells"]
     again = ablation.run(settings, out=tmp_path, quick=True, only=cell).data["summary"]["ablation"]
     assert [r["model"] for r in again] == ["linear"] and again[0]["ee_rmse_mm"] == first["linear"]["ee_rmse_mm"]  # deterministic training
-    with pytest.raises(UserError, match="no cell 'nope'"):
+    with pytest.raises(UserError, match="'nope' is no cell name"):
         ablation.run(settings, out=tmp_path, quick=True, only="nope")
+    with pytest.raises(UserError, match="no cell 'linear-h50-forecast-s0-lr0.001' in these settings"):
+        ablation.run(settings, out=tmp_path, quick=True, only="linear-h50-forecast-s0-lr0.001")
 
 
 def test_an_interrupted_cell_resumes_from_its_last_checkpoint():
