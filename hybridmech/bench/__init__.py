@@ -45,8 +45,12 @@ def run(suite: str, *, quick: bool, out: Path, cell: str | None = None) -> list[
     else:
         raise UserError(f"unknown benchmark suite {suite!r}; choose one of: {', '.join([*suites, 'all'])}, or give a settings file")
     chosen = [(name, settings.load(str(path), quick)) for name, path in files]  # every file checked before anything runs
-    if cell is not None and [name for name, _ in chosen] != ["ablation"]:
-        raise UserError("`--cell` reproduces one cell of the ablation suite: give `bench ablation --cell NAME`")
+    if cell is not None:
+        if [name for name, _ in chosen] != ["ablation"]:
+            raise UserError("`--cell` reproduces one cell of the ablation suite: give `bench ablation --cell NAME`")
+        from hybridmech.bench.cells import Cell
+
+        Cell.parse(cell)  # a malformed name fails before any data is made
     out.mkdir(parents=True, exist_ok=True)
     results = []
     for name, suite_settings in chosen:

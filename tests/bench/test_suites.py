@@ -185,6 +185,17 @@ def test_the_cli_refuses_a_misspelt_settings_file_in_one_line_before_running(tmp
     assert not out.exists()  # refused before anything ran
 
 
+def test_the_cli_refuses_a_cell_outside_the_ablation_or_a_malformed_one_in_one_line(tmp_path):
+    for args, message in (
+        (["gen", "--cell", "full-h10-forecast-s0-lr0.001"], "reproduces one cell of the ablation suite"),
+        (["ablation", "--cell", "full-h10"], "'full-h10' is no cell name"),
+    ):
+        done = subprocess.run([sys.executable, "-m", "hybridmech", "bench", *args, "--out", str(tmp_path)], capture_output=True, text=True)
+        lines = done.stderr.strip().splitlines()
+        assert done.returncode != 0 and len(lines) == 1 and message in lines[0] and "Traceback" not in done.stderr
+    assert not list(tmp_path.iterdir())  # nothing written
+
+
 def test_an_unknown_suite_is_refused_with_the_choices():
     from hybridmech.bench import run
 
