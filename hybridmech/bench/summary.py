@@ -33,6 +33,7 @@ def update(path: Path, result: Result) -> None:
         current = {}
     current.update(sections)
     current["machine"] = machine()
+    current["reproduce"] = "hybridmech bench ablation --cell NAME --out DIR retrains and re-evaluates one cell (NAME from an ablation row's `cells`)"
     current.setdefault("sources", {})[result.suite] = f"{result.suite}.json"
     tmp = path.with_suffix(".json.tmp")
     tmp.write_text(json.dumps(current, indent=1, allow_nan=False, default=float))
