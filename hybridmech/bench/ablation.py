@@ -149,8 +149,9 @@ def run(settings: AblationSettings, *, out: Path, quick: bool, only: str | None 
     )
     resolved = [p for p in paired_summary if p["resolved"]]
     summary = (
-        f"Ablation at H = {', '.join(map(str, settings.horizons))} (forecast) and {', '.join(map(str, settings.commanded_horizons))} (commanded), "
-        f"{len(every)} cells, every learned model early-stopped on validation. "
+        f"Ablation at H = {', '.join(map(str, settings.horizons))} (forecast)"
+        + (f" and {', '.join(map(str, settings.commanded_horizons))} (commanded)" if settings.commanded_horizons else "")
+        + f", {len(every)} cells, every learned model early-stopped on validation. "
         + "; ".join(
             f"H = {H} {track}: {' < '.join(sorted(group, key=lambda m: view.stats(group[m])['rmse']))}"
             for (H, track), group in _groups(sections["forecast"] + sections["commanded"]).items()
