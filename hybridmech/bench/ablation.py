@@ -129,24 +129,7 @@ def run(settings: AblationSettings, *, out: Path, quick: bool, only: str | None 
                 }
             )
 
-    windows = int(next(iter(evals.values()))["windows"])
-    caption = (
-        "Ablation (Fig. 3). e = ‖p̂ − p‖ per frame, the Euclidean end-effector error (mm; p̂ from forward kinematics of the predicted angles of every joint, p the logged position); "
-        f"RMSE = sqrt(mean e²), MAE = mean e over every test window whose input starts after the first {t.skip_s:g} s (the ramp from rest; {windows:,} windows of "
-        f"{t.episodes} test episodes × {t.duration_s:g} s) and every horizon step 1..H at {_rate(budget):g} Hz. Mean ± std over seeds; 95 % CI: percentile bootstrap over "
-        f"the test episodes ({settings.bootstrap} resamples) of the seed-mean. Training rule, the same for every learned model: recipe {budget.recipe}, batch {budget.batch_size}, "
-        f"an epoch = every {budget.window_stride}th training window, early stopping after {budget.patience} epochs without a better validation EE RMSE (caps {budget.max_epochs} epochs, "
-        f"{budget.max_minutes:g} min), the learning rate chosen from {list(budget.lrs)} on validation (seed 0, H = {budget.sweep_horizon}). orient = end-effector orientation RMSE over every window. "
-        "The commanded track also sees the future reference angles q_ref of the horizon. Paper: seed-paper Fig. 3 (their data and test set; not comparable in absolute terms)."
-    )
-    paired_caption = (
-        "Paired differences: RMSE of a − RMSE of b (mm) with a 95 % bootstrap CI over seeds × test episodes, resampled together for a and b "
-        "(seed i of a with seed i of b; a parameter-free model pairs with every seed). Resolved: the CI excludes 0."
-    )
-    scarce_caption = (
-        f"Data-scarce (H = {settings.scarce_horizon}, forecast): trained on the first N training episodes only, the same validation and test sets and training rule; "
-        "RMSE as above, mean ± std over seeds, 95 % CI over test episodes."
-    )
+    caption, paired_caption, scarce_caption = _captions(settings, int(next(iter(evals.values()))["windows"]))
     resolved = [p for p in paired_summary if p["resolved"]]
     summary = (
         f"Ablation at H = {', '.join(map(str, settings.horizons))} (forecast)"
@@ -177,6 +160,29 @@ def run(settings: AblationSettings, *, out: Path, quick: bool, only: str | None 
     }
     tables = {caption: table, paired_caption: paired_rows, scarce_caption: scarce_rows}
     return Result("ablation", summary, tables, data_out, plots)
+
+
+def _captions(settings: AblationSettings, windows: int) -> tuple[str, str, str]:
+    """The captions of the main, paired and data-scarce tables: every definition and rule."""
+    budget, t = settings.budget, settings.test
+    caption = (
+        "Ablation (Fig. 3). e = ‖p̂ − p‖ per frame, the Euclidean end-effector error (mm; p̂ from forward kinematics of the predicted angles of every joint, p the logged position); "
+        f"RMSE = sqrt(mean e²), MAE = mean e over every test window whose input starts after the first {t.skip_s:g} s (the ramp from rest; {windows:,} windows of "
+        f"{t.episodes} test episodes × {t.duration_s:g} s) and every horizon step 1..H at {_rate(budget):g} Hz. Mean ± std over seeds; 95 % CI: percentile bootstrap over "
+        f"the test episodes ({settings.bootstrap} resamples) of the seed-mean. Training rule, the same for every learned model: recipe {budget.recipe}, batch {budget.batch_size}, "
+        f"an epoch = every {budget.window_stride}th training window, early stopping after {budget.patience} epochs without a better validation EE RMSE (caps {budget.max_epochs} epochs, "
+        f"{budget.max_minutes:g} min), the learning rate chosen from {list(budget.lrs)} on validation (seed 0, H = {budget.sweep_horizon}). orient = end-effector orientation RMSE over every window. "
+        "The commanded track also sees the future reference angles q_ref of the horizon. Paper: seed-paper Fig. 3 (their data and test set; not comparable in absolute terms)."
+    )
+    paired_caption = (
+        "Paired differences: RMSE of a − RMSE of b (mm) with a 95 % bootstrap CI over seeds × test episodes, resampled together for a and b "
+        "(seed i of a with seed i of b; a parameter-free model pairs with every seed). Resolved: the CI excludes 0."
+    )
+    scarce_caption = (
+        f"Data-scarce (H = {settings.scarce_horizon}, forecast): trained on the first N training episodes only, the same validation and test sets and training rule; "
+        "RMSE as above, mean ± std over seeds, 95 % CI over test episodes."
+    )
+    return caption, paired_caption, scarce_caption
 
 
 def _rate(budget) -> float:
