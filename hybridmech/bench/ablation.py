@@ -40,10 +40,10 @@ def _train_episodes(data: Path) -> int:
 
 def plan(settings: AblationSettings, lrs: dict, n_train: int) -> dict[str, list[tuple]]:
     """Every cell of the suite by section: (horizon, track, model, seed, cell) rows."""
-    learned = [m for m in settings.models if m not in TRIVIAL and m not in settings.slow_models]
+    learned = [m for m in settings.models if m not in TRIVIAL]
     rows = {"forecast": [], "commanded": [], "scarce": []}
     for H, n_seeds in zip(settings.horizons, settings.seeds_per_horizon, strict=True):
-        for m in [m for m in settings.models if m not in settings.slow_models or H in settings.slow_horizons]:
+        for m in settings.models:
             for s in range(n_seeds):
                 rows["forecast"].append((H, "forecast", m, s, cellmod.cell(m, H, s, lrs)))
     for H in settings.commanded_horizons:

@@ -106,7 +106,7 @@ def train_config(cell: Cell, budget: Budget):
 
 def cell_dir(cell: Cell, budget: Budget, data: Path) -> Path:
     config = train_config(cell, budget)
-    key = digest({"config": dataclasses.asdict(config), "data": data.name, "code": learn_code_hash()})
+    key = digest({"config": dataclasses.asdict(config), "data": data.name, "code": learn_code_hash(cell.model)})
     return work_dir() / "runs" / f"{cell.name}-{key}"
 
 

@@ -4,9 +4,9 @@ detail, the bootstrap over test episodes, the significance rule and plotting.
 Caching. Datasets and run folders live in a *work* folder (``$HYBRIDMECH_BENCH_WORK``, else
 ``runs/bench-work``), never in the results folder. A dataset is named by a hash of everything that
 makes it (dof, scenario); a trained run is a *cell* (``cells``), named by a hash of its resolved
-training configuration, its data and the source code of ``hybridmech/learn`` — so ``bench all``
-trains each cell once, the ``disturbance`` and ``physics`` suites reuse the ``ablation``'s, and
-any change of code or settings trains afresh.
+training configuration, its data and the source code of ``hybridmech/learn`` that its model
+depends on (``learn_code_hash``) — so ``bench all`` trains each cell once, the ``disturbance`` and
+``physics`` suites reuse the ``ablation``'s, and any change of code or settings trains afresh.
 """
 
 from __future__ import annotations
@@ -48,14 +48,44 @@ def digest(obj) -> str:
     return hashlib.sha256(json.dumps(obj, sort_keys=True, default=str).encode()).hexdigest()[:12]
 
 
-def learn_code_hash() -> str:
-    """Hash of the learning code: a cached run is reused only by the code that made it."""
-    root = Path(__file__).resolve().parents[1] / "learn"
+def learn_code_hash(model: str) -> str:
+    """Hash of the learning code ``model``'s cells depend on: a cached cell is reused only by the
+    code that made it. That is every file of ``hybridmech/learn`` but the modules of ``models/``
+    that ``model``'s own module does not import (directly or through another), so editing one
+    model family retrains that family's cells and no others."""
+    from hybridmech.learn.models import MODELS
+
+    return code_hash(Path(__file__).resolve().parents[1] / "learn", MODELS[model].__module__.rsplit(".", 1)[-1])
+
+
+def code_hash(root: Path, module: str) -> str:
+    """``learn_code_hash`` of the model defined in ``root/models/{module}.py``."""
+    needed = _model_modules(root / "models", module)
     h = hashlib.sha256()
     for path in sorted(root.rglob("*.py")):
-        h.update(path.relative_to(root).as_posix().encode())
+        relative = path.relative_to(root)
+        if relative.parts[0] == "models" and len(relative.parts) == 2 and relative.stem not in needed | {"__init__"}:
+            continue
+        h.update(relative.as_posix().encode())
         h.update(path.read_bytes())
     return h.hexdigest()[:12]
+
+
+def _model_modules(folder: Path, name: str) -> set[str]:
+    """``name`` and the modules of ``folder`` (a package of ``hybridmech.learn``) it imports, transitively."""
+    import ast
+
+    package = "hybridmech.learn." + folder.name + "."
+    seen, todo = set(), [name]
+    while todo:
+        stem = todo.pop()
+        if stem in seen or not (folder / f"{stem}.py").exists():
+            continue
+        seen.add(stem)
+        for node in ast.walk(ast.parse((folder / f"{stem}.py").read_text())):
+            if isinstance(node, ast.ImportFrom) and (node.module or "").startswith(package):
+                todo.append(node.module.removeprefix(package).split(".")[0])
+    return seen
 
 
 # ---------------------------------------------------------------------------------------------

@@ -98,8 +98,6 @@ class AblationSettings:
     scarce_horizon: int = 25
     scarce_seeds: int = 3
     scarce_models: tuple[str, ...] = ()  # default: every learned model
-    slow_models: tuple[str, ...] = ()  # models benchmarked at `slow_horizons` of the forecast track only (their steps cost ~10x)
-    slow_horizons: tuple[int, ...] = ()
     budget: Budget = field(default_factory=Budget)
     workers: int = 2
     bootstrap: int = 2000  # resamples of the test episodes

@@ -61,3 +61,28 @@ def test_paired_difference_cancels_what_both_models_share():
     assert diff["resolved"] and diff["ci"][1] < 0 and diff["diff_mm"] < 0
     one = paired_difference(better, seeds[:1], 500)  # a parameter-free model pairs with every seed
     assert one["ci"][1] < 0
+
+
+def test_a_cell_is_keyed_by_the_code_its_model_depends_on(tmp_path):
+    """Editing one model family retrains only its cells; editing shared learning code retrains all."""
+    import shutil
+    from pathlib import Path
+
+    import hybridmech.learn
+    from hybridmech.bench.common import code_hash
+
+    root = tmp_path / "learn"
+    shutil.copytree(Path(hybridmech.learn.__file__).parent, root, ignore=shutil.ignore_patterns("__pycache__"))
+    before = {m: code_hash(root, m) for m in ("baselines", "sequence", "spatiotemporal")}
+    assert len(set(before.values())) == 3
+    with (root / "models" / "sequence.py").open("a") as f:
+        f.write("\n# an edit of lstm and mamba\n")
+    after = {m: code_hash(root, m) for m in before}
+    assert after["sequence"] != before["sequence"]
+    assert after["spatiotemporal"] == before["spatiotemporal"] and after["baselines"] == before["baselines"]
+    for edited in (root / "models" / "baselines.py", root / "train.py"):  # imported by every family; shared by all
+        with edited.open("a") as f:
+            f.write("\n# an edit\n")
+        again = {m: code_hash(root, m) for m in before}
+        assert all(again[m] != after[m] for m in before), edited.name
+        after = again

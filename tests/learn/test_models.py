@@ -128,3 +128,41 @@ def test_paper_size(batches):
     config = load_recipe("paper", "full")
     model = build_model("full", **model_arguments(config, layout))
     assert 18e6 < count_parameters(model) < 22e6
+
+
+def _naive_scan(dt, A, du, Bm, Cm):
+    """The recurrence as written, one autograd op per step: the reference of ``selective_scan``."""
+    h, ys = torch.zeros(dt.shape[0], dt.shape[2], A.shape[1], dtype=dt.dtype), []
+    for t in range(dt.shape[1]):
+        h = torch.exp(dt[:, t, :, None] * A) * h + du[:, t, :, None] * Bm[:, t, None, :]
+        ys.append((h * Cm[:, t, None, :]).sum(-1))
+    return torch.stack(ys, 1)
+
+
+def test_mamba_scan_matches_the_plain_recurrence():
+    """The hand-written forward and backward of the selective scan agree with autograd of the
+    plain loop (float64, to rounding) and pass gradcheck; the shifted-sum convolution is the
+    block's causal Conv1d."""
+    from hybridmech.learn.models.sequence import SelectiveScan, causal_depthwise, selective_scan
+
+    gen = torch.Generator().manual_seed(0)
+    B, T, inner, N = 3, 7, 5, 4
+    args = [
+        torch.rand(B, T, inner, generator=gen, dtype=torch.float64) * 0.8,  # Δ > 0
+        -torch.rand(inner, N, generator=gen, dtype=torch.float64) * 3,  # A < 0
+        torch.randn(B, T, inner, generator=gen, dtype=torch.float64),
+        torch.randn(B, T, N, generator=gen, dtype=torch.float64),
+        torch.randn(B, T, N, generator=gen, dtype=torch.float64),
+    ]
+    args = [a.requires_grad_() for a in args]
+    weight = torch.randn(B, T, inner, generator=gen, dtype=torch.float64)
+    fast, naive = selective_scan(*args), _naive_scan(*args)
+    torch.testing.assert_close(fast, naive, rtol=1e-12, atol=1e-12)
+    for g_fast, g_naive in zip(torch.autograd.grad((fast * weight).sum(), args), torch.autograd.grad((naive * weight).sum(), args), strict=True):
+        torch.testing.assert_close(g_fast, g_naive, rtol=1e-10, atol=1e-12)
+    assert torch.autograd.gradcheck(selective_scan, args)
+
+    block = SelectiveScan(8, state=4).double()
+    u = torch.randn(2, 9, block.conv.in_channels, generator=gen, dtype=torch.float64)
+    reference = block.conv(u.transpose(1, 2))[..., : u.shape[1]].transpose(1, 2)
+    torch.testing.assert_close(causal_depthwise(u, block.conv.weight, block.conv.bias), reference, rtol=1e-12, atol=1e-12)

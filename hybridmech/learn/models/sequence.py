@@ -63,8 +63,8 @@ class LSTMForecaster(nn.Module):
 
 class SelectiveScan(nn.Module):
     """One Mamba block in plain PyTorch (Gu & Dao 2023): in_proj -> causal depthwise conv -> SiLU ->
-    input-dependent (Δ, B, C) -> discretized state-space scan -> gate -> out_proj. The scan runs
-    sequentially over time, which is fine on a CPU for T ≤ 100 (benchmark pitfall 12)."""
+    input-dependent (Δ, B, C) -> discretized state-space scan (``selective_scan``) -> gate ->
+    out_proj."""
 
     def __init__(self, d: int, state: int = 16, expand: int = 2, conv: int = 4):
         super().__init__()
@@ -84,22 +84,73 @@ class SelectiveScan(nn.Module):
             self.dt_proj.bias.copy_(dt + torch.log(-torch.expm1(-dt)))
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        B, T, _ = x.shape
         u, gate = self.in_proj(x).chunk(2, -1)  # (B, T, inner) each
-        u = F.silu(self.conv(u.transpose(1, 2))[..., :T].transpose(1, 2))  # causal: drop the right padding
+        u = F.silu(causal_depthwise(u, self.conv.weight, self.conv.bias))
         dt, Bm, Cm = self.x_proj(u).split([self.dt_rank, self.state, self.state], -1)
         dt = F.softplus(self.dt_proj(dt))  # (B, T, inner)
-        A = -torch.exp(self.A_log)  # (inner, N)
-        decay = torch.exp(dt.unsqueeze(-1) * A)  # (B, T, inner, N)
-        drive = (dt * u).unsqueeze(-1) * Bm.unsqueeze(2)  # (B, T, inner, N)
-        h = x.new_zeros(B, u.shape[-1], self.state)
-        ys = []
-        # unbind, not decay[:, t]: the backward of T slices would allocate T full-size gradients
-        for decay_t, drive_t, c_t in zip(decay.unbind(1), drive.unbind(1), Cm.unbind(1), strict=True):
-            h = decay_t * h + drive_t  # (B, inner, N)
-            ys.append(torch.bmm(h, c_t.unsqueeze(-1)).squeeze(-1))  # y_t = C_t · h_t
-        y = torch.stack(ys, 1) + u * self.D  # (B, T, inner)
+        y = selective_scan(dt, -torch.exp(self.A_log), dt * u, Bm, Cm) + u * self.D  # (B, T, inner)
         return self.out_proj(y * F.silu(gate))
+
+
+def causal_depthwise(u: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor) -> torch.Tensor:
+    """The block's causal depthwise ``Conv1d`` as k shifted multiply-adds over (B, T, C): the same
+    numbers, without the transposes and the slow CPU backward of a grouped convolution.
+    weight: (C, 1, k), bias: (C,)."""
+    k, T = weight.shape[-1], u.shape[1]
+    padded = F.pad(u, (0, 0, k - 1, 0))  # (B, k-1+T, C): k-1 zero frames before the first
+    out = bias + padded[:, k - 1 :] * weight[:, 0, k - 1]
+    for j in range(k - 1):
+        out = out + padded[:, j : j + T] * weight[:, 0, j]
+    return out
+
+
+def selective_scan(dt, A, du, Bm, Cm) -> torch.Tensor:
+    """y_t = C_t · h_t with h_t = exp(Δ_t A) ⊙ h_{t-1} + (Δ_t u_t) ⊗ B_t and h_{-1} = 0.
+
+    dt, du: (B, T, I); A: (I, N); Bm, Cm: (B, T, N) -> y: (B, T, I). ``_ScanFn`` runs the
+    recurrence step by step on (B, I, N) states that stay in cache, and its backward runs it in
+    reverse by hand: autograd of the plain loop keeps T strided views of (B, T, I, N) tensors and
+    costs ~3x more (``tests/learn/test_models.py`` checks both against each other)."""
+    return _ScanFn.apply(dt, A, du, Bm, Cm)
+
+
+class _ScanFn(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, dt, A, du, Bm, Cm):
+        dt, du = dt.transpose(0, 1).contiguous(), du.transpose(0, 1).contiguous()  # (T, B, I)
+        Bm, Cm = Bm.transpose(0, 1).contiguous(), Cm.transpose(0, 1).contiguous()  # (T, B, N)
+        T, batch, inner = dt.shape
+        states = dt.new_empty(T, batch, inner, A.shape[1])  # h_t, kept for the backward
+        y = dt.new_empty(T, batch, inner)
+        h = dt.new_zeros(batch, inner, A.shape[1])
+        for t in range(T):
+            h.mul_(torch.exp(dt[t].unsqueeze(-1) * A)).addcmul_(du[t].unsqueeze(-1), Bm[t].unsqueeze(1))
+            states[t].copy_(h)
+            torch.bmm(h, Cm[t].unsqueeze(-1), out=y[t].unsqueeze(-1))
+        ctx.save_for_backward(dt, A, du, Bm, Cm, states)
+        return y.transpose(0, 1)
+
+    @staticmethod
+    def backward(ctx, grad_y):
+        dt, A, du, Bm, Cm, states = ctx.saved_tensors
+        grad_y = grad_y.transpose(0, 1).contiguous()  # (T, B, I)
+        grad_dt, grad_du = torch.zeros_like(dt), torch.empty_like(du)
+        grad_B, grad_C = torch.empty_like(Bm), torch.empty_like(Cm)
+        grad_A = torch.zeros_like(A)
+        g = torch.zeros_like(states[0])  # ∂L/∂h_t, carried from t + 1 down to t
+        for t in range(dt.shape[0] - 1, -1, -1):
+            g.addcmul_(grad_y[t].unsqueeze(-1), Cm[t].unsqueeze(1))
+            torch.bmm(grad_y[t].unsqueeze(1), states[t], out=grad_C[t].unsqueeze(1))
+            torch.bmm(g, Bm[t].unsqueeze(-1), out=grad_du[t].unsqueeze(-1))
+            torch.bmm(du[t].unsqueeze(1), g, out=grad_B[t].unsqueeze(1))
+            if t == 0:  # h_{-1} = 0: Δ_0 A does not reach the loss
+                break
+            decay = torch.exp(dt[t].unsqueeze(-1) * A)
+            z = g * states[t - 1] * decay  # ∂L/∂(Δ_t A)
+            grad_dt[t] = (z * A).sum(-1)
+            grad_A += (z * dt[t].unsqueeze(-1)).sum(0)
+            g.mul_(decay)
+        return grad_dt.transpose(0, 1), grad_A, grad_du.transpose(0, 1), grad_B.transpose(0, 1), grad_C.transpose(0, 1)
 
 
 class MambaForecaster(nn.Module):
