@@ -7,9 +7,10 @@ slide joints into buffers and evaluates, batched over any leading axes and diffe
     (M(q) + h·D) q̈ = τ + f_passive(q, q̇) + J(q)ᵀλ − c(q, q̇)
 
 ``mass_matrix`` (= ``mj_fullM``), ``bias`` (= ``qfrc_bias``), ``passive`` (= ``qfrc_passive``),
-``loop_jacobian`` (= the equality rows of ``efc_J``) and ``null_basis`` (an orthonormal basis of
-the loop-consistent velocities, J N = 0). ``implicit_damping`` is the D of the integrator's
-(M + h·D) (implicit, implicitfast and Euler's implicit damping).
+``loop_residual`` (= the equality rows of ``efc_pos`` and ``efc_J``), ``loop_jacobian`` (its J)
+and ``null_basis`` (an orthonormal basis of the loop-consistent velocities, J N = 0).
+``implicit_damping`` is the D of the integrator's (M + h·D) (implicit, implicitfast and Euler's
+implicit damping).
 
 Everything is expressed in world coordinates about the world origin (MuJoCo uses the subtree
 centre of mass; the results are the same up to round-off). Spatial vectors are [angular; linear],
@@ -326,8 +327,15 @@ class Dynamics(nn.Module):
 
     def loop_jacobian(self, q: torch.Tensor) -> torch.Tensor:
         """J(q) (..., C, nv): 3 rows per active connect, 6 per weld (module docstring), in model order."""
+        return self.loop_residual(q)[1]
+
+    def loop_residual(self, q: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(r (..., C), J (..., C, nv)): the constraint violation of every active loop closure at
+        q, the rows of J in the same order: MuJoCo's ``efc_pos``. A connect's rows are p1 − p2 (m);
+        a weld's add s·e_v, the vector part of its orientation error quaternion (e_w ≥ 0, so their
+        sign may be MuJoCo's opposite, as J's). r is differentiable in q."""
         tree = self.tree(q)
-        rows = []
+        residual, rows = [], []
         for e, (kind, sites, obj1, obj2) in enumerate(self.equalities):
             frames = []
             for obj, anchor in ((obj1, self.eq_anchor1[e]), (obj2, self.eq_anchor2[e])):
@@ -341,16 +349,18 @@ class Dynamics(nn.Module):
             (body1, point1, frame1), (body2, point2, frame2) = frames
             jp1, jr1 = self._point_jacobians(tree, point1, body1)
             jp2, jr2 = self._point_jacobians(tree, point2, body2)
+            residual.append(point1 - point2)
             rows.append(jp1 - jp2)
             if kind == _WELD:
                 target = frame1 if sites else frame1 @ self.eq_relrot[e]
                 error = matrix_to_quat(frame2.transpose(-1, -2) @ target)  # e = q2⁻¹ q1 relpose, e_w ≥ 0
                 eye = torch.eye(3, dtype=q.dtype, device=q.device)
                 mix = error[..., :1, None] * eye - _skew(error[..., 1:])
+                residual.append(self.eq_torquescale[e] * error[..., 1:])
                 rows.append(0.5 * self.eq_torquescale[e] * (mix @ frame2.transpose(-1, -2) @ (jr1 - jr2)))
         if not rows:
-            return q.new_zeros(*q.shape[:-1], 0, self.nv)
-        return torch.cat(rows, -2)
+            return q.new_zeros(*q.shape[:-1], 0), q.new_zeros(*q.shape[:-1], 0, self.nv)
+        return torch.cat(residual, -1), torch.cat(rows, -2)
 
     def null_basis(self, q: torch.Tensor) -> torch.Tensor:
         """N(q) (..., nv, nv − rank): orthonormal, J(q) N = 0; computed without gradient."""

@@ -182,6 +182,14 @@ def test_dynamics_match_mujoco(case):
         np.testing.assert_allclose(basis[i].T.numpy() @ basis[i].numpy(), np.eye(model.nv - dyn.rank), atol=1e-12)
     if case == "four_bar":
         assert dyn.rank == 2 and np.abs(dyn.stiffness.numpy()).max() > 0  # planar loop: 2 of its 3 rows independent
+    opened = qs + 0.05 * np.random.default_rng(7).standard_normal(qs.shape)  # off the loop manifold
+    residual, jac_opened = dyn.loop_residual(torch.from_numpy(opened))
+    for i in range(0, STATES, 8):
+        data.qpos[:] = opened[i]
+        mujoco.mj_forward(model, data)
+        rows = data.efc_type == mujoco.mjtConstraint.mjCNSTR_EQUALITY
+        np.testing.assert_allclose(residual[i].numpy(), data.efc_pos[rows], atol=1e-12, rtol=1e-9)
+        np.testing.assert_allclose(jac_opened[i].numpy(), data.efc_J.reshape(data.nefc, model.nv)[rows], atol=1e-9, rtol=0)
 
 
 @pytest.mark.parametrize("case", ["dof8", "slider_crank", "jaco"])
@@ -208,7 +216,7 @@ def test_weld_rows_match_mujoco_up_to_sign():
     dyn = Dynamics.from_mjcf(WELDED_CHAIN)
     data = mujoco.MjData(model)
     qs = model.qpos0 + 0.2 * np.random.default_rng(3).standard_normal((16, model.nq))
-    jac = dyn.loop_jacobian(torch.from_numpy(qs))
+    residual, jac = dyn.loop_residual(torch.from_numpy(qs))  # the weld violated: random states
     basis = dyn.null_basis(torch.from_numpy(qs))
     assert dyn.rank == 6 and basis.shape[-1] == 1
     for i, q in enumerate(qs):
@@ -219,6 +227,8 @@ def test_weld_rows_match_mujoco_up_to_sign():
         assert ours.shape == ref.shape == (6, model.nv)
         misfit = np.minimum(np.abs(ours - ref).max(axis=1), np.abs(ours + ref).max(axis=1))
         assert misfit.max() < 1e-9
+        gap, ref_gap = residual[i].numpy(), data.efc_pos[data.efc_type == mujoco.mjtConstraint.mjCNSTR_EQUALITY]
+        assert np.minimum(np.abs(gap - ref_gap), np.abs(gap + ref_gap)).max() < 1e-9 and np.abs(ref_gap).max() > 1e-3
         assert np.abs(ours @ basis[i].numpy()).max() < 1e-9
 
 

@@ -166,3 +166,45 @@ def test_mamba_scan_matches_the_plain_recurrence():
     u = torch.randn(2, 9, block.conv.in_channels, generator=gen, dtype=torch.float64)
     reference = block.conv(u.transpose(1, 2))[..., : u.shape[1]].transpose(1, 2)
     torch.testing.assert_close(causal_depthwise(u, block.conv.weight, block.conv.bias), reference, rtol=1e-12, atol=1e-12)
+
+
+@pytest.mark.parametrize("dof", [6, 10])
+def test_loop_closure_closes_the_measured_mechanism(batches, dof):
+    """``full``'s closure, on the nominal geometry only, closes constant-velocity predictions of
+    every configuration of the family to ≤ 1/4 of their true-geometry loop gap, costs the exact
+    future ≤ 0.05 mm of EE position, and passes the gradient to the actuated joints (the passive
+    ones follow them)."""
+    from hybridmech.learn.evaluate import config_kinematics
+    from hybridmech.learn.models.closure import LoopClosure
+
+    layout, batch = batches[dof]
+    fks = config_kinematics(layout)
+    closure = LoopClosure([src.config_mjcf[0] for src in layout.sources], layout.joints)
+
+    def gap_and_ee(dq):  # true-geometry mean loop gap and EE positions of displacements dq (B, H, J), mm
+        q = (batch["q_last"].unsqueeze(1) + dq).double()
+        gaps, ee = [], torch.zeros(*q.shape[:2], 3, dtype=torch.float64)
+        for c in batch["meta"][:, 1].unique().tolist():
+            rows = batch["meta"][:, 1] == c
+            gaps.append(fks[c].loop_gaps(q[rows][..., : fks[c].nq]).flatten())
+            ee[rows] = fks[c].ee_pos(q[rows][..., : fks[c].nq])
+        return 1e3 * torch.cat(gaps).mean().item(), 1e3 * ee
+
+    steps = torch.arange(1, SPEC.horizon + 1) / SPEC.rate_hz
+    cv = batch["qd_last"].unsqueeze(1) * steps[None, :, None]  # (B, H, J)
+    truth = batch["y"] - batch["q_last"].unsqueeze(1)
+    assert len(batch["meta"][:, 1].unique()) > 1  # perturbed structures in the batch, not only the nominal one
+    before, _ = gap_and_ee(cv)
+    after, _ = gap_and_ee(closure(cv, batch))
+    assert after <= before / 4, (before, after)
+    _, ee_true = gap_and_ee(truth)
+    _, ee_closed = gap_and_ee(closure(truth, batch))
+    assert (ee_closed - ee_true).norm(dim=-1).mean() <= 0.05
+
+    nominal = closure.dynamics[0]
+    passive, actuated = closure.passive[0], [j for j in range(nominal.nv) if j not in closure.passive[0]]
+    assert passive and actuated
+    dq = cv.clone().requires_grad_()
+    closure(dq, batch)[..., passive].sum().backward()
+    assert dq.grad[..., actuated].abs().max() > 1e-2
+    assert dq.grad[..., passive].abs().max() < 1e-4 * dq.grad[..., actuated].abs().max()

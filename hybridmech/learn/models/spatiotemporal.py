@@ -197,6 +197,49 @@ class SpatioTemporalGraph(SpatioTemporal):
 
 
 class SpatioTemporalPhysics(SpatioTemporalGraph):
-    """``full``: ``st-dgcn`` trained with the physics loss (eq. 7–15, ``prior.py``)."""
+    """``full``: ``st-dgcn`` with the physics prior: trained with the physics loss (eq. 7–15,
+    ``prior.py``), and its predictions closed onto the mechanism's loops (``closure.py``; off with
+    ``loop_closure = false``, the paper's loss-only form)."""
 
     uses_physics_loss = True
+
+    def __init__(
+        self,
+        *,
+        joints: int,
+        t_in: int,
+        horizon: int,
+        rate_hz: float,
+        mjcf: list[str],
+        commanded: bool = False,
+        d: int = 32,
+        layers: int = 2,
+        heads: int = 2,
+        ffn: int = 2,
+        patch: int = 10,
+        graph_layers: int = 2,
+        dropout: float = 0.0,
+        loop_closure: bool = True,
+    ):
+        super().__init__(
+            joints=joints,
+            t_in=t_in,
+            horizon=horizon,
+            rate_hz=rate_hz,
+            mjcf=mjcf,
+            commanded=commanded,
+            d=d,
+            layers=layers,
+            heads=heads,
+            ffn=ffn,
+            patch=patch,
+            graph_layers=graph_layers,
+            dropout=dropout,
+        )
+        from hybridmech.learn.models.closure import LoopClosure
+
+        self.closure = LoopClosure(mjcf, joints) if loop_closure else None
+
+    def forward(self, batch):
+        q = super().forward(batch)  # (B, H, J)
+        return q if self.closure is None else self.closure(q, batch)
