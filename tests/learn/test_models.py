@@ -73,10 +73,14 @@ def test_parameter_free_baselines_are_what_they_say(batches, dof):
 
 
 def test_learned_models_start_at_constant_velocity(batches):
+    """Zero-initialized output layers: every learned model starts at constant-velocity extrapolation
+    (``full`` at its loop-closed form)."""
     layout, batch = batches[6]
     cv = _model("constant-velocity", layout)(batch)
     for name in TRAINABLE:
-        torch.testing.assert_close(_model(name, layout)(batch), cv, msg=name)
+        model = _model(name, layout)
+        expected = model.closure(cv, batch) if name == "full" else cv
+        torch.testing.assert_close(model(batch), expected, msg=name)
 
 
 def test_the_graph_follows_the_state(batches):
