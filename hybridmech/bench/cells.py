@@ -61,22 +61,30 @@ class Cell:
     lr: float
     track: str = "forecast"
     train_episodes: int = 0  # the first N training episodes only (0: all)
+    lambda_phy: float | None = None  # λ2 of the physics loss (None: the recipe's)
 
     @classmethod
     def parse(cls, name: str) -> Cell:
         """The cell a ``name`` names (the inverse of ``name``)."""
-        match = re.fullmatch(r"(?P<model>.+)-h(?P<h>\d+)-(?P<track>forecast|commanded)-s(?P<seed>\d+)-lr(?P<lr>[0-9.e+-]+?)(?:-e(?P<e>\d+))?", name)
+        match = re.fullmatch(
+            r"(?P<model>.+)-h(?P<h>\d+)-(?P<track>forecast|commanded)-s(?P<seed>\d+)-lr(?P<lr>[0-9.e+-]+?)(?:-e(?P<e>\d+))?(?:-phy(?P<phy>[0-9.e+-]+))?",
+            name,
+        )
         if match is None:
             from hybridmech.core.errors import UserError
 
-            raise UserError(f"{name!r} is no cell name; they read MODEL-hH-TRACK-sSEED-lrLR[-eEPISODES], e.g. full-h50-forecast-s0-lr0.001")
+            raise UserError(
+                f"{name!r} is no cell name; they read MODEL-hH-TRACK-sSEED-lrLR[-eEPISODES][-phyLAMBDA], e.g. full-h50-forecast-s0-lr0.001"
+            )
         g = match.groupdict()
-        return cls(g["model"], int(g["h"]), int(g["seed"]), float(g["lr"]), g["track"], int(g["e"] or 0))
+        phy = None if g["phy"] is None else float(g["phy"])
+        return cls(g["model"], int(g["h"]), int(g["seed"]), float(g["lr"]), g["track"], int(g["e"] or 0), phy)
 
     @property
     def name(self) -> str:
         scarce = f"-e{self.train_episodes}" if self.train_episodes else ""
-        return f"{self.model}-h{self.horizon}-{self.track}-s{self.seed}-lr{self.lr:g}{scarce}"
+        phy = "" if self.lambda_phy is None else f"-phy{self.lambda_phy:g}"
+        return f"{self.model}-h{self.horizon}-{self.track}-s{self.seed}-lr{self.lr:g}{scarce}{phy}"
 
 
 def train_config(cell: Cell, budget: Budget):
@@ -101,6 +109,7 @@ def train_config(cell: Cell, budget: Budget):
         logger="none",
         checkpoint_every_s=60.0,
         spec=spec,
+        **({} if cell.lambda_phy is None else {"lambda_phy": cell.lambda_phy}),
     )
 
 

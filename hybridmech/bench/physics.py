@@ -14,7 +14,10 @@ Measured on every test window (definitions also in each table caption):
 - the physics residual L_phy of the predictions and of the truth (the finite-difference floor),
   ``hybridmech.learn.physics``;
 - the loop-closure violation of the predicted angles (mean and max gap of each loop's two sites, mm)
-  against the truth's.
+  against the truth's;
+- with ``lambda_phy``, the sweep of λ2 (the physics loss's weight, eq. 15) of ``full``: one cell per
+  value (seed 0, the budget's sweep horizon, the chosen learning rate), its validation EE RMSE (the
+  curve that would choose λ2) and its test metrics. λ2 = 0 is ``st-dgcn`` plus the loop closure.
 """
 
 from __future__ import annotations
@@ -23,6 +26,7 @@ from pathlib import Path
 
 import numpy as np
 
+from hybridmech.bench import cells as cellmod
 from hybridmech.bench.ablation import nominal_data
 from hybridmech.bench.cells import train_all
 from hybridmech.bench.common import bootstrap_ci, evaluate_detail, pool_map, pyplot
@@ -157,6 +161,11 @@ def run(settings: PhysicsSettings, *, out: Path, quick: bool) -> Result:
         "the truth's value is the finite-difference floor). Loop violation: gap between each loop's two closing sites at the predicted angles."
     )
     plots = _plots(out, models, spectra, truth_spec, cutoff)
+    tables = {caption: rows}
+    if settings.lambda_phy:
+        sweep_caption, sweep_rows, data_out["lambda_phy"] = _lambda_sweep(settings, data, workers)
+        tables[sweep_caption] = sweep_rows
+        plots += _plot_sweep(out, data_out["lambda_phy"])
     if "full" in data_out["models"] and "st-dgcn" in data_out["models"]:
         f, g = data_out["models"]["full"], data_out["models"]["st-dgcn"]
         verdict = (
@@ -167,7 +176,67 @@ def run(settings: PhysicsSettings, *, out: Path, quick: bool) -> Result:
     else:
         verdict = ""
     summary = f"Acceleration smoothness, spectrum, physics residual and loop closure of {', '.join(models)} on the test split. " + verdict
-    return Result("physics", summary, {caption: rows}, data_out, plots)
+    return Result("physics", summary, tables, data_out, plots)
+
+
+def _lambda_sweep(settings: PhysicsSettings, data: Path, workers: int) -> tuple[str, list[dict], list[dict]]:
+    """The λ2 curve of ``full`` (module docstring): (caption, table rows, data rows)."""
+    from hybridmech.learn.train import load_recipe
+
+    budget = settings.budget
+    default = load_recipe(budget.recipe, "full").lambda_phy
+    lr = cellmod.chosen_lrs(["full"], budget, data, workers)["full"]["lr"]
+    wanted = {lam: cellmod.Cell("full", budget.sweep_horizon, 0, lr, lambda_phy=None if lam == default else lam) for lam in settings.lambda_phy}
+    trained = cellmod.train_cells(list(wanted.values()), budget, data, workers)
+    evals = pool_map(_eval, [(trained[c]["run"], str(data)) for c in wanted.values()], workers)
+    points, rows = [], []
+    for (lam, cell), ev in zip(wanted.items(), evals, strict=True):
+        m = ev["metrics"]
+        point = {
+            "lambda_phy": lam,
+            "cell": cell.name,
+            "val_ee_rmse_mm": trained[cell]["best_val_ee_rmse_mm"],
+            "test_ee_rmse_mm": m["ee_rmse_mm"],
+            "physics_residual": m["physics_residual"],
+            "loop_violation_mm": m["loop_violation_mm"],
+            "stopped": cellmod.STOPPED.get(trained[cell]["stopped"], "time"),
+        }
+        points.append(point)
+        rows.append(
+            {
+                "λ2": f"{lam:g}" + (" (recipe)" if lam == default else ""),
+                "validation EE RMSE [mm]": f"{point['val_ee_rmse_mm']:.3f}",
+                "test EE RMSE [mm]": f"{point['test_ee_rmse_mm']:.3f}",
+                "physics residual L_phy": f"{point['physics_residual']:.4g}",
+                "loop violation [mm]": f"{point['loop_violation_mm']:.4f}",
+                "stopped": point["stopped"],
+            }
+        )
+    best = min(points, key=lambda p: p["val_ee_rmse_mm"])["lambda_phy"]
+    caption = (
+        f"λ2 sweep of full (eq. 15, L = λ1·L_mse + λ2·L_phy, λ1 = 1): one cell per λ2, seed 0, H = {budget.sweep_horizon}, lr {lr:g}, "
+        f"trained under the ablation's rule. Validation EE RMSE is the curve that chooses λ2 (best: {best:g}); test metrics for information. "
+        "λ2 = 0 is st-dgcn plus the loop closure, without the physics loss."
+    )
+    return caption, rows, points
+
+
+def _plot_sweep(out: Path, points: list[dict]) -> list[str]:
+    plt = pyplot()
+    fig, ax = plt.subplots(figsize=(5, 3.5))
+    lams = [p["lambda_phy"] for p in points]
+    x = range(len(lams))
+    ax.plot(x, [p["val_ee_rmse_mm"] for p in points], "o-", label="validation")
+    ax.plot(x, [p["test_ee_rmse_mm"] for p in points], "s--", label="test")
+    ax.set_xticks(list(x), [f"{lam:g}" for lam in lams])
+    ax.set_xlabel("λ2 (weight of the physics loss)")
+    ax.set_ylabel("EE RMSE [mm]")
+    ax.set_title("full: the λ2 curve")
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(out / "physics_lambda.png", dpi=80)
+    plt.close(fig)
+    return ["physics_lambda.png"]
 
 
 def _plots(out, models, spectra, truth_spec, cutoff) -> list[str]:

@@ -153,6 +153,7 @@ class PhysicsSettings:
     workers: int = 2
     cutoff_hz: float = 10.0
     bootstrap: int = 2000
+    lambda_phy: tuple[float, ...] = ()  # λ2 of `full` swept on validation (seed 0, the budget's sweep horizon)
     data: Data | None = None
     budget: Budget | None = None
 

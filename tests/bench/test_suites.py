@@ -242,3 +242,28 @@ def test_tiny_train_suite_times_every_path_in_fresh_processes(tmp_path):
             assert path["windows_per_s"] > 0 and path["ratio"] == path["step_s_loader"] / path["step_s_in_memory"]
             assert path["peak_rss_mb"] > 50  # a real process with torch in it
     assert "linear" in result.summary and "st" in result.summary
+
+
+@pytest.mark.slow
+def test_tiny_physics_suite_sweeps_lambda_on_its_own_cells(tmp_path):
+    """The physics suite compares st-dgcn with full and sweeps full's λ2: the recipe's value is the
+    ablation's own cell, every other value a cell of its own trained with that weight."""
+
+    from hybridmech.bench import physics
+    from hybridmech.bench.cells import Cell
+    from hybridmech.bench.settings import PhysicsSettings
+
+    settings = PhysicsSettings(
+        models=("st-dgcn", "full"), seeds=(0,), workers=1, lambda_phy=(0.0, 0.5), data=Data(**TINY_DATA), budget=Budget(**TINY_BUDGET)
+    )
+    result = physics.run(settings, out=tmp_path, quick=True)
+    write(result, tmp_path, quick=True)
+    sweep = result.data["lambda_phy"]
+    assert [p["lambda_phy"] for p in sweep] == [0.0, 0.5]
+    assert sweep[1]["cell"] == "full-h10-forecast-s0-lr0.001" and sweep[0]["cell"] == "full-h10-forecast-s0-lr0.001-phy0"
+    assert Cell.parse(sweep[0]["cell"]).lambda_phy == 0.0 and Cell.parse(sweep[1]["cell"]).lambda_phy is None
+    assert sweep[1]["test_ee_rmse_mm"] == pytest.approx(result.data["models"]["full"]["ee_rmse_mm"])  # the same cell
+    assert sweep[0]["test_ee_rmse_mm"] != sweep[1]["test_ee_rmse_mm"]  # a different weight trains a different model
+    (run,) = Path(result.data["models"]["full"]["runs"][0]).parent.glob("full-h10-forecast-s0-lr0.001-phy0-*")
+    assert json.loads((run / "config.json").read_text())["lambda_phy"] == 0.0
+    assert "λ2 sweep of full" in (tmp_path / "physics.md").read_text() and (tmp_path / "physics_lambda.png").stat().st_size > 1000
