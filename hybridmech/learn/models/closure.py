@@ -57,6 +57,10 @@ class LoopClosure(nn.Module):
             self.passive.append(passive if model.neq and passive else [])
 
     def forward(self, dq: torch.Tensor, batch: dict[str, torch.Tensor]) -> torch.Tensor:
+        with torch.autocast(dq.device.type, enabled=False):  # millimetre gaps of metre-long links: never in bf16
+            return self._close(dq.float(), batch).to(dq.dtype)
+
+    def _close(self, dq: torch.Tensor, batch: dict[str, torch.Tensor]) -> torch.Tensor:
         file, history = batch["meta"][:, 0], batch["q_hist"][:, -OFFSET_FRAMES:]  # (B,), (B, K, J) measured
         q = batch["q_last"].unsqueeze(1) + dq  # (B, H, J) predicted angles
         correction = torch.zeros_like(q)
