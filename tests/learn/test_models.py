@@ -200,6 +200,9 @@ def test_loop_closure_closes_the_measured_mechanism(batches, dof):
     assert len(batch["meta"][:, 1].unique()) > 1  # perturbed structures in the batch, not only the nominal one
     before, _ = gap_and_ee(cv)
     after, _ = gap_and_ee(closure(cv, batch))
+    with torch.autocast("cpu", dtype=torch.bfloat16):  # a bf16 forward leaves the closure in float32
+        bf16 = closure(cv, batch)
+    torch.testing.assert_close(bf16, closure(cv, batch))
     assert after <= before / 4, (before, after)
     _, ee_true = gap_and_ee(truth)
     _, ee_closed = gap_and_ee(closure(truth, batch))
