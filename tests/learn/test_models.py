@@ -200,6 +200,10 @@ def test_loop_closure_closes_the_measured_mechanism(batches, dof):
     assert len(batch["meta"][:, 1].unique()) > 1  # perturbed structures in the batch, not only the nominal one
     before, _ = gap_and_ee(cv)
     after, _ = gap_and_ee(closure(cv, batch))
+    with torch.no_grad():  # MuJoCo's kinematics where nothing is differentiated: the same step to round-off
+        fast = closure(cv, batch)
+    torch.testing.assert_close(fast, closure(cv, batch), rtol=0, atol=1e-5)
+    assert closure.mujoco[0] is not None
     with torch.autocast("cpu", dtype=torch.bfloat16):  # a bf16 forward leaves the closure in float32
         bf16 = closure(cv, batch)
     torch.testing.assert_close(bf16, closure(cv, batch))

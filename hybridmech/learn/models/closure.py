@@ -29,6 +29,7 @@ J_p. It costs ~40 % of `full`'s forward and backward at H = 10 on a CPU (~60 % a
 from __future__ import annotations
 
 import mujoco
+import numpy as np
 import torch
 from torch import nn
 
@@ -49,12 +50,19 @@ class LoopClosure(nn.Module):
         super().__init__()
         self.dynamics = nn.ModuleList()
         self.passive: list[list[int]] = []
+        self.mujoco: list[tuple[mujoco.MjModel, mujoco.MjData, list[tuple[int, int]]] | None] = []
         for text in mjcf:
             model = compile_mjcf(text)
             actuated = {int(model.actuator_trnid[a, 0]) for a in range(model.nu) if int(model.actuator_trntype[a]) == int(mujoco.mjtTrn.mjTRN_JOINT)}
             self.dynamics.append(Dynamics(model, torch.float32))
             passive = [int(model.jnt_dofadr[j]) for j in range(model.njnt) if j not in actuated]
             self.passive.append(passive if model.neq and passive else [])
+            active = [e for e in range(model.neq) if model.eq_active0[e]]
+            site_connects = all(
+                int(model.eq_type[e]) == int(mujoco.mjtEq.mjEQ_CONNECT) and int(model.eq_objtype[e]) == int(mujoco.mjtObj.mjOBJ_SITE) for e in active
+            )
+            pairs = [(int(model.eq_obj1id[e]), int(model.eq_obj2id[e])) for e in active]
+            self.mujoco.append((model, mujoco.MjData(model), pairs) if site_connects else None)
 
     def forward(self, dq: torch.Tensor, batch: dict[str, torch.Tensor]) -> torch.Tensor:
         with torch.autocast(dq.device.type, enabled=False):  # millimetre gaps of metre-long links: never in bf16
@@ -64,6 +72,7 @@ class LoopClosure(nn.Module):
         file, history = batch["meta"][:, 0], batch["q_hist"][:, -OFFSET_FRAMES:]  # (B,), (B, K, J) measured
         q = batch["q_last"].unsqueeze(1) + dq  # (B, H, J) predicted angles
         correction = torch.zeros_like(q)
+        training = torch.is_grad_enabled()  # decided here: the step below runs without autograd either way
         for f in torch.unique(file).tolist():
             passive = self.passive[f]
             if not passive:
@@ -71,8 +80,8 @@ class LoopClosure(nn.Module):
             rows, dyn = torch.nonzero(file == f).squeeze(1), self.dynamics[f]
             angles = q[rows, :, : dyn.nv].to(dyn.qpos0.dtype)  # (n, H, nv)
             with torch.no_grad():  # the step at q̂, and its gain
-                residual, jac = dyn.loop_residual(angles)  # (n, H, C), (n, H, C, nv)
-                residual -= dyn.loop_residual(history[rows, :, : dyn.nv].to(angles.dtype))[0].mean(1, keepdim=True)  # − r₀
+                residual, jac = self._violation(f, angles, training)  # (n, H, C), (n, H, C, nv)
+                residual -= self._violation(f, history[rows, :, : dyn.nv].to(angles.dtype), training)[0].mean(1, keepdim=True)  # − r₀
                 jac_p = jac[..., passive].double()  # (n, H, C, P)
                 normal = jac_p.transpose(-1, -2) @ jac_p  # (n, H, P, P)
                 mu = DAMPING * normal.diagonal(dim1=-2, dim2=-1).mean(-1).clamp_min(1e-30)
@@ -84,3 +93,31 @@ class LoopClosure(nn.Module):
             step[..., passive] = -(gain @ residual.unsqueeze(-1)).squeeze(-1)  # (n, H, P)
             correction = correction.index_add(0, rows, torch.nn.functional.pad(step.to(q.dtype), (0, q.shape[-1] - dyn.nv)))
         return dq + correction
+
+    def _violation(self, f: int, q: torch.Tensor, training: bool) -> tuple[torch.Tensor, torch.Tensor]:
+        """``Dynamics.loop_residual`` of file ``f`` at q (..., nv). Where nothing will be
+        differentiated (not ``training``: evaluation, prediction) on a CPU, and the loops are site
+        connects (the family's), MuJoCo computes it: ~5 µs a state against the torch tree's hundreds of small
+        operations, which made a batch-1 prediction of ``full`` 4x slower. Training keeps the
+        torch path. Both agree to round-off (tests)."""
+        fast = self.mujoco[f]
+        if q.device.type != "cpu" or fast is None or training:
+            return self.dynamics[f].loop_residual(q)
+        model, data, pairs = fast
+        states = q.reshape(-1, model.nv).double().numpy()
+        residual, jac = np.empty((len(states), 3 * len(pairs))), np.empty((len(states), 3 * len(pairs), model.nv))
+        jac_a, jac_b = np.empty((3, model.nv)), np.empty((3, model.nv))
+        for i, state in enumerate(states):
+            data.qpos[:] = state
+            mujoco.mj_kinematics(model, data)
+            mujoco.mj_comPos(model, data)
+            for k, (a, b) in enumerate(pairs):
+                mujoco.mj_jacSite(model, data, jac_a, None, a)
+                mujoco.mj_jacSite(model, data, jac_b, None, b)
+                residual[i, 3 * k : 3 * k + 3] = data.site_xpos[a] - data.site_xpos[b]
+                jac[i, 3 * k : 3 * k + 3] = jac_a - jac_b
+        lead = q.shape[:-1]
+        return (
+            torch.from_numpy(residual).to(q.dtype).view(*lead, -1),
+            torch.from_numpy(jac).to(q.dtype).view(*lead, -1, model.nv),
+        )
