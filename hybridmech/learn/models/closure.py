@@ -23,7 +23,8 @@ autograd at q̂ and differentiated as its linearization (r ≈ r(q̂) + J·(q �
 constant), so the gradient that reaches the actuated predictions is the implicit one,
 ∂q_p/∂q_a = −J_p⁺ J_a: training sees every actuated joint move the passive ones as the mechanism
 does, and the raw passive outputs get none. μ (1e-9 of the mean diagonal) only guards a singular
-J_p. It costs ~40 % of `full`'s forward and backward at H = 10 on a CPU (~60 % at H = 50).
+J_p. In training it costs ~40 % of `full`'s forward and backward at H = 10 on a CPU (~60 % at
+H = 50); evaluation and prediction on a CPU take MuJoCo's kinematics instead (``_violation``).
 """
 
 from __future__ import annotations
