@@ -47,7 +47,7 @@ def test_overfits_one_batch(batches, name, dof):
     def loss_of():
         q_pred = batch["q_last"].unsqueeze(1) + model(batch)
         loss = masked_mse(q_pred, batch)
-        return loss + 0.5 * sum(prior.terms(q_pred, batch)) if prior is not None else loss
+        return loss + 0.5 * sum(prior.terms(q_pred, batch, one_config=True)) if prior is not None else loss  # as training scores it
 
     first = loss_of().item()
     for _ in range(600):
