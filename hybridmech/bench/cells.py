@@ -130,7 +130,7 @@ def train_cell(task: tuple[Cell, Budget, Path]) -> dict:
     run = cell_dir(cell, budget, data)
     summary_path = run / "summary.json"
     if summary_path.exists() and (run / "best.pt").exists():
-        return {**json.loads(summary_path.read_text()), "cached": True}
+        return {**json.loads(summary_path.read_text()), "run": str(run), "cached": True}  # where it is now: a work folder may move
     resume = (run / "last.pt").exists()
     if run.exists() and not resume:  # killed before its first checkpoint: nothing to keep
         shutil.rmtree(run)
