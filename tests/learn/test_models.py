@@ -102,6 +102,8 @@ def test_the_graph_follows_the_state(batches):
     # the CPU fast path (MuJoCo's own inertia) is the torch dynamics' inertia
     torch.testing.assert_close(model.graph.mass_matrices(0, q), model.graph.dynamics[0].mass_matrix(q), rtol=1e-5, atol=1e-6)
     A = model.graph.adjacency(q, batch["meta"][:, 0])
+    with torch.no_grad():  # evaluation's numpy path: the same adjacency
+        torch.testing.assert_close(model.graph.adjacency(q, batch["meta"][:, 0]), A.detach(), rtol=1e-6, atol=1e-6)
     assert (A >= 0).all()
     torch.testing.assert_close(A, A.transpose(-1, -2))
     torch.testing.assert_close(A.sum(-1).clamp(max=2), A.sum(-1).clamp(max=2))  # finite everywhere

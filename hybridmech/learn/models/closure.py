@@ -24,7 +24,7 @@ constant), so the gradient that reaches the actuated predictions is the implicit
 ∂q_p/∂q_a = −J_p⁺ J_a: training sees every actuated joint move the passive ones as the mechanism
 does, and the raw passive outputs get none. μ (1e-9 of the mean diagonal) only guards a singular
 J_p. In training it costs ~40 % of `full`'s forward and backward at H = 10 on a CPU (~60 % at
-H = 50); evaluation and prediction on a CPU take MuJoCo's kinematics instead (``_violation``).
+H = 50); evaluation and prediction on a CPU take MuJoCo's kinematics and numpy instead (``_close_mujoco``).
 """
 
 from __future__ import annotations
@@ -51,7 +51,7 @@ class LoopClosure(nn.Module):
         super().__init__()
         self.dynamics = nn.ModuleList()
         self.passive: list[list[int]] = []
-        self.mujoco: list[tuple[mujoco.MjModel, mujoco.MjData, list[tuple[int, int]]] | None] = []
+        self.mujoco: list[tuple[mujoco.MjModel, mujoco.MjData, tuple[np.ndarray, np.ndarray]] | None] = []
         for text in mjcf:
             model = compile_mjcf(text)
             actuated = {int(model.actuator_trnid[a, 0]) for a in range(model.nu) if int(model.actuator_trntype[a]) == int(mujoco.mjtTrn.mjTRN_JOINT)}
@@ -62,10 +62,13 @@ class LoopClosure(nn.Module):
             site_connects = all(
                 int(model.eq_type[e]) == int(mujoco.mjtEq.mjEQ_CONNECT) and int(model.eq_objtype[e]) == int(mujoco.mjtObj.mjOBJ_SITE) for e in active
             )
-            pairs = [(int(model.eq_obj1id[e]), int(model.eq_obj2id[e])) for e in active]
+            pairs = (model.eq_obj1id[active].astype(int), model.eq_obj2id[active].astype(int))  # the sites of each connect
             self.mujoco.append((model, mujoco.MjData(model), pairs) if site_connects else None)
+        self.mujoco_closes_all = all(fast is not None or not passive for fast, passive in zip(self.mujoco, self.passive))
 
     def forward(self, dq: torch.Tensor, batch: dict[str, torch.Tensor]) -> torch.Tensor:
+        if not torch.is_grad_enabled() and dq.device.type == "cpu" and dq.dtype in (torch.float32, torch.float64) and self.mujoco_closes_all:
+            return self._close_mujoco(dq, batch)  # evaluation and prediction: no autograd, no torch tree
         with torch.autocast(dq.device.type, enabled=False):  # millimetre gaps of metre-long links: never in bf16
             return self._close(dq.float(), batch).to(dq.dtype)
 
@@ -73,7 +76,6 @@ class LoopClosure(nn.Module):
         file, history = batch["meta"][:, 0], batch["q_hist"][:, -OFFSET_FRAMES:]  # (B,), (B, K, J) measured
         q = batch["q_last"].unsqueeze(1) + dq  # (B, H, J) predicted angles
         correction = torch.zeros_like(q)
-        training = torch.is_grad_enabled()  # decided here: the step below runs without autograd either way
         for f in torch.unique(file).tolist():
             passive = self.passive[f]
             if not passive:
@@ -81,8 +83,8 @@ class LoopClosure(nn.Module):
             rows, dyn = torch.nonzero(file == f).squeeze(1), self.dynamics[f]
             angles = q[rows, :, : dyn.nv].to(dyn.qpos0.dtype)  # (n, H, nv)
             with torch.no_grad():  # the step at q̂, and its gain
-                residual, jac = self._violation(f, angles, training)  # (n, H, C), (n, H, C, nv)
-                residual -= self._violation(f, history[rows, :, : dyn.nv].to(angles.dtype), training)[0].mean(1, keepdim=True)  # − r₀
+                residual, jac = dyn.loop_residual(angles)  # (n, H, C), (n, H, C, nv)
+                residual -= dyn.loop_residual(history[rows, :, : dyn.nv].to(angles.dtype))[0].mean(1, keepdim=True)  # − r₀
                 jac_p = jac[..., passive].double()  # (n, H, C, P)
                 normal = jac_p.transpose(-1, -2) @ jac_p  # (n, H, P, P)
                 mu = DAMPING * normal.diagonal(dim1=-2, dim2=-1).mean(-1).clamp_min(1e-30)
@@ -95,30 +97,50 @@ class LoopClosure(nn.Module):
             correction = correction.index_add(0, rows, torch.nn.functional.pad(step.to(q.dtype), (0, q.shape[-1] - dyn.nv)))
         return dq + correction
 
-    def _violation(self, f: int, q: torch.Tensor, training: bool) -> tuple[torch.Tensor, torch.Tensor]:
-        """``Dynamics.loop_residual`` of file ``f`` at q (..., nv). Where nothing will be
-        differentiated (not ``training``: evaluation, prediction) on a CPU, and the loops are site
-        connects (the family's), MuJoCo computes it: ~5 µs a state against the torch tree's hundreds of small
-        operations, which made a batch-1 prediction of ``full`` 4x slower. Training keeps the
-        torch path. Both agree to round-off (tests)."""
-        fast = self.mujoco[f]
-        if q.device.type != "cpu" or fast is None or training:
-            return self.dynamics[f].loop_residual(q)
-        model, data, pairs = fast
-        states = q.reshape(-1, model.nv).double().numpy()
-        residual, jac = np.empty((len(states), 3 * len(pairs))), np.empty((len(states), 3 * len(pairs), model.nv))
-        jac_a, jac_b = np.empty((3, model.nv)), np.empty((3, model.nv))
+    def _close_mujoco(self, dq: torch.Tensor, batch: dict[str, torch.Tensor]) -> torch.Tensor:
+        """``_close``'s step where nothing is differentiated, on a CPU, with site-connect loops (the
+        family's): MuJoCo's kinematics and numpy in float64, ~3 µs a state and a dozen array
+        operations, where the torch tree's hundreds of small operations made a batch-1 prediction
+        of ``full`` 4x slower. The same step to round-off (tests)."""
+        files, dq_np = batch["meta"][:, 0].numpy(), dq.detach().numpy()
+        q = batch["q_last"].numpy()[:, None].astype(np.float64) + dq_np  # (B, H, J) predicted angles
+        history = batch["q_hist"].numpy()[:, -OFFSET_FRAMES:].astype(np.float64)  # (B, K, J) measured
+        step = np.zeros(q.shape)
+        for f in set(files.tolist()):
+            passive = self.passive[f]
+            if not passive:
+                continue
+            rows, nv = np.flatnonzero(files == f), self.mujoco[f][0].nv
+            residual, jac = self._violation(f, q[rows, :, :nv], jacobian=True)  # (n, H, C), (n, H, C, nv)
+            residual -= self._violation(f, history[rows, :, :nv])[0].sum(1, keepdims=True) / OFFSET_FRAMES  # − r₀
+            jac_p = jac[..., passive]  # (n, H, C, P)
+            normal = jac_p.swapaxes(-1, -2) @ jac_p  # (n, H, P, P)
+            mu = DAMPING * np.maximum(np.trace(normal, axis1=-2, axis2=-1) / len(passive), 1e-30)
+            normal += mu[..., None, None] * np.eye(len(passive))
+            rows_step = np.zeros((len(rows), q.shape[1], nv))
+            rows_step[..., passive] = -np.linalg.solve(normal, jac_p.swapaxes(-1, -2) @ residual[..., None])[..., 0]
+            step[rows, :, :nv] = rows_step
+        return torch.from_numpy(dq_np + step.astype(dq_np.dtype))
+
+    def _violation(self, f: int, q: np.ndarray, jacobian: bool = False) -> tuple[np.ndarray, np.ndarray | None]:
+        """MuJoCo's ``Dynamics.loop_residual`` of file ``f`` at q (..., nv): the connects' site gaps
+        (..., C) and, with ``jacobian``, their Jacobian (..., C, nv)."""
+        model, data, (first, second) = self.mujoco[f]
+        states = q.reshape(-1, model.nv)
+        sites = np.concatenate([first, second])
+        positions = np.empty((len(states), len(sites), 3))
+        jac = np.empty((len(states), len(sites), 3, model.nv)) if jacobian else None
+        qpos, site_xpos = data.qpos, data.site_xpos  # views of data's own arrays, fetched once
         for i, state in enumerate(states):
-            data.qpos[:] = state
+            qpos[:] = state
             mujoco.mj_kinematics(model, data)
-            mujoco.mj_comPos(model, data)
-            for k, (a, b) in enumerate(pairs):
-                mujoco.mj_jacSite(model, data, jac_a, None, a)
-                mujoco.mj_jacSite(model, data, jac_b, None, b)
-                residual[i, 3 * k : 3 * k + 3] = data.site_xpos[a] - data.site_xpos[b]
-                jac[i, 3 * k : 3 * k + 3] = jac_a - jac_b
-        lead = q.shape[:-1]
-        return (
-            torch.from_numpy(residual).to(q.dtype).view(*lead, -1),
-            torch.from_numpy(jac).to(q.dtype).view(*lead, -1, model.nv),
-        )
+            positions[i] = site_xpos[sites]
+            if jacobian:
+                mujoco.mj_comPos(model, data)
+                for s, site in enumerate(sites.tolist()):
+                    mujoco.mj_jacSite(model, data, jac[i, s], None, site)
+        pairs, lead = len(first), q.shape[:-1]
+        residual = (positions[:, :pairs] - positions[:, pairs:]).reshape(*lead, 3 * pairs)  # 3 rows per connect
+        if jacobian:
+            jac = (jac[:, :pairs] - jac[:, pairs:]).reshape(*lead, 3 * pairs, model.nv)
+        return residual, jac

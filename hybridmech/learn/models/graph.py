@@ -91,19 +91,24 @@ class DynamicGraph(nn.Module):
             links = topology(model)
             masks[k, : len(links), : len(links)] = torch.from_numpy(links)
         self.register_buffer("topology", masks, persistent=False)  # (files, J, J), derived from mjcf
+        self.topology_numpy = masks.numpy().copy()  # the same, for the CPU path
         for dyn in self.dynamics:
             for name, buf in list(dyn.named_buffers()):
                 dyn.register_buffer(name, buf, persistent=False)  # derived from mjcf, not learned
 
     def mass_matrices(self, k: int, q: torch.Tensor) -> torch.Tensor:
-        """M(q) (..., n, n) of file ``k``'s mechanism. The coupling needs no gradient, so on a CPU
-        MuJoCo computes it (``mj_makeM``, ~3 µs a state, 5–20x faster than the batched torch
-        ``Dynamics``, whose hundreds of small operations dominate a batch-1 prediction); elsewhere
-        the torch ``Dynamics`` does, on the device. Both agree to round-off (tests)."""
+        """M(q) (..., n, n) of file ``k``'s mechanism: MuJoCo's on a CPU (``_mujoco_mass``), the
+        torch ``Dynamics``' elsewhere, on the device. Both agree to round-off (tests)."""
         if q.device.type != "cpu":
             return self.dynamics[k].mass_matrix(q)
+        return torch.from_numpy(self._mujoco_mass(k, q.numpy())).to(q.dtype)
+
+    def _mujoco_mass(self, k: int, q: np.ndarray) -> np.ndarray:
+        """q (..., n) -> M(q) (..., n, n), float64, from MuJoCo (``mj_makeM``, ~3 µs a state, 5–20x
+        faster than the batched torch ``Dynamics``, whose hundreds of small operations dominated a
+        batch-1 prediction). The coupling needs no gradient, so this serves training too."""
         model, data = self.mujoco[k], self.mujoco_data[k]
-        states = q.reshape(-1, q.shape[-1]).double().numpy()
+        states = q.reshape(-1, q.shape[-1])
         out = np.empty((len(states), model.nv, model.nv))
         for i, state in enumerate(states):
             data.qpos[:] = state
@@ -111,30 +116,47 @@ class DynamicGraph(nn.Module):
             mujoco.mj_comPos(model, data)
             mujoco.mj_makeM(model, data)
             mujoco.mj_fullM(model, data, out[i])
-        return torch.from_numpy(out).to(q.dtype).view(*q.shape, model.nv)
+        return out.reshape(*q.shape, model.nv)
 
     @torch.no_grad()
     def coupling(self, q: torch.Tensor, files: torch.Tensor) -> torch.Tensor:
-        """q (B, N, J) measured angles at the tokens' last frames -> mask ⊙ C(q), (B, N, J, J)."""
+        """q (B, N, J) measured angles at the tokens' last frames -> mask ⊙ C(q), (B, N, J, J).
+        On a CPU all of it is numpy on MuJoCo's inertia (a dozen array operations, not ~20 torch
+        ones at a few µs each in a batch-1 prediction), in q's dtype as the torch path."""
+        if q.device.type == "cpu":
+            return torch.from_numpy(self._coupling_numpy(q.numpy(), files.numpy()))
         B, N, J = q.shape
-        if len(self.dynamics) == 1 and self.dynamics[0].nv == J:  # one mechanism, no padding: no row bookkeeping
-            return self._normalized(self.mass_matrices(0, q)) * self.topology[0]
         out = q.new_zeros(B, N, J, J)
         for k, dyn in enumerate(self.dynamics):
             rows = torch.nonzero(files == k).squeeze(1)
             if len(rows):
                 n = dyn.nv
-                out[rows, :, :n, :n] = self._normalized(self.mass_matrices(k, q[rows, :, :n]))  # (b, N, n, n)
+                M = dyn.mass_matrix(q[rows, :, :n])  # (b, N, n, n)
+                diag = torch.diagonal(M, dim1=-2, dim2=-1).clamp_min(1e-12).sqrt()
+                out[rows, :, :n, :n] = M.abs() / (diag.unsqueeze(-1) * diag.unsqueeze(-2))  # |M_ij| / sqrt(M_ii M_jj)
         return out * self.topology[files].unsqueeze(1)
 
+    def _coupling_numpy(self, q: np.ndarray, files: np.ndarray) -> np.ndarray:
+        B, N, J = q.shape
+        if len(self.mujoco) == 1 and self.mujoco[0].nv == J:  # one mechanism, no padding: no row bookkeeping
+            return self._normalized(self._mujoco_mass(0, q).astype(q.dtype)) * self.topology_numpy[0]
+        out = np.zeros((B, N, J, J), q.dtype)
+        for k in set(files.tolist()):
+            rows, n = np.flatnonzero(files == k), self.mujoco[k].nv
+            out[rows, :, :n, :n] = self._normalized(self._mujoco_mass(k, q[rows, :, :n]).astype(q.dtype))  # (b, N, n, n)
+        return out * self.topology_numpy[files][:, None]
+
     @staticmethod
-    def _normalized(M: torch.Tensor) -> torch.Tensor:
-        """|M_ij| / sqrt(M_ii M_jj)."""
-        diag = torch.diagonal(M, dim1=-2, dim2=-1).clamp_min(1e-12).sqrt()
-        return M.abs() / (diag.unsqueeze(-1) * diag.unsqueeze(-2))
+    def _normalized(M: np.ndarray) -> np.ndarray:
+        """|M_ij| / sqrt(M_ii M_jj), with torch's float32 sqrt as on the device path and in every
+        trained cell (it differs from numpy's correctly rounded one in the last bit for ~20 % of inputs)."""
+        diag = torch.from_numpy(np.maximum(M.diagonal(axis1=-2, axis2=-1), 1e-12)).sqrt().numpy()
+        return np.abs(M) / (diag[..., :, None] * diag[..., None, :])
 
     def adjacency(self, q: torch.Tensor, files: torch.Tensor) -> torch.Tensor:
         """q (B, N, J) -> normalized adjacency (B, N, J, J) of eq. 5–6."""
+        if q.device.type == "cpu" and not torch.is_grad_enabled():
+            return torch.from_numpy(self._adjacency_numpy(q.numpy(), files.numpy()))
         links = self.topology[0] if len(self.dynamics) == 1 else self.topology[files].unsqueeze(1)
         A = self.coupling(q, files) + F.softplus(self.base) * links
         eye = torch.eye(A.shape[-1], dtype=A.dtype, device=A.device)
@@ -143,10 +165,19 @@ class DynamicGraph(nn.Module):
         scale = A.sum(-1).rsqrt()  # (B, N, J), degree ≥ 1
         return scale.unsqueeze(-1) * A * scale.unsqueeze(-2)
 
+    def _adjacency_numpy(self, q: np.ndarray, files: np.ndarray) -> np.ndarray:
+        """``adjacency`` where nothing is differentiated (evaluation, prediction on a CPU): the same
+        formula in numpy, ~20 array operations at ~1 µs where torch takes ~5 µs each (tests)."""
+        A = self._coupling_numpy(q, files) + float(F.softplus(self.base)) * self.topology_numpy[files][:, None]
+        delta = A - np.concatenate([A[:, :1], A[:, :-1]], 1)
+        A = A * (1 + np.tanh(float(self.gain) * delta * self.token_rate_hz)) + np.eye(A.shape[-1], dtype=A.dtype)
+        scale = 1 / np.sqrt(A.sum(-1))
+        return scale[..., :, None] * A * scale[..., None, :]
+
     def forward(self, h: torch.Tensor, q: torch.Tensor, files: torch.Tensor) -> torch.Tensor:
         """h (B, J, N, d) tokens, q (B, N, J) angles at the tokens' last frames -> (B, J, N, d)."""
         A = self.adjacency(q, files)  # (B, N, J, J)
         z = h
         for conv in self.convs:
-            z = F.gelu(torch.einsum("bnij,bjnd->bind", A, conv(z)))  # eq. 5, independently at every token time
+            z = F.gelu((A @ conv(z).transpose(1, 2)).transpose(1, 2))  # eq. 5, independently at every token time (einsum "bnij,bjnd->bind", without its parsing)
         return self.norm(h + z)  # residual fusion of Z with H

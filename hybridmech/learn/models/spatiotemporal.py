@@ -32,7 +32,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from hybridmech.learn.models.baselines import horizon_steps, learned_output, zero_
+from hybridmech.learn.models.baselines import horizon_steps, inference_mode_when_no_grad, learned_output, zero_
 
 
 class PatchEmbedding(nn.Module):
@@ -139,6 +139,7 @@ class SpatioTemporal(nn.Module):
         self.graph = None
         self.head = ForecastHead(self.embed.patches * d, horizon, rate_hz, commanded)
 
+    @inference_mode_when_no_grad
     def forward(self, batch):
         x, mask = batch["x"], batch["mask"]  # (B, T, J, 3), (B, J)
         h = self.embed(x)  # (B, J, N, d)
@@ -240,6 +241,7 @@ class SpatioTemporalPhysics(SpatioTemporalGraph):
 
         self.closure = LoopClosure(mjcf, joints) if loop_closure else None
 
+    @inference_mode_when_no_grad
     def forward(self, batch):
         q = super().forward(batch)  # (B, H, J)
         return q if self.closure is None else self.closure(q, batch)
