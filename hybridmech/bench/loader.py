@@ -4,9 +4,9 @@ memory, and peak memory of training on datasets of growing size. The default in-
 measured by the ``train`` suite.
 
 Overhead: ``bench.loader_probe.measure_overhead`` — the same model, optimizer and batch size;
-``steps`` steps from a fresh loader epoch (reading the file) alternate with the same number of
-steps on batches collected beforehand, for ``rounds`` rounds; the best round of each counts, so a
-burst of machine load hits neither. Memory: peak resident set of ``memory_steps`` training steps,
+every step on a batch from a fresh loader epoch (reading the file) is followed by one on a batch
+collected beforehand, so a burst of machine load hits both; the median of ``rounds`` rounds'
+ratios counts. Memory: peak resident set of ``memory_steps`` training steps,
 each dataset size in a fresh process, so one measurement cannot inherit another's pages.
 """
 
@@ -34,7 +34,7 @@ def probe(data: Path, model: str, *args: str) -> dict:
 
 def peak_memory(data: Path, model: str, steps: int) -> dict:
     """Peak RSS of ``steps`` training steps on the lazy path (memory bounded by the shuffle buffer)."""
-    return probe(data, model, "--steps", str(steps), "--rounds", "1", "--in-memory", "never", "--threads", "1")
+    return probe(data, model, "--steps", str(steps), "--rounds", "1", "--in-memory", "never", "--threads", "1", "--min-round-s", "0")
 
 
 def run(settings: LoaderSettings, *, out: Path, quick: bool) -> Result:
@@ -46,7 +46,7 @@ def run(settings: LoaderSettings, *, out: Path, quick: bool) -> Result:
     base = settings.episodes
     paths = {times: dataset(f"loader-{times}x", episodes=base * times, duration_s=settings.duration_s, seed=0) for times in settings.sizes}
     smallest = paths[min(paths)]
-    overhead = {m: measure_overhead(str(smallest), m, steps=settings.steps, rounds=settings.rounds, in_memory="never") for m in settings.models}
+    overhead = {m: measure_overhead(str(smallest), m, steps=settings.steps, rounds=settings.rounds, in_memory="never", min_round_s=settings.min_round_s) for m in settings.models}
     memory = {times: peak_memory(path, settings.memory_model, settings.memory_steps) for times, path in paths.items()}
     overhead_rows = [
         {
@@ -83,7 +83,7 @@ def run(settings: LoaderSettings, *, out: Path, quick: bool) -> Result:
         "loader",
         summary,
         {
-            "training step: lazy loader vs in-memory batches (same process, alternating rounds, best round)": overhead_rows,
+            "training step: lazy loader vs in-memory batches (same process, steps alternating, median round)": overhead_rows,
             "peak memory of training vs dataset size (fresh process each)": memory_rows,
         },
         {"overhead": overhead, "memory": {str(k): v for k, v in memory.items()}},

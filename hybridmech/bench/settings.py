@@ -44,6 +44,7 @@ class LoaderSettings:
     memory_model: str
     memory_steps: int
     threads: int = 1
+    min_round_s: float = 1.0  # a round of cheap steps is lengthened to this (``loader_probe.measure_overhead``)
 
 
 @dataclass(frozen=True)
@@ -60,6 +61,7 @@ class TrainSpeedSettings:
     paper_batch_size: int = 128
     paper_steps: int = 3  # a paper-sized step takes seconds on a CPU
     threads: int = 2
+    min_round_s: float = 1.0  # a round of cheap steps is lengthened to this (``loader_probe.measure_overhead``)
 
 
 @dataclass(frozen=True)

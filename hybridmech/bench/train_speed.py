@@ -5,8 +5,8 @@ step on batches gathered beforehand, with the peak memory of the process.
 
 Every row is one ``bench.loader_probe`` run in a fresh process: ``learn.train.setup`` builds the
 run as ``hybridmech train`` does and ``learn.train.train_step`` is the step, so what is timed is
-what trains. Rounds alternate the data path and the pre-gathered batches; the best round of each
-counts, so a burst of machine load hits neither.
+what trains. Steps on the data path's batches and on pre-gathered ones alternate one by one, so
+a burst of machine load hits both; the median round's ratio counts.
 """
 
 from __future__ import annotations
@@ -28,7 +28,7 @@ def run(settings: TrainSpeedSettings, *, out: Path, quick: bool) -> Result:
     ]
     for model, recipe, batch in cells:
         steps, rounds = (settings.steps, settings.rounds) if recipe == "cpu-small" else (settings.paper_steps, 1)
-        args = ("--recipe", recipe, "--batch-size", str(batch), "--steps", str(steps), "--rounds", str(rounds), *threads)
+        args = ("--recipe", recipe, "--batch-size", str(batch), "--steps", str(steps), "--rounds", str(rounds), "--min-round-s", str(settings.min_round_s), *threads)
         memory = probe(data, model, *args, "--in-memory", "always")
         lazy = probe(data, model, *args, "--in-memory", "never") if recipe == "cpu-small" else None
         raw[f"{model}@{recipe}"] = {"in_memory": memory, "lazy": lazy}
@@ -57,4 +57,4 @@ def run(settings: TrainSpeedSettings, *, out: Path, quick: bool) -> Result:
         summary += (
             " Paper size: " + ", ".join(f"{m} {raw[f'{m}@paper']['in_memory']['windows_per_s']:,.1f} windows/s" for m in settings.paper_models) + "."
         )
-    return Result("train", summary, {"training step: windows/s and data-path cost (fresh process per row, best of alternating rounds)": rows}, raw)
+    return Result("train", summary, {"training step: windows/s and data-path cost (fresh process per row, steps alternating, median round)": rows}, raw)

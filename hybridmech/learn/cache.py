@@ -42,10 +42,8 @@ class WindowCache:
         fields: tuple[str, ...] = (),
         window_stride: int = 1,
         device: torch.device | str = "cpu",
-        window_major: bool | None = None,
     ):
         self.layout, self.spec, self.split = layout, spec, split
-        self.window_major = shuffle if window_major is None else window_major  # training batches: see _build
         self.batch_size, self.shuffle, self.seed, self.window_stride = batch_size, shuffle, seed, window_stride
         self.fields, self.device = set(fields), torch.device(device)
         self.epoch, self.skip_batches = 0, 0
@@ -95,15 +93,12 @@ class WindowCache:
         self.window_end = tensor(np.concatenate(window_ends).astype(np.int64))
         self.window_episode = tensor(np.concatenate(window_episode).astype(np.int64))
         self.window_local = np.concatenate(window_local)  # the stride's phase test runs in numpy
-        # training batches: every window's whole batch row stored contiguously (``table``), so a
-        # batch is one index_select of B contiguous rows per key instead of B·T scattered frames
-        # and a dozen small gathers, which cost the cheapest model (linear) a third of its step;
-        # it takes about t_in times the frames' memory (``estimated_bytes`` counts it)
-        self.table = self._gather_frames(torch.arange(len(self.window_end), device=self.device)) if self.window_major else {}
+        self.window_meta = torch.cat([self.per_episode["meta"][self.window_episode], (self.window_end - self.per_episode["start"][self.window_episode])[:, None]], 1)  # (N, 4)
+        self._views: dict[tuple[str, int], torch.Tensor] = {}
 
     @property
     def bytes(self) -> int:
-        return sum(t.numel() * t.element_size() for t in (*self.frames.values(), *self.table.values()))
+        return sum(t.numel() * t.element_size() for t in self.frames.values())
 
     def _phase(self) -> int:
         return self.epoch % self.window_stride if self.shuffle else 0
@@ -125,52 +120,50 @@ class WindowCache:
         for b in range(self.skip_batches, len(self)):
             yield self.gather(order[b * self.batch_size : (b + 1) * self.batch_size])
 
-    def take(self, name: str, index: torch.Tensor) -> torch.Tensor:
-        """Frames ``index`` (any shape) of field ``name``: one index_select on a 2-D view (3x faster
-        on a CPU than advanced indexing, which pays per gathered row)."""
-        frames = self.frames[name]
-        rows = torch.index_select(frames.view(len(frames), -1), 0, index.reshape(-1))
-        return rows.view(*index.shape, *frames.shape[1:])
+    def runs(self, name: str, first: torch.Tensor, length: int) -> torch.Tensor:
+        """Frames first … first + length − 1 of field ``name`` for every window, (B, length, …).
+        A window's frames are consecutive in memory, so the field seen as every run of ``length``
+        frames is a strided view (no copy) and a batch is one ``index_select`` of B rows from it:
+        no table of every window's rows (t_in times the frames' memory) and, at the batch sizes of
+        training, ~10 % faster than gathering from one (``linear``'s step pays for every copy)."""
+        if (name, length) not in self._views:
+            frames = self.frames[name]
+            shape, strides = (len(frames) - length + 1, length, *frames.shape[1:]), (frames.stride(0), *frames.stride())
+            self._views[name, length] = frames.as_strided(shape, strides)
+        return torch.index_select(self._views[name, length], 0, first)
 
     def gather(self, ids: torch.Tensor) -> dict[str, torch.Tensor]:
         """The batch of windows ``ids`` (B,): the keys and shapes of ``windows.collate``."""
-        if self.table:
-            return {key: torch.index_select(rows, 0, ids) for key, rows in self.table.items()}
-        return self._gather_frames(ids)
-
-    def _gather_frames(self, ids: torch.Tensor) -> dict[str, torch.Tensor]:
-        f, T, H, take = self.frames, self.spec.t_in, self.spec.horizon, self.take
-        end = self.window_end[ids]  # (B,) flat frame index of each window's last input frame
-        episode = self.window_episode[ids]
-        past = end[:, None] + torch.arange(-T + 1, 1, device=self.device)  # (B, T)
-        future = end[:, None] + torch.arange(1, H + 1, device=self.device)  # (B, H)
-        meta = self.per_episode["meta"][episode]
+        f, T, H, runs = self.frames, self.spec.t_in, self.spec.horizon, self.runs
+        end = torch.index_select(self.window_end, 0, ids)  # (B,) flat frame index of each window's last input frame
+        episode = torch.index_select(self.window_episode, 0, ids)
+        past, future = end - (T - 1), end + 1  # the first frame of the history and of the future
         batch = {
-            "x": take("x", past),  # (B, T, J, 3)
-            "q_hist": take("q", past),  # (B, T, J)
-            "q_last": take("q", end),
-            "qd_last": take("qd", end),
-            "mask": self.per_episode["mask"][episode],
-            "dq_scale": self.per_episode["dq_scale"][episode],
-            "y": take("q_exact", future),  # (B, H, J)
-            "meta": torch.cat([meta, (end - self.per_episode["start"][episode])[:, None]], 1),  # (B, 4)
+            "x": runs("x", past, T),  # (B, T, J, 3)
+            "q_hist": runs("q", past, T),  # (B, T, J)
+            "q_last": torch.index_select(f["q"], 0, end),
+            "qd_last": torch.index_select(f["qd"], 0, end),
+            "mask": torch.index_select(self.per_episode["mask"], 0, episode),
+            "dq_scale": torch.index_select(self.per_episode["dq_scale"], 0, episode),
+            "y": runs("q_exact", future, H),  # (B, H, J)
+            "meta": torch.index_select(self.window_meta, 0, ids),  # (B, 4)
         }
         if "cmd" in f:
-            batch["cmd"] = take("cmd", future)  # the normalized reference angles of the future frames
+            batch["cmd"] = runs("cmd", future, H)  # the normalized reference angles of the future frames
         if "time" in f:
-            stencil = torch.cat([end[:, None], future], 1)  # (B, H+1)
-            batch["times"] = (take("time", stencil) - take("time", end)[:, None]).float()
-            batch["tau_bar"] = take("tau_bar", future)
-            batch["stencil_weight"] = take("stencil_weight", future)
-            batch["q_anchor"] = take("q_exact", end)
+            stencil = runs("time", end, H + 1)  # (B, H+1): the last input frame's time and the future's
+            batch["times"] = (stencil - stencil[:, :1]).float()
+            batch["tau_bar"] = runs("tau_bar", future, H)
+            batch["stencil_weight"] = runs("stencil_weight", future, H)
+            batch["q_anchor"] = torch.index_select(f["q_exact"], 0, end)
         if "ee" in f:
-            batch["ee"] = take("ee", future)
-            batch["ee_quat"] = take("ee_quat", future)
-            batch["anchors"] = take("anchors", future)
+            batch["ee"] = runs("ee", future, H)
+            batch["ee_quat"] = runs("ee_quat", future, H)
+            batch["anchors"] = runs("anchors", future, H)
         return batch
 
 
-def estimated_bytes(layout: Layout, spec: WindowSpec, split: str, fields: tuple[str, ...], window_major: bool = False) -> int:
+def estimated_bytes(layout: Layout, spec: WindowSpec, split: str, fields: tuple[str, ...]) -> int:
     """What a ``WindowCache`` of the split would hold, from the episode lengths alone."""
     J = layout.joints
     per_frame = J * (3 + 3) + (J if spec.track == "commanded" else 0)  # x, q, qd, q_exact (+ cmd: the reference q_ref)
@@ -178,15 +171,8 @@ def estimated_bytes(layout: Layout, spec: WindowSpec, split: str, fields: tuple[
         per_frame += J + 3  # tau_bar, time (float64), stencil_weight
     if "kinematics" in fields:
         per_frame += 3 + 4 + 3 * J
-    frames = windows = 0
-    for src in layout.sources:
-        rows = src.rows(split, spec)
-        n = (src.episode_length[rows] - 1) // src.decimation(spec.rate_hz) + 1
-        frames += int(n.sum())
-        windows += int(np.maximum(n - spec.t_in - spec.horizon + 1, 0).sum())
-    H = spec.horizon
-    per_window = spec.t_in * J * 4 + 3 * H * J + 8 * J + 2 * H + 8 if window_major else 0  # a batch row of every window
-    return 4 * (per_frame * frames + per_window * windows)
+    frames = sum(int(((src.episode_length[src.rows(split, spec)] - 1) // src.decimation(spec.rate_hz) + 1).sum()) for src in layout.sources)
+    return 4 * per_frame * frames
 
 
 def available_memory() -> int:
@@ -194,8 +180,8 @@ def available_memory() -> int:
     return resources.available_memory() or os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_AVPHYS_PAGES")
 
 
-def fits_in_memory(layout: Layout, spec: WindowSpec, split: str, fields: tuple[str, ...], window_major: bool = False) -> bool:
-    return estimated_bytes(layout, spec, split, fields, window_major) <= min(MEMORY_CAP, MEMORY_SHARE * available_memory())
+def fits_in_memory(layout: Layout, spec: WindowSpec, split: str, fields: tuple[str, ...]) -> bool:
+    return estimated_bytes(layout, spec, split, fields) <= min(MEMORY_CAP, MEMORY_SHARE * available_memory())
 
 
 def windows_for(
@@ -204,7 +190,7 @@ def windows_for(
     """The split's batches: cached in memory (``in_memory`` "always", or "auto" when it fits) or
     read lazily (``in_memory`` "never", or "auto" when it does not)."""
     fields = tuple(options.get("fields", ()))
-    cached = in_memory == "always" or (in_memory == "auto" and fits_in_memory(layout, spec, split, fields, bool(options.get("shuffle"))))
+    cached = in_memory == "always" or (in_memory == "auto" and fits_in_memory(layout, spec, split, fields))
     if cached:
         return WindowCache(layout, spec, split, device=device, **options)
     return WindowStream(layout, spec, split, group_episodes=group_episodes, **options)

@@ -2,6 +2,7 @@
 the strict settings files."""
 
 import json
+import statistics
 import subprocess
 import sys
 from pathlib import Path
@@ -206,10 +207,11 @@ def test_an_unknown_suite_is_refused_with_the_choices():
 def test_tiny_loader_suite_measures_both_paths_and_memory_per_size(tmp_path):
     from hybridmech.bench import loader
 
-    settings = LoaderSettings(episodes=6, duration_s=1.5, sizes=(1, 2), models=("linear",), steps=4, rounds=1, memory_model="linear", memory_steps=5)
+    settings = LoaderSettings(episodes=6, duration_s=1.5, sizes=(1, 2), models=("linear",), steps=4, rounds=2, memory_model="linear", memory_steps=5, min_round_s=0)
     result = loader.run(settings, out=tmp_path, quick=True)
     r = result.data["overhead"]["linear"]
-    assert r["step_s_loader"] > 0 and r["step_s_in_memory"] > 0 and r["ratio"] == r["step_s_loader"] / r["step_s_in_memory"]
+    assert r["step_s_loader"] > 0 and r["step_s_in_memory"] > 0 and r["steps"] == 4
+    assert len(r["round_ratios"]) == 2 and r["ratio"] == statistics.median(r["round_ratios"])  # the median round
     memory = result.data["memory"]
     assert set(memory) == {"1", "2"} and memory["2"]["train_windows"] > memory["1"]["train_windows"]
     assert all(m["steps"] == 5 and m["peak_rss_mb"] > 50 for m in memory.values())  # a real process with torch in it
@@ -233,13 +235,13 @@ def test_tiny_train_suite_times_every_path_in_fresh_processes(tmp_path):
     from hybridmech.bench import train_speed
     from hybridmech.bench.settings import TrainSpeedSettings
 
-    settings = TrainSpeedSettings(episodes=6, duration_s=3.0, models=("linear", "st"), paper_models=(), steps=2, rounds=1, batch_size=32)
+    settings = TrainSpeedSettings(episodes=6, duration_s=3.0, models=("linear", "st"), paper_models=(), steps=2, rounds=1, batch_size=32, min_round_s=0)
     result = train_speed.run(settings, out=tmp_path, quick=True)
     for name in ("linear", "st"):
         cell = result.data[f"{name}@cpu-small"]
         assert cell["in_memory"]["data_path"] == "WindowCache" and cell["lazy"]["data_path"] == "WindowStream"
         for path in cell.values():
-            assert path["windows_per_s"] > 0 and path["ratio"] == path["step_s_loader"] / path["step_s_in_memory"]
+            assert path["windows_per_s"] > 0 and path["ratio"] == path["round_ratios"][0] and path["steps"] == 2
             assert path["peak_rss_mb"] > 50  # a real process with torch in it
     assert "linear" in result.summary and "st" in result.summary
 

@@ -23,9 +23,8 @@ def test_cached_batches_equal_the_lazy_ones(data6, data10, track):
     fields = ("physics", "kinematics")
     lazy = list(WindowStream(layout, spec, "val", batch_size=64, shuffle=False, fields=fields))
     cached = list(WindowCache(layout, spec, "val", batch_size=64, shuffle=False, fields=fields))
-    window_major = list(WindowCache(layout, spec, "val", batch_size=64, shuffle=False, fields=fields, window_major=True))
-    assert len(lazy) == len(cached) == len(window_major) > 1
-    for a, b in [*zip(lazy, cached, strict=True), *zip(lazy, window_major, strict=True)]:
+    assert len(lazy) == len(cached) > 1
+    for a, b in zip(lazy, cached, strict=True):
         assert a.keys() == b.keys()
         for key in a:
             assert a[key].dtype == b[key].dtype and a[key].shape == b[key].shape, key
