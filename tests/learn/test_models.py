@@ -83,6 +83,30 @@ def test_learned_models_start_at_constant_velocity(batches):
         torch.testing.assert_close(model(batch), expected, msg=name)
 
 
+@pytest.mark.parametrize("mixed", [False, True], ids=["dof6", "dof6+dof10"])
+def test_a_prediction_without_grad_is_the_same_ordinary_tensor(batches, data6, data10, mixed):
+    """Where nothing is differentiated every learned model runs its fast path (inference mode;
+    ``full``'s closure and the graph in MuJoCo and numpy): the same prediction to round-off, also
+    for a batch of two mechanisms (padded joints), handed back as an ordinary tensor a caller may
+    still use in autograd."""
+    layout, batch = batches[6]
+    if mixed:
+        layout = build_layout([data6, data10], SPEC)
+        batch = next(iter(WindowStream(layout, SPEC, "train", batch_size=64, shuffle=True)))
+        assert len(batch["meta"][:, 0].unique()) == 2
+    for name in TRAINABLE:
+        model = _model(name, layout).eval()
+        for p in model.parameters():  # away from the zero-initialized start, so every part counts
+            torch.nn.init.normal_(p, std=0.05) if p.dim() > 1 else None
+        with torch.no_grad():
+            fast = model(batch)
+        assert not fast.is_inference() and not fast.requires_grad, name
+        torch.testing.assert_close(fast, model(batch).detach(), rtol=1e-4, atol=1e-5, msg=name)
+        weight = torch.ones_like(fast, requires_grad=True)
+        (fast * weight).sum().backward()  # usable in a graph of the caller's
+        assert weight.grad is not None
+
+
 def test_the_graph_follows_the_state(batches):
     """The adjacency's off-diagonal entries change across the windows of one configuration and
     between configurations by tens of percent of their value, not by round-off (the old all-pairs

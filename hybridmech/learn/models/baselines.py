@@ -25,8 +25,9 @@ class ZeroVelocity(nn.Module):
 def inference_mode_when_no_grad(forward):
     """A model's ``forward`` that, called where nothing is differentiated (``torch.no_grad``:
     evaluation, prediction), runs under ``torch.inference_mode``: no version counters or autograd
-    metadata on any intermediate, ~8 % of a batch-1 prediction of ``full`` on a CPU. The output is
-    handed back as an ordinary tensor (a clone), so a caller may still use it anywhere."""
+    metadata on any intermediate, ~8 % of a batch-1 prediction of ``full`` on a CPU. Every learned
+    model's forward has it. The output is handed back as an ordinary tensor (a clone), so a caller
+    may still use it anywhere, autograd included."""
 
     @functools.wraps(forward)
     def wrapped(self, batch):
@@ -88,6 +89,7 @@ class Linear(nn.Module):
         self.bias = nn.Parameter(torch.zeros(joints, horizon))
         self.register_buffer("steps", horizon_steps(horizon, rate_hz), persistent=False)
 
+    @inference_mode_when_no_grad
     def forward(self, batch):
         x = batch["x"]  # (B, T, J, 3)
         x = x - x[:, -1:]  # last-value normalization

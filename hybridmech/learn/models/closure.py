@@ -102,24 +102,24 @@ class LoopClosure(nn.Module):
         family's): MuJoCo's kinematics and numpy in float64, ~3 µs a state and a dozen array
         operations, where the torch tree's hundreds of small operations made a batch-1 prediction
         of ``full`` 4x slower. The same step to round-off (tests)."""
-        files, dq_np = batch["meta"][:, 0].numpy(), dq.detach().numpy()
+        files, dq_np = batch["meta"].numpy()[:, 0], dq.detach().numpy()
         q = batch["q_last"].numpy()[:, None].astype(np.float64) + dq_np  # (B, H, J) predicted angles
         history = batch["q_hist"].numpy()[:, -OFFSET_FRAMES:].astype(np.float64)  # (B, K, J) measured
         step = np.zeros(q.shape)
-        for f in set(files.tolist()):
+        for f in range(len(self.passive)) if len(self.passive) == 1 else set(files.tolist()):
             passive = self.passive[f]
             if not passive:
                 continue
-            rows, nv = np.flatnonzero(files == f), self.mujoco[f][0].nv
+            rows, nv = slice(None) if len(self.passive) == 1 else np.flatnonzero(files == f), self.mujoco[f][0].nv
             residual, jac = self._violation(f, q[rows, :, :nv], jacobian=True)  # (n, H, C), (n, H, C, nv)
             residual -= self._violation(f, history[rows, :, :nv])[0].sum(1, keepdims=True) / OFFSET_FRAMES  # − r₀
             jac_p = jac[..., passive]  # (n, H, C, P)
             normal = jac_p.swapaxes(-1, -2) @ jac_p  # (n, H, P, P)
             mu = DAMPING * np.maximum(np.trace(normal, axis1=-2, axis2=-1) / len(passive), 1e-30)
             normal += mu[..., None, None] * np.eye(len(passive))
-            rows_step = np.zeros((len(rows), q.shape[1], nv))
-            rows_step[..., passive] = -np.linalg.solve(normal, jac_p.swapaxes(-1, -2) @ residual[..., None])[..., 0]
-            step[rows, :, :nv] = rows_step
+            closed = step[rows, :, :nv] if isinstance(rows, slice) else np.zeros((len(rows), *q.shape[1:2], nv))  # (n, H, nv)
+            closed[..., passive] = -np.linalg.solve(normal, jac_p.swapaxes(-1, -2) @ residual[..., None])[..., 0]
+            step[rows, :, :nv] = closed
         return torch.from_numpy(dq_np + step.astype(dq_np.dtype))
 
     def _violation(self, f: int, q: np.ndarray, jacobian: bool = False) -> tuple[np.ndarray, np.ndarray | None]:

@@ -10,6 +10,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from hybridmech.learn.models.baselines import inference_mode_when_no_grad
 from hybridmech.learn.models.spatiotemporal import ForecastHead
 
 
@@ -56,6 +57,7 @@ class LSTMForecaster(nn.Module):
         self.features = JointFeatures(t_in, horizon, d, joints)
         self.head = ForecastHead(self.features.features, horizon, rate_hz, commanded)
 
+    @inference_mode_when_no_grad
     def forward(self, batch):
         h, _ = self.lstm(_tokens(batch))  # (B, T, d)
         return self.head(self.features(h), batch)
@@ -177,6 +179,7 @@ class MambaForecaster(nn.Module):
         self.features = JointFeatures(t_in, horizon, d, joints)
         self.head = ForecastHead(self.features.features, horizon, rate_hz, commanded)
 
+    @inference_mode_when_no_grad
     def forward(self, batch):
         h = self.embed(_tokens(batch))  # (B, T, d)
         for norm, block in zip(self.norms, self.blocks, strict=True):
