@@ -93,7 +93,10 @@ class WindowCache:
         self.window_end = tensor(np.concatenate(window_ends).astype(np.int64))
         self.window_episode = tensor(np.concatenate(window_episode).astype(np.int64))
         self.window_local = np.concatenate(window_local)  # the stride's phase test runs in numpy
-        self.window_meta = torch.cat([self.per_episode["meta"][self.window_episode], (self.window_end - self.per_episode["start"][self.window_episode])[:, None]], 1)  # (N, 4)
+        # what a window takes from its episode, per window: one index_select each, not two
+        episode = self.window_episode
+        self.window_meta = torch.cat([self.per_episode["meta"][episode], (self.window_end - self.per_episode["start"][episode])[:, None]], 1)  # (N, 4)
+        self.window_mask, self.window_dq_scale = self.per_episode["mask"][episode], self.per_episode["dq_scale"][episode]  # (N, J)
         self._views: dict[tuple[str, int], torch.Tensor] = {}
 
     @property
@@ -136,15 +139,14 @@ class WindowCache:
         """The batch of windows ``ids`` (B,): the keys and shapes of ``windows.collate``."""
         f, T, H, runs = self.frames, self.spec.t_in, self.spec.horizon, self.runs
         end = torch.index_select(self.window_end, 0, ids)  # (B,) flat frame index of each window's last input frame
-        episode = torch.index_select(self.window_episode, 0, ids)
         past, future = end - (T - 1), end + 1  # the first frame of the history and of the future
         batch = {
             "x": runs("x", past, T),  # (B, T, J, 3)
             "q_hist": runs("q", past, T),  # (B, T, J)
             "q_last": torch.index_select(f["q"], 0, end),
             "qd_last": torch.index_select(f["qd"], 0, end),
-            "mask": torch.index_select(self.per_episode["mask"], 0, episode),
-            "dq_scale": torch.index_select(self.per_episode["dq_scale"], 0, episode),
+            "mask": torch.index_select(self.window_mask, 0, ids),
+            "dq_scale": torch.index_select(self.window_dq_scale, 0, ids),
             "y": runs("q_exact", future, H),  # (B, H, J)
             "meta": torch.index_select(self.window_meta, 0, ids),  # (B, 4)
         }
