@@ -106,7 +106,7 @@ class LoopClosure(nn.Module):
         q = batch["q_last"].numpy()[:, None].astype(np.float64) + dq_np  # (B, H, J) predicted angles
         history = batch["q_hist"].numpy()[:, -OFFSET_FRAMES:].astype(np.float64)  # (B, K, J) measured
         step = np.zeros(q.shape)
-        for f in range(len(self.passive)) if len(self.passive) == 1 else set(files.tolist()):
+        for f in set(files.tolist()):
             passive = self.passive[f]
             if not passive:
                 continue
