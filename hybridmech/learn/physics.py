@@ -44,20 +44,21 @@ def stencil_average(t: np.ndarray, values: np.ndarray, step: int, n: int) -> np.
     central-difference stencil (n, J), with the weights w_m by which semi-implicit Euler turns
     the cycles' accelerations into the second difference of the decimated positions (module
     docstring, point 2); NaN at the first and last frame. ``t`` (K,) the 1 kHz instants,
-    ``values`` (K, J) a per-cycle quantity (accelerations, forces), ``step`` cycles per frame."""
+    ``values`` (K, J) a per-cycle quantity (accelerations, forces), ``step`` cycles per frame.
+    All frames at once: bit for bit the per-frame loop of the definition (tested), ~25× faster,
+    which is most of what reading an episode with its physics fields costs."""
     h = np.diff(t)  # (K-1,) real cycle durations
-    K = len(values)
     out = np.full((n, values.shape[1]), np.nan)
-    for i in range(1, n - 1):
-        k = i * step
-        if k + step >= K:
-            break
-        fwd = np.arange(k, k + step)
-        bwd = np.arange(k - step + 1, k)
-        t_plus, t_minus = t[k + step] - t[k], t[k] - t[k - step]
-        w_fwd = h[fwd] * (t[k + step] - t[fwd]) / t_plus
-        w_bwd = h[bwd] * (t[bwd] - t[k - step]) / t_minus
-        out[i] = (w_fwd @ values[fwd] + w_bwd @ values[bwd]) / (0.5 * (t_plus + t_minus))
+    inner = np.arange(1, n - 1)
+    inner = inner[inner * step + step < len(values)]  # frames whose whole stencil was logged
+    k = inner * step  # (I,) each frame's cycle
+    fwd = k[:, None] + np.arange(step)  # (I, step) the cycles after it, k … k+step−1
+    bwd = k[:, None] + np.arange(1 - step, 0)  # (I, step−1) the cycles before it, k−step+1 … k−1
+    t_plus, t_minus = t[k + step] - t[k], t[k] - t[k - step]
+    w_fwd = h[fwd] * (t[k + step][:, None] - t[fwd]) / t_plus[:, None]
+    w_bwd = h[bwd] * (t[bwd] - t[k - step][:, None]) / t_minus[:, None]
+    # one vector-matrix product per frame, as the loop's `w @ values[cycles]`: the same sums
+    out[inner] = ((w_fwd[:, None] @ values[fwd])[:, 0] + (w_bwd[:, None] @ values[bwd])[:, 0]) / (0.5 * (t_plus + t_minus))[:, None]
     return out
 
 

@@ -121,3 +121,40 @@ def test_posture_error_is_zero_on_the_truth_and_measures_a_rotation(data6):
     turned[..., wrist] += np.deg2rad(2.0)
     _, quat_turned = fk.ee(turned)
     np.testing.assert_allclose(orientation_error_deg(quat_turned.numpy(), logged.numpy()), 2.0, atol=1e-2)
+
+
+def _stencil_average_per_frame(t, values, step, n):
+    """The definition of ``physics.stencil_average``, one frame at a time: its reference."""
+    h = np.diff(t)
+    out = np.full((n, values.shape[1]), np.nan)
+    for i in range(1, n - 1):
+        k = i * step
+        if k + step >= len(values):
+            break
+        fwd, bwd = np.arange(k, k + step), np.arange(k - step + 1, k)
+        t_plus, t_minus = t[k + step] - t[k], t[k] - t[k - step]
+        w_fwd = h[fwd] * (t[k + step] - t[fwd]) / t_plus
+        w_bwd = h[bwd] * (t[bwd] - t[k - step]) / t_minus
+        out[i] = (w_fwd @ values[fwd] + w_bwd @ values[bwd]) / (0.5 * (t_plus + t_minus))
+    return out
+
+
+@pytest.mark.parametrize("dof", [6, 10])
+def test_the_stencil_average_is_its_per_frame_definition_bit_for_bit(data6, data10, dof):
+    """τ̄ and ρ of every frame at once equal the per-frame loop exactly (NaN ends included), on
+    jittered 1 kHz clocks, at the training rate and at 1 kHz (a stencil of one cycle), and on an
+    episode cut short of its last stencil."""
+    src = build_layout([data6 if dof == 6 else data10], SPEC).sources[0]
+    f = bulk(src.path)
+    for row in src.rows("train", SPEC)[:3]:
+        s, length = int(src.episode_start[row]), int(src.episode_length[row])
+        t, tau = f["time"][s : s + length].astype(np.float64), f["tau_exact"][s : s + length].astype(np.float64)
+        for step, cut in ((src.decimation(SPEC.rate_hz), 0), (1, 0), (10, 7)):
+            n = (length - cut - 1) // step + 1
+            for values in (tau[: length - cut], np.ones((length - cut, 1))):
+                fast, slow = (
+                    physics.stencil_average(t[: length - cut], values, step, n),
+                    _stencil_average_per_frame(t[: length - cut], values, step, n),
+                )
+                assert np.array_equal(fast, slow, equal_nan=True), (row, step, cut)
+                assert np.isnan(fast[[0, -1]]).all() and np.isfinite(fast[1:-1]).all()
