@@ -64,7 +64,7 @@ class LoopClosure(nn.Module):
             )
             pairs = (model.eq_obj1id[active].astype(int), model.eq_obj2id[active].astype(int))  # the sites of each connect
             self.mujoco.append((model, mujoco.MjData(model), pairs) if site_connects else None)
-        self.mujoco_closes_all = all(fast is not None or not passive for fast, passive in zip(self.mujoco, self.passive))
+        self.mujoco_closes_all = all(fast is not None or not passive for fast, passive in zip(self.mujoco, self.passive, strict=True))
 
     def forward(self, dq: torch.Tensor, batch: dict[str, torch.Tensor]) -> torch.Tensor:
         if not torch.is_grad_enabled() and dq.device.type == "cpu" and dq.dtype in (torch.float32, torch.float64) and self.mujoco_closes_all:
