@@ -91,6 +91,7 @@ def measure_overhead(
         # on a pre-gathered batch, so a change in machine load hits both alike; each round gives
         # one ratio, and the median round counts
         with_loader, in_memory_s, ratios = [], [], []
+        faults = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
         for r in range(rounds):
             fresh, loader_s, memory_s = fresh_batches(r), 0.0, 0.0
             for i in range(wanted):
@@ -103,6 +104,7 @@ def measure_overhead(
             with_loader.append(loader_s / wanted)
             in_memory_s.append(memory_s / wanted)
             ratios.append(loader_s / memory_s)
+        faults = resource.getrusage(resource.RUSAGE_SELF).ru_minflt - faults
         run.steps_log.close()
     loader_s, memory_s = min(with_loader), min(in_memory_s)
     rows = run.config.batch_size
@@ -120,6 +122,7 @@ def measure_overhead(
         "train_windows": stream.windows,
         "ratio": statistics.median(ratios),
         "round_ratios": ratios,
+        "page_faults_per_step": faults / (2 * wanted * rounds),  # minor faults: memory the allocator did not keep
     }
 
 
@@ -143,6 +146,14 @@ if __name__ == "__main__":
     if a.threads:
         torch.set_num_threads(a.threads)
     result = measure_overhead(
-        a.data, a.model, a.recipe, steps=a.steps, rounds=a.rounds, in_memory=a.in_memory, workers=a.workers, batch_size=a.batch_size, min_round_s=a.min_round_s
+        a.data,
+        a.model,
+        a.recipe,
+        steps=a.steps,
+        rounds=a.rounds,
+        in_memory=a.in_memory,
+        workers=a.workers,
+        batch_size=a.batch_size,
+        min_round_s=a.min_round_s,
     )
     print(json.dumps(result | {"peak_rss_mb": peak_rss_mb()}))

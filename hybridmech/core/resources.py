@@ -1,10 +1,12 @@
-"""Where the shipped data folders live, installed or in a checkout, and how much memory the
-machine has free.
+"""Where the shipped data folders live, installed or in a checkout, how much memory the machine
+has free, and how the process keeps what it frees.
 
 The wheel carries ``models_xml/``, ``generators/``, ``training/`` and ``benchmarks/`` inside the
 package; an editable install (or a plain checkout) finds them at the repository root.
 """
 
+import ctypes
+import functools
 from pathlib import Path
 
 _PACKAGE = Path(__file__).resolve().parents[1]  # hybridmech/
@@ -45,3 +47,24 @@ def available_memory() -> int | None:
     except OSError:
         pass
     return None
+
+
+KEPT_BLOCK = 32 << 20  # glibc's largest mmap threshold: blocks up to this come from the heap ...
+KEPT_FREE = 256 << 20  # ... and up to this much freed heap stays with the process
+
+
+@functools.cache
+def keep_freed_memory() -> bool:
+    """Have glibc serve blocks of up to 32 MB from the heap and keep up to 256 MB of freed heap,
+    instead of mapping each large block afresh and handing freed memory back to the kernel. The
+    in-memory data path allocates a new ~16 MB chunk of batches every few steps; with glibc's
+    dynamic thresholds those chunks came from fresh pages, faulted in one by one: 25–150 minor
+    faults per step in the loader probe, ~0.2 ms per batch on a 2-core VM (~6 % of ``linear``'s
+    step), and ~0 faults with this. Process-wide, once; False where the C library has no
+    ``mallopt`` (not glibc)."""
+    try:
+        mallopt = ctypes.CDLL("libc.so.6").mallopt
+    except (OSError, AttributeError):
+        return False
+    M_TRIM_THRESHOLD, M_MMAP_THRESHOLD = -1, -3
+    return bool(mallopt(M_MMAP_THRESHOLD, KEPT_BLOCK)) and bool(mallopt(M_TRIM_THRESHOLD, KEPT_FREE))

@@ -3,8 +3,8 @@ training device, and windows gathered by index.
 
 At the training rate a whole split is small (the default dataset's training windows, physics
 fields included, are ~20 MB at 100 Hz), so reading, decimating and normalizing once and then
-indexing is all a step needs: one gather per field, no Python loop over episodes, no copy
-through a DataLoader. ``WindowCache`` yields the same batches as ``windows.WindowStream`` (same
+indexing is all a step needs: one gather per field for a chunk of batches, no Python loop over
+episodes, no copy through a DataLoader. ``WindowCache`` yields the same batches as ``windows.WindowStream`` (same
 keys, shapes and values; in the same order when not shuffled) and has the same epoch interface
 (``epoch``, ``skip_batches``, ``windows``, ``len``). ``windows_for`` picks it whenever the split
 fits comfortably in memory, and the lazy ``WindowStream`` otherwise.
@@ -25,6 +25,7 @@ from hybridmech.learn.windows import MODALITIES, Layout, WindowSpec, WindowStrea
 
 MEMORY_SHARE = 0.25  # the cache may take this share of the available memory ...
 MEMORY_CAP = 8 << 30  # ... and at most this many bytes
+CHUNK_BYTES = 16 << 20  # the batches one gather takes (``WindowCache.__iter__``)
 
 
 class WindowCache:
@@ -41,13 +42,16 @@ class WindowCache:
         seed: int = 0,
         fields: tuple[str, ...] = (),
         window_stride: int = 1,
+        q_hist: bool = True,
         device: torch.device | str = "cpu",
     ):
         self.layout, self.spec, self.split = layout, spec, split
         self.batch_size, self.shuffle, self.seed, self.window_stride = batch_size, shuffle, seed, window_stride
-        self.fields, self.device = set(fields), torch.device(device)
+        self.fields, self.q_hist, self.device = set(fields), q_hist, torch.device(device)
         self.epoch, self.skip_batches = 0, 0
         self.episodes, self.config_offsets = split_episodes(layout, spec, split)
+        if self.device.type == "cpu":
+            resources.keep_freed_memory()  # each chunk of batches reuses freed memory, not fresh pages
         self._build()
 
     def _build(self) -> None:
@@ -80,28 +84,35 @@ class WindowCache:
             dq_scale[:n_j] = norm["dq_scale"]
             per_episode["mask"].append(mask)
             per_episode["dq_scale"].append(dq_scale)
-            per_episode["meta"].append(np.array([self.layout.slot(k), self.config_offsets[k] + int(src.episode_config[row]), e]))
-            per_episode["start"].append(np.array(offset))
+            per_episode["meta"].append(np.array([self.layout.slot(k), self.config_offsets[k] + int(src.episode_config[row]), e], np.int64))
+            per_episode["start"].append(np.array(offset, np.int64))
             local = np.arange(windows)
             window_local.append(local)
-            window_ends.append(offset + T - 1 + local)
+            window_ends.append((offset + T - 1 + local).astype(np.int64))
             window_episode.append(np.full(windows, e))
             offset += n
         tensor = lambda a: torch.from_numpy(np.ascontiguousarray(a)).to(self.device)  # noqa: E731
-        self.frames = {name: tensor(np.concatenate(parts)) for name, parts in frames.items()}
-        self.per_episode = {name: tensor(np.stack(parts)) for name, parts in per_episode.items()}
-        self.window_end = tensor(np.concatenate(window_ends).astype(np.int64))
-        self.window_episode = tensor(np.concatenate(window_episode).astype(np.int64))
+        flat = {name: np.concatenate(parts) for name, parts in frames.items()}
+        episode_of = {name: np.stack(parts) for name, parts in per_episode.items()}
+        end, episode = np.concatenate(window_ends), np.concatenate(window_episode)
         self.window_local = np.concatenate(window_local)  # the stride's phase test runs in numpy
-        # what a window takes from its episode, per window: one index_select each, not two
-        episode = self.window_episode
-        self.window_meta = torch.cat([self.per_episode["meta"][episode], (self.window_end - self.per_episode["start"][episode])[:, None]], 1)  # (N, 4)
-        self.window_mask, self.window_dq_scale = self.per_episode["mask"][episode], self.per_episode["dq_scale"][episode]  # (N, J)
-        self._views: dict[tuple[str, int], torch.Tensor] = {}
+        # per window, what it takes from its episode and its last input frame: one index_select
+        # per table, where each would be a gather of its own (linear's step pays for every op)
+        self.window_first = tensor(end - (T - 1))  # (N,) flat index of each window's first input frame
+        self.window_meta = tensor(np.concatenate([episode_of["meta"][episode], (end - episode_of["start"][episode])[:, None]], 1))  # (N, 4)
+        self.window_mask = tensor(episode_of["mask"][episode])  # (N, J)
+        self.window_last = tensor(
+            np.stack([flat["q"][end], flat.pop("qd")[end], episode_of["dq_scale"][episode]], 1)
+        )  # (N, 3, J): q, qd at the last input frame; dq_scale
+        if not self.q_hist:
+            del flat["q"]  # the frames' raw angles serve q_hist only
+        self.frames = {name: tensor(value) for name, value in flat.items()}
+        self._views: dict[tuple[str, int, int], torch.Tensor] = {}
 
     @property
     def bytes(self) -> int:
-        return sum(t.numel() * t.element_size() for t in self.frames.values())
+        tables = [*self.frames.values(), self.window_first, self.window_meta, self.window_mask, self.window_last]
+        return sum(t.numel() * t.element_size() for t in tables)
 
     def _phase(self) -> int:
         return self.epoch % self.window_stride if self.shuffle else 0
@@ -119,62 +130,88 @@ class WindowCache:
         return -(-self.windows // self.batch_size)
 
     def __iter__(self):
+        """The epoch's batches from ``skip_batches`` on. They are gathered a chunk of ~CHUNK_BYTES
+        at a time and handed out as its slices, so each key costs one ``index_select`` per chunk,
+        not per batch. A batch's ~8 small gathers are ~0.2 ms of call overhead, ~6 % of
+        ``linear``'s 3 ms step. Measured on ``linear``, alternated in one process: a step with
+        its batch gathered alone costs 1.12× a step on a pre-gathered batch; with chunks of
+        2/4/8/16/32 MB it costs 1.10/1.08/1.07/1.05/1.05×."""
         order = torch.from_numpy(self.order()).to(self.device)
-        for b in range(self.skip_batches, len(self)):
-            yield self.gather(order[b * self.batch_size : (b + 1) * self.batch_size])
+        B, batches = self.batch_size, self.chunk_batches()
+        for first in range(self.skip_batches, len(self), batches):
+            chunk = {name: value.split(B) for name, value in self.gather(order[first * B : (first + batches) * B]).items()}
+            for i in range(len(chunk["meta"])):
+                yield {name: parts[i] for name, parts in chunk.items()}
 
-    def runs(self, name: str, first: torch.Tensor, length: int) -> torch.Tensor:
-        """Frames first … first + length − 1 of field ``name`` for every window, (B, length, …).
-        A window's frames are consecutive in memory, so the field seen as every run of ``length``
-        frames is a strided view (no copy) and a batch is one ``index_select`` of B rows from it:
-        no table of every window's rows (t_in times the frames' memory) and, at the batch sizes of
-        training, ~10 % faster than gathering from one (``linear``'s step pays for every copy)."""
-        if (name, length) not in self._views:
-            frames = self.frames[name]
+    def chunk_batches(self) -> int:
+        """How many batches one gather takes: ~CHUNK_BYTES of them, at least one."""
+        if len(self.window_first) == 0:
+            return 1
+        one = self.gather(torch.zeros(1, dtype=torch.long, device=self.device))
+        window_bytes = sum(t.numel() * t.element_size() for t in one.values())
+        return max(1, CHUNK_BYTES // (window_bytes * self.batch_size))
+
+    def runs(self, name: str, first: torch.Tensor, length: int, offset: int = 0) -> torch.Tensor:
+        """Frames ``first + offset`` … ``first + offset + length − 1`` of field ``name`` for each
+        window, (B, length, …). A window's frames are consecutive in memory, so the field seen as
+        every run of ``length`` frames is a strided view (no copy) and a batch is one
+        ``index_select`` of B rows from it: no table of every window's rows (t_in times the frames'
+        memory) and, at the batch sizes of training, ~10 % faster than gathering from one. The
+        view starts ``offset`` frames in, so every run of a window is indexed by its first input
+        frame and a batch computes no index."""
+        if (name, length, offset) not in self._views:
+            frames = self.frames[name][offset:]
             shape, strides = (len(frames) - length + 1, length, *frames.shape[1:]), (frames.stride(0), *frames.stride())
-            self._views[name, length] = frames.as_strided(shape, strides)
-        return torch.index_select(self._views[name, length], 0, first)
+            self._views[name, length, offset] = frames.as_strided(shape, strides)
+        return torch.index_select(self._views[name, length, offset], 0, first)
 
     def gather(self, ids: torch.Tensor) -> dict[str, torch.Tensor]:
         """The batch of windows ``ids`` (B,): the keys and shapes of ``windows.collate``."""
-        f, T, H, runs = self.frames, self.spec.t_in, self.spec.horizon, self.runs
-        end = torch.index_select(self.window_end, 0, ids)  # (B,) flat frame index of each window's last input frame
-        past, future = end - (T - 1), end + 1  # the first frame of the history and of the future
+        T, H, runs = self.spec.t_in, self.spec.horizon, self.runs
+        first = torch.index_select(self.window_first, 0, ids)  # (B,) each window's first input frame
+        q_last, qd_last, dq_scale = torch.index_select(self.window_last, 0, ids).unbind(1)  # (B, J) each
         batch = {
-            "x": runs("x", past, T),  # (B, T, J, 3)
-            "q_hist": runs("q", past, T),  # (B, T, J)
-            "q_last": torch.index_select(f["q"], 0, end),
-            "qd_last": torch.index_select(f["qd"], 0, end),
+            "x": runs("x", first, T),  # (B, T, J, 3)
+            "q_last": q_last,
+            "qd_last": qd_last,
             "mask": torch.index_select(self.window_mask, 0, ids),
-            "dq_scale": torch.index_select(self.window_dq_scale, 0, ids),
-            "y": runs("q_exact", future, H),  # (B, H, J)
+            "dq_scale": dq_scale,
+            "y": runs("q_exact", first, H, T),  # (B, H, J): the frames after the last input frame
             "meta": torch.index_select(self.window_meta, 0, ids),  # (B, 4)
         }
-        if "cmd" in f:
-            batch["cmd"] = runs("cmd", future, H)  # the normalized reference angles of the future frames
-        if "time" in f:
-            stencil = runs("time", end, H + 1)  # (B, H+1): the last input frame's time and the future's
+        if self.q_hist:
+            batch["q_hist"] = runs("q", first, T)  # (B, T, J)
+        if "cmd" in self.frames:
+            batch["cmd"] = runs("cmd", first, H, T)  # the normalized reference angles of the future frames
+        if "time" in self.frames:
+            stencil = runs("time", first, H + 1, T - 1)  # (B, H+1): the last input frame's time and the future's
             batch["times"] = (stencil - stencil[:, :1]).float()
-            batch["tau_bar"] = runs("tau_bar", future, H)
-            batch["stencil_weight"] = runs("stencil_weight", future, H)
-            batch["q_anchor"] = torch.index_select(f["q_exact"], 0, end)
-        if "ee" in f:
-            batch["ee"] = runs("ee", future, H)
-            batch["ee_quat"] = runs("ee_quat", future, H)
-            batch["anchors"] = runs("anchors", future, H)
+            batch["tau_bar"] = runs("tau_bar", first, H, T)
+            batch["stencil_weight"] = runs("stencil_weight", first, H, T)
+            batch["q_anchor"] = runs("q_exact", first, 1, T - 1)[:, 0]
+        if "ee" in self.frames:
+            batch["ee"] = runs("ee", first, H, T)
+            batch["ee_quat"] = runs("ee_quat", first, H, T)
+            batch["anchors"] = runs("anchors", first, H, T)
         return batch
 
 
-def estimated_bytes(layout: Layout, spec: WindowSpec, split: str, fields: tuple[str, ...]) -> int:
+def estimated_bytes(layout: Layout, spec: WindowSpec, split: str, fields: tuple[str, ...], q_hist: bool = True) -> int:
     """What a ``WindowCache`` of the split would hold, from the episode lengths alone."""
     J = layout.joints
-    per_frame = J * (3 + 3) + (J if spec.track == "commanded" else 0)  # x, q, qd, q_exact (+ cmd: the reference q_ref)
+    per_frame = J * (3 + 1 + q_hist) + (J if spec.track == "commanded" else 0)  # x, q_exact, q (+ cmd: the reference q_ref)
     if "physics" in fields:
         per_frame += J + 3  # tau_bar, time (float64), stencil_weight
     if "kinematics" in fields:
         per_frame += 3 + 4 + 3 * J
-    frames = sum(int(((src.episode_length[src.rows(split, spec)] - 1) // src.decimation(spec.rate_hz) + 1).sum()) for src in layout.sources)
-    return 4 * per_frame * frames
+    per_window = 4 * 3 * J + J + 8 * 5  # q, qd at the last frame and dq_scale; mask; first frame and meta
+    frames = windows = 0
+    for src in layout.sources:
+        n = (src.episode_length[src.rows(split, spec)] - 1) // src.decimation(spec.rate_hz) + 1
+        n = n[n - spec.t_in - spec.horizon + 1 > 0]  # the cache holds the episodes with a window (split_episodes)
+        frames += int(n.sum())
+        windows += int((n - spec.t_in - spec.horizon + 1).sum())
+    return 4 * per_frame * frames + per_window * windows
 
 
 def available_memory() -> int:
@@ -182,8 +219,8 @@ def available_memory() -> int:
     return resources.available_memory() or os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_AVPHYS_PAGES")
 
 
-def fits_in_memory(layout: Layout, spec: WindowSpec, split: str, fields: tuple[str, ...]) -> bool:
-    return estimated_bytes(layout, spec, split, fields) <= min(MEMORY_CAP, MEMORY_SHARE * available_memory())
+def fits_in_memory(layout: Layout, spec: WindowSpec, split: str, fields: tuple[str, ...], q_hist: bool = True) -> bool:
+    return estimated_bytes(layout, spec, split, fields, q_hist) <= min(MEMORY_CAP, MEMORY_SHARE * available_memory())
 
 
 def windows_for(
@@ -192,7 +229,7 @@ def windows_for(
     """The split's batches: cached in memory (``in_memory`` "always", or "auto" when it fits) or
     read lazily (``in_memory`` "never", or "auto" when it does not)."""
     fields = tuple(options.get("fields", ()))
-    cached = in_memory == "always" or (in_memory == "auto" and fits_in_memory(layout, spec, split, fields))
+    cached = in_memory == "always" or (in_memory == "auto" and fits_in_memory(layout, spec, split, fields, options.get("q_hist", True)))
     if cached:
         return WindowCache(layout, spec, split, device=device, **options)
     return WindowStream(layout, spec, split, group_episodes=group_episodes, **options)

@@ -216,7 +216,7 @@ def setup(config: TrainConfig, data: list[str | Path], out: Path, resume: bool) 
     if world > 1 and trainable:
         net = torch.nn.parallel.DistributedDataParallel(model, device_ids=[device.index] if device.type == "cuda" else None)
     optimizer = torch.optim.AdamW(model.parameters(), lr=config.lr, weight_decay=config.weight_decay) if trainable else None
-    train_stream, val_stream = _streams(config, layout, data, model.uses_physics_loss, device)
+    train_stream, val_stream = _streams(config, layout, data, model, device)
     progress = {"epoch": 0, "batch": 0, "step": 0, "best_val": float("inf"), "best_epoch": -1, "bad_epochs": 0, "history": [], "elapsed_s": 0.0}
     if state is not None:
         model.load_state_dict(state["state_dict"])
@@ -285,10 +285,17 @@ def resume_config(out: Path, **given) -> TrainConfig:
     return dataclasses.replace(saved, spec=dataclasses.replace(saved.spec, **spec), **given)
 
 
-def _streams(config: TrainConfig, layout: Layout, data: list, physics_fields: bool, device: torch.device):
-    """The train and val batches, in memory on ``device`` when they fit (``cache.windows_for``)."""
+def _streams(config: TrainConfig, layout: Layout, data: list, model: torch.nn.Module, device: torch.device):
+    """The train and val batches, in memory on ``device`` when they fit (``cache.windows_for``),
+    with what ``model`` reads: the physics fields for its loss, ``q_hist`` for its kinematics (a
+    model that does not say gets it)."""
     spec = config.spec
-    common = {"in_memory": config.in_memory, "device": device, "group_episodes": config.group_episodes}
+    common = {
+        "in_memory": config.in_memory,
+        "device": device,
+        "group_episodes": config.group_episodes,
+        "q_hist": getattr(model, "needs_q_hist", True),
+    }
     train_stream = windows_for(
         layout,
         spec,
@@ -296,7 +303,7 @@ def _streams(config: TrainConfig, layout: Layout, data: list, physics_fields: bo
         batch_size=config.batch_size,
         shuffle=True,
         seed=config.seed,
-        fields=("physics",) if physics_fields else (),
+        fields=("physics",) if model.uses_physics_loss else (),
         window_stride=config.window_stride,
         **common,
     )

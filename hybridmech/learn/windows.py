@@ -273,16 +273,26 @@ class Layout:
 
 
 def collate(
-    episodes: list[dict[str, np.ndarray]], which: np.ndarray, ends: np.ndarray, file_of: list[int], layout: Layout, spec: WindowSpec, meta: np.ndarray
+    episodes: list[dict[str, np.ndarray]],
+    which: np.ndarray,
+    ends: np.ndarray,
+    file_of: list[int],
+    layout: Layout,
+    spec: WindowSpec,
+    meta: np.ndarray,
+    *,
+    q_hist: bool = True,
 ) -> dict[str, torch.Tensor]:
     """Gather the windows (episode ``which[i]`` of ``episodes``, ending at ``ends[i]``) into padded
-    tensors. ``meta`` (B, 3) carries (file, global config, global episode) per window."""
+    tensors. ``meta`` (B, 3) carries (file, global config, global episode) per window; ``q_hist``
+    False leaves out the raw angles of the input frames, which only the models that compute
+    kinematics from them read (``needs_q_hist``)."""
     B, J, T, H = len(which), layout.joints, spec.t_in, spec.horizon
     past = ends[:, None] + np.arange(-T + 1, 1)  # (B, T)
     future = ends[:, None] + np.arange(1, H + 1)  # (B, H)
     x = np.zeros((B, T, J, 3), np.float32)
     raw_last = np.zeros((B, J, 3), np.float32)
-    q_hist = np.zeros((B, T, J), np.float32)
+    angles = np.zeros((B, T, J), np.float32) if q_hist else None
     y = np.zeros((B, H, J), np.float32)
     mask = np.zeros((B, J), bool)
     dq_scale = np.ones((B, J), np.float32)
@@ -307,7 +317,8 @@ def collate(
         hist = np.stack([ep[m][p] for m in MODALITIES], -1)  # (b, T, J_k, 3)
         x[rows, :, :n_j] = (hist - norm["mean"].T) / norm["std"].T
         raw_last[rows, :n_j] = hist[:, -1]
-        q_hist[rows, :, :n_j] = hist[..., 0]
+        if angles is not None:
+            angles[rows, :, :n_j] = hist[..., 0]
         y[rows, :, :n_j] = ep["q_exact"][fu]
         mask[rows, :n_j] = True
         dq_scale[rows, :n_j] = norm["dq_scale"]
@@ -325,7 +336,6 @@ def collate(
             anchors[rows, :, :n_j] = ep["anchors"][fu]
     batch = {
         "x": torch.from_numpy(x),  # (B, T, J, 3) normalized angle, velocity, torque
-        "q_hist": torch.from_numpy(q_hist),  # (B, T, J) raw measured angles (for forward kinematics)
         "q_last": torch.from_numpy(raw_last[..., 0].copy()),  # (B, J) raw measured angle at t
         "qd_last": torch.from_numpy(raw_last[..., 1].copy()),  # (B, J) raw measured velocity at t
         "mask": torch.from_numpy(mask),  # (B, J) real (not padded) joints
@@ -333,6 +343,8 @@ def collate(
         "y": torch.from_numpy(y),  # (B, H, J) exact future angles, rad
         "meta": torch.from_numpy(np.concatenate([meta, ends[:, None]], 1)),  # (B, 4) file, config, episode, t
     }
+    if angles is not None:
+        batch["q_hist"] = torch.from_numpy(angles)  # (B, T, J) raw measured angles (for forward kinematics)
     if cmd is not None:
         batch["cmd"] = torch.from_numpy(cmd)  # (B, H, J) normalized reference angles q_ref of the future frames
     if physics:
@@ -378,11 +390,12 @@ class WindowStream(torch.utils.data.IterableDataset):
         group_episodes: int = 8,
         fields: tuple[str, ...] = (),
         window_stride: int = 1,
+        q_hist: bool = True,
     ):
         super().__init__()
         self.layout, self.spec, self.split = layout, spec, split
         self.batch_size, self.shuffle, self.seed, self.group_episodes = batch_size, shuffle, seed, group_episodes
-        self.fields, self.window_stride = set(fields), window_stride
+        self.fields, self.window_stride, self.q_hist = set(fields), window_stride, q_hist
         self.epoch, self.skip_batches = 0, 0
         self.episodes, self.config_offsets = split_episodes(layout, spec, split)
         self.episode_ids = {(k, r): i for i, (k, r, _) in enumerate(self.episodes)}
@@ -460,7 +473,9 @@ class WindowStream(torch.utils.data.IterableDataset):
                 k, row, _ = self.episodes[members[i]]
                 src = self.layout.sources[k]
                 meta.append((self.layout.slot(k), self.config_offsets[k] + int(src.episode_config[row]), self.episode_ids[(k, row)]))
-        return collate(episodes, np.concatenate(which), np.concatenate(ends), file_of, self.layout, self.spec, np.asarray(meta, np.int64))
+        return collate(
+            episodes, np.concatenate(which), np.concatenate(ends), file_of, self.layout, self.spec, np.asarray(meta, np.int64), q_hist=self.q_hist
+        )
 
 
 def loader(stream, workers: int = 0, pin_memory: bool = False):

@@ -107,6 +107,23 @@ def test_a_prediction_without_grad_is_the_same_ordinary_tensor(batches, data6, d
         assert weight.grad is not None
 
 
+def test_only_the_models_that_say_so_read_q_hist(batches):
+    """Training leaves ``q_hist`` out of the batches of a model without ``needs_q_hist`` (it is a
+    quarter of the bytes ``linear``'s data path moves): every such model of the registry predicts
+    the same without it, and the ones that say they need it do read it."""
+    layout, batch = batches[6]
+    without = {k: v for k, v in batch.items() if k != "q_hist"}
+    for name in MODELS:
+        model = _model(name, layout).eval()
+        for p in model.parameters():  # away from the zero-initialized start, so every part counts
+            torch.nn.init.normal_(p, std=0.05) if p.dim() > 1 else None
+        if model.needs_q_hist:
+            with pytest.raises(KeyError, match="q_hist"):
+                model(without)
+        else:
+            torch.testing.assert_close(model(without), model(batch), rtol=0, atol=0, msg=name)
+
+
 def test_the_graph_follows_the_state(batches):
     """The adjacency's off-diagonal entries change across the windows of one configuration and
     between configurations by tens of percent of their value, not by round-off (the old all-pairs

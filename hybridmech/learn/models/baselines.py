@@ -12,6 +12,7 @@ class ZeroVelocity(nn.Module):
     """The future equals the last measured angle (the end effector stays at FK of the last q)."""
 
     uses_physics_loss = False
+    needs_q_hist = False
 
     def __init__(self, *, horizon: int):
         super().__init__()
@@ -66,6 +67,7 @@ class ConstantVelocity(nn.Module):
     """Every joint keeps its last measured velocity (the drive's velocity estimate)."""
 
     uses_physics_loss = False
+    needs_q_hist = False
 
     def __init__(self, *, horizon: int, rate_hz: float):
         super().__init__()
@@ -80,6 +82,7 @@ class Linear(nn.Module):
     input channel is taken relative to its last value, so the model sees shapes, not offsets."""
 
     uses_physics_loss = False
+    needs_q_hist = False
 
     def __init__(self, *, joints: int, t_in: int, horizon: int, rate_hz: float, commanded: bool = False):
         super().__init__()

@@ -39,6 +39,7 @@ def _tokens(batch) -> torch.Tensor:
 
 class LSTMForecaster(nn.Module):
     uses_physics_loss = False
+    needs_q_hist = False
 
     def __init__(
         self,
@@ -157,6 +158,7 @@ class _ScanFn(torch.autograd.Function):
 
 class MambaForecaster(nn.Module):
     uses_physics_loss = False
+    needs_q_hist = False
 
     def __init__(
         self,

@@ -139,6 +139,10 @@ class SpatioTemporal(nn.Module):
         self.graph = None
         self.head = ForecastHead(self.embed.patches * d, horizon, rate_hz, commanded)
 
+    @property
+    def needs_q_hist(self) -> bool:
+        return self.graph is not None  # the graph (and the loop closure, which comes with it) computes kinematics
+
     @inference_mode_when_no_grad
     def forward(self, batch):
         x, mask = batch["x"], batch["mask"]  # (B, T, J, 3), (B, J)
