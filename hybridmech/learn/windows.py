@@ -314,7 +314,7 @@ def collate(
         n_j = ep["q"].shape[1]
         norm = layout.normalizers[k].arrays()
         p, fu = past[rows], future[rows]
-        hist = np.stack([ep[m][p] for m in MODALITIES], -1)  # (b, T, J_k, 3)
+        hist = ep["hist"][p] if "hist" in ep else np.stack([ep[m][p] for m in MODALITIES], -1)  # (b, T, J_k, 3)
         x[rows, :, :n_j] = (hist - norm["mean"].T) / norm["std"].T
         raw_last[rows, :n_j] = hist[:, -1]
         if angles is not None:
@@ -398,7 +398,6 @@ class WindowStream(torch.utils.data.IterableDataset):
         self.fields, self.window_stride, self.q_hist = set(fields), window_stride, q_hist
         self.epoch, self.skip_batches = 0, 0
         self.episodes, self.config_offsets = split_episodes(layout, spec, split)
-        self.episode_ids = {(k, r): i for i, (k, r, _) in enumerate(self.episodes)}
 
     @property
     def windows(self) -> int:
@@ -433,14 +432,20 @@ class WindowStream(torch.utils.data.IterableDataset):
         return -(-self.windows // self.batch_size)
 
     def _load_group(self, members: list[int]):
-        episodes, file_of, index = [], [], []
+        """The group's episodes (with their inputs stacked once, ``hist``), files, (member,
+        end frame) of its windows this epoch, and (file, global config, global episode) of each
+        member."""
+        episodes, file_of, index, meta = [], [], [], []
         for i, e in enumerate(members):
             k, row, windows = self.episodes[e]
-            episodes.append(read_episode(self.layout.sources[k], row, self.spec, self.fields))
+            ep = read_episode(self.layout.sources[k], row, self.spec, self.fields)
+            ep["hist"] = np.stack([ep[m] for m in MODALITIES], -1)  # (n, J, 3): once, not per batch
+            episodes.append(ep)
             file_of.append(k)
             ends = np.arange(self._phase(), windows, self.window_stride) + self.spec.t_in - 1
             index.append(np.stack([np.full(len(ends), i), ends], 1))
-        return episodes, file_of, np.concatenate(index), members
+            meta.append((self.layout.slot(k), self.config_offsets[k] + int(self.layout.sources[k].episode_config[row]), e))
+        return episodes, file_of, np.concatenate(index), np.asarray(meta, np.int64)
 
     def __iter__(self):
         info = torch.utils.data.get_worker_info()
@@ -463,18 +468,15 @@ class WindowStream(torch.utils.data.IterableDataset):
     def _collate(self, pieces, cache):
         episodes, file_of, which, ends, meta = [], [], [], [], []
         for g, local, index in pieces:
-            eps, fof, _, members = cache[g]
+            eps, fof, _, members_meta = cache[g]
             base = len(episodes)
             episodes += eps
             file_of += fof
             which.append(index[local, 0] + base)
             ends.append(index[local, 1])
-            for i in index[local, 0]:
-                k, row, _ = self.episodes[members[i]]
-                src = self.layout.sources[k]
-                meta.append((self.layout.slot(k), self.config_offsets[k] + int(src.episode_config[row]), self.episode_ids[(k, row)]))
+            meta.append(members_meta[index[local, 0]])
         return collate(
-            episodes, np.concatenate(which), np.concatenate(ends), file_of, self.layout, self.spec, np.asarray(meta, np.int64), q_hist=self.q_hist
+            episodes, np.concatenate(which), np.concatenate(ends), file_of, self.layout, self.spec, np.concatenate(meta), q_hist=self.q_hist
         )
 
 
