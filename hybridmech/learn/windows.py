@@ -314,11 +314,17 @@ def collate(
         n_j = ep["q"].shape[1]
         norm = layout.normalizers[k].arrays()
         p, fu = past[rows], future[rows]
-        hist = ep["hist"][p] if "hist" in ep else np.stack([ep[m][p] for m in MODALITIES], -1)  # (b, T, J_k, 3)
-        x[rows, :, :n_j] = (hist - norm["mean"].T) / norm["std"].T
-        raw_last[rows, :n_j] = hist[:, -1]
-        if angles is not None:
-            angles[rows, :, :n_j] = hist[..., 0]
+        if "x_normalized" in ep:  # normalized once per episode (``WindowStream._load_group``): the same values
+            x[rows, :, :n_j] = ep["x_normalized"][p]
+            raw_last[rows, :n_j] = np.stack([ep[m][ends[rows]] for m in MODALITIES], -1)
+            if angles is not None:
+                angles[rows, :, :n_j] = ep["q"][p]
+        else:
+            hist = np.stack([ep[m][p] for m in MODALITIES], -1)  # (b, T, J_k, 3)
+            x[rows, :, :n_j] = (hist - norm["mean"].T) / norm["std"].T
+            raw_last[rows, :n_j] = hist[:, -1]
+            if angles is not None:
+                angles[rows, :, :n_j] = hist[..., 0]
         y[rows, :, :n_j] = ep["q_exact"][fu]
         mask[rows, :n_j] = True
         dq_scale[rows, :n_j] = norm["dq_scale"]
@@ -432,14 +438,15 @@ class WindowStream(torch.utils.data.IterableDataset):
         return -(-self.windows // self.batch_size)
 
     def _load_group(self, members: list[int]):
-        """The group's episodes (with their inputs stacked once, ``hist``), files, (member,
+        """The group's episodes (with their inputs normalized once, ``x_normalized``), files, (member,
         end frame) of its windows this epoch, and (file, global config, global episode) of each
         member."""
         episodes, file_of, index, meta = [], [], [], []
         for i, e in enumerate(members):
             k, row, windows = self.episodes[e]
             ep = read_episode(self.layout.sources[k], row, self.spec, self.fields)
-            ep["hist"] = np.stack([ep[m] for m in MODALITIES], -1)  # (n, J, 3): once, not per batch
+            norm = self.layout.normalizers[k].arrays()
+            ep["x_normalized"] = (np.stack([ep[m] for m in MODALITIES], -1) - norm["mean"].T) / norm["std"].T  # (n, J_k, 3): once, not per batch
             episodes.append(ep)
             file_of.append(k)
             ends = np.arange(self._phase(), windows, self.window_stride) + self.spec.t_in - 1
