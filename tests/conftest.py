@@ -1,5 +1,6 @@
 """Fixtures shared across the suite. Plain helpers live in the tests/helpers package."""
 
+import signal
 from importlib import resources
 from pathlib import Path
 
@@ -7,6 +8,15 @@ import pytest
 
 from hybridmech.gen import generate
 from tests.helpers.gen import small
+
+
+def pytest_configure(config):
+    """The fault tests stand for a user's Ctrl-C with SIGINT. A suite started with SIGINT ignored
+    (under nohup, or as a background job of a non-interactive shell) would pass that on to every
+    process it starts, and they would ignore it: restore the default, as an interactive shell
+    gives it."""
+    if signal.getsignal(signal.SIGINT) is signal.SIG_IGN:
+        signal.signal(signal.SIGINT, signal.default_int_handler)
 
 
 @pytest.fixture(scope="session")
