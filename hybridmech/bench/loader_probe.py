@@ -146,14 +146,6 @@ if __name__ == "__main__":
     if a.threads:
         torch.set_num_threads(a.threads)
     result = measure_overhead(
-        a.data,
-        a.model,
-        a.recipe,
-        steps=a.steps,
-        rounds=a.rounds,
-        in_memory=a.in_memory,
-        workers=a.workers,
-        batch_size=a.batch_size,
-        min_round_s=a.min_round_s,
+        a.data, a.model, a.recipe, steps=a.steps, rounds=a.rounds, in_memory=a.in_memory, workers=a.workers, batch_size=a.batch_size, min_round_s=a.min_round_s
     )
     print(json.dumps(result | {"peak_rss_mb": peak_rss_mb()}))

@@ -66,7 +66,7 @@ class WindowCache:
             n, n_j = ep["q"].shape
             hist = np.stack([ep[m] for m in MODALITIES], -1)  # (n, J_k, 3)
             padded = {"x": np.zeros((n, J, 3), np.float32)}
-            padded["x"][:, :n_j] = (hist - norm["mean"].T) / norm["std"].T
+            padded["x"][:, :n_j] = self.layout.normalizers[k].inputs(hist)
             for name in ("q", "qd", "q_exact") + (("cmd",) if "cmd" in ep else ()) + (("tau_bar",) if "tau_bar" in ep else ()):
                 padded[name] = np.zeros((n, J), np.float32)
                 padded[name][:, :n_j] = ep[name] if name != "cmd" else (ep["cmd"] - norm["cmd_mean"]) / norm["cmd_std"]

@@ -234,6 +234,11 @@ class Normalizer:
         cmd_std = np.where(cmd_std < MIN_STD * (1 + np.abs(cmd_mean)), 1.0, cmd_std)
         return cls(mean.tolist(), std.tolist(), dq_scale.tolist(), cmd_mean.tolist(), cmd_std.tolist(), COMMANDED_INPUT)
 
+    def inputs(self, hist: np.ndarray) -> np.ndarray:
+        """Angle, velocity and torque ``hist`` (..., J, 3) in the models' normalized units."""
+        a = self.arrays()
+        return (hist - a["mean"].T) / a["std"].T
+
     def arrays(self) -> dict[str, np.ndarray]:
         """The statistics as float32 arrays, made once: the loader asks for them per episode and
         batch, and converting the nested lists each time cost more than a small model's step."""
@@ -321,7 +326,7 @@ def collate(
                 angles[rows, :, :n_j] = ep["q"][p]
         else:
             hist = np.stack([ep[m][p] for m in MODALITIES], -1)  # (b, T, J_k, 3)
-            x[rows, :, :n_j] = (hist - norm["mean"].T) / norm["std"].T
+            x[rows, :, :n_j] = layout.normalizers[k].inputs(hist)
             raw_last[rows, :n_j] = hist[:, -1]
             if angles is not None:
                 angles[rows, :, :n_j] = hist[..., 0]
@@ -445,8 +450,7 @@ class WindowStream(torch.utils.data.IterableDataset):
         for i, e in enumerate(members):
             k, row, windows = self.episodes[e]
             ep = read_episode(self.layout.sources[k], row, self.spec, self.fields)
-            norm = self.layout.normalizers[k].arrays()
-            ep["x_normalized"] = (np.stack([ep[m] for m in MODALITIES], -1) - norm["mean"].T) / norm["std"].T  # (n, J_k, 3): once, not per batch
+            ep["x_normalized"] = self.layout.normalizers[k].inputs(np.stack([ep[m] for m in MODALITIES], -1))  # (n, J_k, 3): once, not per batch
             episodes.append(ep)
             file_of.append(k)
             ends = np.arange(self._phase(), windows, self.window_stride) + self.spec.t_in - 1
