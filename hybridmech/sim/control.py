@@ -13,6 +13,7 @@ from __future__ import annotations
 import mujoco
 import numpy as np
 
+from hybridmech.sim import libm, linalg
 from hybridmech.sim.family import FAMILY
 from hybridmech.sim.mechanism import Mechanism, loop_gaps, loop_jacobian, nullspace_basis
 from hybridmech.sim.quiet import quiet_mujoco
@@ -34,7 +35,7 @@ def projection(mech: Mechanism, data: mujoco.MjData) -> np.ndarray:
 def reduced_inertia(mech: Mechanism, data: mujoco.MjData) -> np.ndarray:
     """(na, na) inertia the motors see, Nᵀ M N, at the pose in ``data``."""
     basis = projection(mech, data)
-    return basis.T @ dense_inertia(mech.model, data) @ basis
+    return linalg.matmul(linalg.matmul(basis.T, dense_inertia(mech.model, data)), basis)
 
 
 def pd_gains(mech: Mechanism, config: Controller) -> tuple[np.ndarray, np.ndarray]:
@@ -51,7 +52,7 @@ def pd_gains(mech: Mechanism, config: Controller) -> tuple[np.ndarray, np.ndarra
     data = mech.new_data()
     reduced = reduced_inertia(mech, data)
     builtin = FAMILY.get(mech.info.dof) is mech.info
-    inertia = np.diag(reduced) if builtin else 1.0 / np.diag(np.linalg.inv(reduced))
+    inertia = np.diag(reduced) if builtin else 1.0 / np.diag(linalg.cholesky_solve(reduced[None], np.eye(len(reduced))[None])[0])
     omega = 2 * np.pi * config.bandwidth_hz
     return omega**2 * inertia, 2 * config.damping_ratio * omega * inertia
 
@@ -64,8 +65,8 @@ def feedforward(mech: Mechanism, data: mujoco.MjData, qacc: np.ndarray | None = 
     basis = projection(mech, data)
     force = data.qfrc_bias - data.qfrc_passive
     if qacc is not None:
-        force = force + dense_inertia(mech.model, data) @ qacc
-    return basis.T @ force
+        force = force + linalg.matmul(dense_inertia(mech.model, data), qacc)
+    return linalg.matmul(basis.T, force)
 
 
 def hold_and_excite(
@@ -97,8 +98,8 @@ def hold_and_excite(
     with quiet_mujoco():  # an extreme edit may make MuJoCo warn: no MUJOCO_LOG.TXT in the user's folder
         for _ in range(steps):
             t = data.time
-            ref = home + amplitude * span * np.sin(w * t + phase) * np.minimum(1.0, t)  # ramp in over 1 s
-            dref = amplitude * span * w * np.cos(w * t + phase) * np.minimum(1.0, t)
+            ref = home + amplitude * span * libm.sin(w * t + phase) * np.minimum(1.0, t)  # ramp in over 1 s
+            dref = amplitude * span * w * libm.cos(w * t + phase) * np.minimum(1.0, t)
             tau = feedforward(mech, data) + kp * (ref - data.qpos[act]) + kd * (dref - data.qvel[act])
             data.ctrl[acts] = np.clip(tau, -limit, limit) / gear
             mujoco.mj_step(model, data)

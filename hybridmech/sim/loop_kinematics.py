@@ -7,6 +7,7 @@ from __future__ import annotations
 import mujoco
 import numpy as np
 
+from hybridmech.sim.linalg import cholesky_solve, gram
 from hybridmech.sim.loops import point_pairs
 from hybridmech.sim.mechanism import Mechanism
 
@@ -74,7 +75,7 @@ class LoopKinematics:
         lever *= self.end_signs[None, :, :, None]  # +1 / −1 on the joints above each end, 0 elsewhere
         jac = (lever[:, 0::2] + lever[:, 1::2]).transpose(0, 1, 3, 2).reshape(n, -1, self.nv)  # (n, 3·loops, nv)
         jp, ja = jac[:, :, self.passive], jac[:, :, self.act]
-        basis[:, self.passive] = -_cholesky_solve(_gram(jp, jp), _gram(jp, ja))
+        basis[:, self.passive] = -cholesky_solve(gram(jp, jp), gram(jp, ja))
         return basis
 
     def feedforward_terms(self, sample: dict, inverse_dynamics: bool) -> tuple[np.ndarray, np.ndarray | None]:
@@ -95,41 +96,3 @@ class LoopKinematics:
         for v in range(self.nv):
             reduced += basis[:, v, :, None] * mn[:, v, None, :]
         return bias, reduced
-
-
-def _gram(x: np.ndarray, y: np.ndarray) -> np.ndarray:
-    """xᵀy of stacks (n, R, p), (n, R, q) → (n, p, q), summed over R in order."""
-    out = np.zeros((x.shape[0], x.shape[2], y.shape[2]))
-    for r in range(x.shape[1]):
-        out += x[:, r, :, None] * y[:, r, None, :]
-    return out
-
-
-def _cholesky_solve(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """x of a x = b for stacks of symmetric positive definite a (n, m, m), b (n, m, c): by
-    Cholesky, operation for operation as fieldbus.c's cholesky_solve (np.linalg.solve's LAPACK
-    order cannot be reproduced there)."""
-    m = a.shape[1]
-    low = np.zeros_like(a)
-    for j in range(m):
-        d = a[:, j, j].copy()
-        for k in range(j):
-            d = d - low[:, j, k] * low[:, j, k]
-        low[:, j, j] = np.sqrt(d)
-        for i in range(j + 1, m):
-            s = a[:, i, j].copy()
-            for k in range(j):
-                s = s - low[:, i, k] * low[:, j, k]
-            low[:, i, j] = s / low[:, j, j]
-    x = b.copy()
-    for i in range(m):  # L y = b
-        s = x[:, i].copy()
-        for k in range(i):
-            s = s - low[:, i, k, None] * x[:, k]
-        x[:, i] = s / low[:, i, i, None]
-    for i in reversed(range(m)):  # Lᵀ x = y
-        s = x[:, i].copy()
-        for k in range(i + 1, m):
-            s = s - low[:, k, i, None] * x[:, k]
-        x[:, i] = s / low[:, i, i, None]
-    return x

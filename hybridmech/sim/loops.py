@@ -12,6 +12,8 @@ from __future__ import annotations
 import mujoco
 import numpy as np
 
+from hybridmech.sim import linalg
+
 LOOP_TYPES = (int(mujoco.mjtEq.mjEQ_CONNECT), int(mujoco.mjtEq.mjEQ_WELD))  # ints: a numpy int is never `in` a tuple of enums
 WELD_POINT_OFFSET = 0.1  # m: the two extra points a weld is represented by in the feed-forward
 
@@ -33,11 +35,11 @@ def _weld_frames(model, data, e):
         pa, pb = data.site_xpos[a].copy(), data.site_xpos[b].copy()
         ra, rb = data.site_xmat[a].reshape(3, 3).copy(), data.site_xmat[b].reshape(3, 3).copy()
         return model.site_bodyid[a], pa, ra, model.site_bodyid[b], pb, rb
-    pa = data.xpos[a] + data.xmat[a].reshape(3, 3) @ model.eq_data[e, 3:6]
-    pb = data.xpos[b] + data.xmat[b].reshape(3, 3) @ model.eq_data[e, 0:3]
+    pa = data.xpos[a] + linalg.matmul(data.xmat[a].reshape(3, 3), model.eq_data[e, 3:6])
+    pb = data.xpos[b] + linalg.matmul(data.xmat[b].reshape(3, 3), model.eq_data[e, 0:3])
     rel = np.zeros(9)
-    mujoco.mju_quat2Mat(rel, model.eq_data[e, 6:10] / np.linalg.norm(model.eq_data[e, 6:10]))
-    ra = data.xmat[a].reshape(3, 3) @ rel.reshape(3, 3)
+    mujoco.mju_quat2Mat(rel, model.eq_data[e, 6:10] / linalg.norm(model.eq_data[e, 6:10]))
+    ra = linalg.matmul(data.xmat[a].reshape(3, 3), rel.reshape(3, 3))
     return a, pa, ra, b, pb, data.xmat[b].reshape(3, 3).copy()
 
 
@@ -57,22 +59,22 @@ def loop_points(model: mujoco.MjModel, data: mujoco.MjData) -> list[tuple[str, i
             a, b = model.site_bodyid[a], model.site_bodyid[b]
         else:  # body form: anchor in body1's frame, its image in body2's
             anchor1, anchor2 = model.eq_data[e, 0:3], model.eq_data[e, 3:6]
-            pa = data.xpos[a] + data.xmat[a].reshape(3, 3) @ anchor1
-            pb = data.xpos[b] + data.xmat[b].reshape(3, 3) @ anchor2
+            pa = data.xpos[a] + linalg.matmul(data.xmat[a].reshape(3, 3), anchor1)
+            pb = data.xpos[b] + linalg.matmul(data.xmat[b].reshape(3, 3), anchor2)
         out.append((name, a, pa, b, pb))
     return out
 
 
 def loop_gaps(model: mujoco.MjModel, data: mujoco.MjData) -> np.ndarray:
     """(nloop,) distance between the two points of each loop closure, metres (needs kinematics)."""
-    return np.array([np.linalg.norm(pa - pb) for _, _, pa, _, pb in loop_points(model, data)])
+    return np.array([linalg.norm(pa - pb) for _, _, pa, _, pb in loop_points(model, data)])
 
 
 def _rotation_error(ra: np.ndarray, rb: np.ndarray) -> np.ndarray:
     """World rotation vector from frame b to frame a: its rate is ω_a − ω_b, so it pairs with
     the rotational Jacobian rows jacr_a − jacr_b in a Gauss-Newton step."""
     quat = np.zeros(4)
-    mujoco.mju_mat2Quat(quat, (ra @ rb.T).reshape(9))
+    mujoco.mju_mat2Quat(quat, linalg.matmul(ra, rb.T).reshape(9))
     vel = np.zeros(3)
     mujoco.mju_quat2Vel(vel, quat, 1.0)
     return vel
@@ -120,7 +122,7 @@ def point_pairs(model: mujoco.MjModel, home: np.ndarray) -> list[tuple[tuple[int
         body_a, _, _, body_b, pb, rb = _weld_frames(model, data, e)
         for offset in (np.zeros(3), WELD_POINT_OFFSET * rb[:, 0], WELD_POINT_OFFSET * rb[:, 1]):
             world = pb + offset
-            local = [data.xmat[body].reshape(3, 3).T @ (world - data.xpos[body]) for body in (body_a, body_b)]
+            local = [linalg.matmul(data.xmat[body].reshape(3, 3).T, world - data.xpos[body]) for body in (body_a, body_b)]
             out.append(((-1, body_a, local[0]), (-1, body_b, local[1])))
     return out
 
@@ -130,13 +132,15 @@ def nullspace_basis(jac: np.ndarray, actuated: np.ndarray, passive: np.ndarray) 
 
     From J q̇ = 0 with q̇ split into actuated and passive parts: q̇_p = -J_p⁺ J_a q̇_a. J_p has
     full column rank wherever the actuated joints determine the loops (checked at assembly), so
-    the pseudo-inverse needs no numerical rank decision, which would flicker between steps.
+    the pseudo-inverse needs no numerical rank decision, which would flicker between steps; it is
+    (J_pᵀJ_p)⁻¹J_pᵀ, by Cholesky in the compiled loop's order.
     """
     nv = jac.shape[1]
     basis = np.zeros((nv, len(actuated)))
     basis[actuated, np.arange(len(actuated))] = 1.0
     if len(passive) and jac.shape[0]:
-        basis[passive] = -np.linalg.lstsq(jac[:, passive], jac[:, actuated], rcond=None)[0]
+        jp, ja = jac[None][:, :, passive], jac[None][:, :, actuated]
+        basis[passive] = -linalg.cholesky_solve(linalg.gram(jp, jp), linalg.gram(jp, ja))[0]
     return basis
 
 
@@ -154,7 +158,7 @@ def assemble(model: mujoco.MjModel, data: mujoco.MjData, qpos: np.ndarray, free:
         residual, jac = loop_jacobian(model, data)
         if not len(residual) or np.abs(residual).max() < 1e-14:
             break
-        step = np.linalg.lstsq(jac[:, free], -residual, rcond=None)[0]
+        step = linalg.lstsq(jac[:, free], -residual)
         step *= min(1.0, 0.2 / max(np.abs(step).max(), 1e-300))
         q[free] += step
     return q
@@ -165,7 +169,7 @@ def mobility(model: mujoco.MjModel, data: mujoco.MjData) -> int:
     _, jac = loop_jacobian(model, data)
     if not len(jac):
         return model.nv
-    sv = np.linalg.svd(jac, compute_uv=False)
+    sv = linalg.singular_values(jac)
     return model.nv - int((sv > 1e-8 * max(sv.max(), 1.0)).sum())
 
 

@@ -19,6 +19,7 @@ import numpy as np
 
 from hybridmech.core.errors import UserError
 from hybridmech.core.resources import data_dir
+from hybridmech.sim import linalg
 from hybridmech.sim import perturb as _perturb
 from hybridmech.sim.family import DOFS, FAMILY, MechanismInfo
 from hybridmech.sim.loops import assemble, loop_gaps, loop_jacobian, loop_membership, loop_points, mobility, nullspace_basis
@@ -216,7 +217,7 @@ def _build(dof, path, perturbations) -> Mechanism:
     mujoco.mj_forward(model, data)
     computed = mobility(model, data)
     _, jac = loop_jacobian(model, data)
-    determined = not len(passive) or not len(jac) or np.linalg.matrix_rank(jac[:, passive], tol=1e-8) == len(passive)
+    determined = not len(passive) or not len(jac) or linalg.rank(jac[:, passive], tol=1e-8) == len(passive)
     if info.mobility >= 0 and computed < info.mobility:
         raise UserError(f"{what}: removes mobility (computed {computed}, the mechanism has {info.mobility})")
     if not determined:

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from hybridmech.sim import libm
 from hybridmech.sim.scenario import Motion
 
 
@@ -23,7 +24,7 @@ def _smoothstep(t: np.ndarray, ramp: float):
     before ramp: ``_ramped`` asks for no others, so a ramp of 0 asks for none)."""
     s = np.clip(t / ramp, 0.0, 1.0)
     inside = (t > 0) & (t < ramp)
-    w = s**3 * (10 - 15 * s + 6 * s**2)
+    w = libm.power(s, 3) * (10 - 15 * s + 6 * s**2)
     dw = np.where(inside, 30 * s**2 * (1 - s) ** 2 / ramp, 0.0)
     ddw = np.where(inside, 60 * s * (1 - s) * (1 - 2 * s) / ramp**2, 0.0)
     return w, dw, ddw
@@ -36,9 +37,9 @@ def _sinusoids(t, amplitude, omega, phase):
     for h in range(amplitude.shape[1]):
         a, w = amplitude[:, h], omega[:, h]
         arg = t[:, None] * w + phase[:, h]
-        sin = np.sin(arg)
+        sin = libm.sin(arg)
         f += a * sin
-        df += a * w * np.cos(arg)
+        df += a * w * libm.cos(arg)
         ddf -= a * w**2 * sin
     return f, df, ddf
 
@@ -90,9 +91,10 @@ def _point_to_point(t, half, rng, m: Motion):
     span = np.maximum(t1 - t0, 1e-12)
     s = np.clip((t - t0) / span, 0, 1)[:, None]
     a, b, T = targets[seg], targets[seg + 1], span[:, None]
-    shape = 10 * s**3 - 15 * s**4 + 6 * s**5
-    dshape = (30 * s**2 - 60 * s**3 + 30 * s**4) / T
-    ddshape = (60 * s - 180 * s**2 + 120 * s**3) / T**2
+    s3, s4, s5 = (libm.power(s, k) for k in (3, 4, 5))  # numpy's powers above 2 dispatch by CPU
+    shape = 10 * s3 - 15 * s4 + 6 * s5
+    dshape = (30 * s**2 - 60 * s3 + 30 * s4) / T
+    ddshape = (60 * s - 180 * s**2 + 120 * s3) / T**2
     return a + (b - a) * shape, (b - a) * dshape, (b - a) * ddshape
 
 

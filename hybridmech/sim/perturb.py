@@ -29,6 +29,7 @@ import mujoco
 import numpy as np
 
 from hybridmech.core.errors import UserError
+from hybridmech.sim import linalg
 from hybridmech.sim.family import Link
 
 PAYLOAD_GEOM = "payload"  # the geom at the end effector whose mass payload=KG sets (mechanism._add_payload_geom)
@@ -225,7 +226,7 @@ def _stretch_link(spec, link, p: Perturbation) -> None:
 
     def moved(point):
         point = np.asarray(point, dtype=float)
-        along = point @ axis
+        along = linalg.dot(point, axis)
         return point + (factor - 1.0) * max(along, 0.0) * axis
 
     body = spec.body(link.body)
@@ -250,4 +251,4 @@ def current_link_length(spec: mujoco.MjSpec, link: Link) -> float:
             continue
         ends = geom.fromto if not np.isnan(geom.fromto[0]) else np.r_[geom.pos, geom.pos]
         points += [np.asarray(ends[:3]), np.asarray(ends[3:])]
-    return max((float(p @ axis) for p in points), default=0.0)
+    return max((linalg.dot(p, axis) for p in points), default=0.0)

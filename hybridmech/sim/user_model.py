@@ -25,6 +25,7 @@ import mujoco
 import numpy as np
 
 from hybridmech.core.errors import UserError
+from hybridmech.sim import linalg
 from hybridmech.sim.family import Link, MechanismInfo
 from hybridmech.sim.loops import loop_jacobian, loop_membership
 
@@ -158,10 +159,10 @@ def _choose_passive(model: mujoco.MjModel, driven: set[str]) -> set[str]:
         return set()
     member = loop_membership(model, data)
     candidates = sorted((j for j in member if model.joint(j).name not in driven), key=lambda j: -j)
-    rank, chosen = np.linalg.matrix_rank(jac, tol=1e-8), []
+    rank, chosen = linalg.rank(jac, tol=1e-8), []
     for j in candidates:
         cols = [model.jnt_dofadr[k] for k in chosen + [j]]
-        if len(chosen) < rank and np.linalg.matrix_rank(jac[:, cols], tol=1e-8) == len(cols):
+        if len(chosen) < rank and linalg.rank(jac[:, cols], tol=1e-8) == len(cols):
             chosen.append(j)
     return {model.joint(j).name for j in chosen}
 
@@ -185,10 +186,10 @@ def user_info(spec: mujoco.MjSpec, model: mujoco.MjModel, source: str) -> Mechan
         if body.name == "world" or not body.joints:
             continue
         ends = [np.asarray(child.pos, float) for child in body.bodies] + [np.asarray(s.pos, float) for s in body.sites]
-        ends = [e for e in ends if np.linalg.norm(e) > 1e-9]
+        ends = [e for e in ends if linalg.norm(e) > 1e-9]
         if ends:
-            far = max(ends, key=np.linalg.norm)
-            length = float(np.linalg.norm(far))
+            far = max(ends, key=linalg.norm)
+            length = linalg.norm(far)
             links.append(Link(body.name, body.name, tuple(far / length), length, "derived: joint to farthest child"))
     return MechanismInfo(model.njnt, f"user model {Path(source).name}", -1, {}, tuple(links))
 

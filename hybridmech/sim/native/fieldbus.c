@@ -1,4 +1,4 @@
-// The 1 kHz fieldbus cycle of simulate.py, compiled: the same operations in the same order, so
+// The 1 kHz fieldbus cycle of numpy_loop.py, compiled: the same operations in the same order, so
 // it logs the very bits of the numpy loop (tests/sim/test_fieldbus.py holds it to that). Built by
 // fieldbus.py against the MuJoCo that is installed, with -ffp-contract=off (no fused
 // multiply-adds: numpy rounds every product). The structs the binding fills (Chunk, Post, Sink,
@@ -310,8 +310,8 @@ void hm_run(const Chunk* c, int k0, int k1, int b0, const unsigned char* alive, 
 }
 
 // ---------------------------------------------------------------------------------------------
-// A block's schema channels from its logs, their checks and running statistics: simulate.py's
-// _BlockPost for one episode (hm_episode), the channels bit for bit (same operations, same order).
+// A block's schema channels from its logs, their checks and running statistics: post.py's
+// BlockPost for one episode (hm_episode), the channels bit for bit (same operations, same order).
 
 static double quantized(double x, double res, double inv_res) {
   return res > 0 ? rint(x * inv_res) * res : x;
@@ -454,6 +454,20 @@ int hm_any_nonfinite(const double* x, size_t n) {
     bad |= (bits & exponent) + one;
   }
   return (bad & sign) != 0;
+}
+
+// The C library's sin, cos and pow over n doubles, for ``libm.py``: numpy's own loops pick SIMD
+// kernels by CPU, whose last bits differ; these are the functions MuJoCo calls, the same everywhere.
+void hm_sin(const double* x, double* y, size_t n) {
+  for (size_t i = 0; i < n; i++) y[i] = sin(x[i]);
+}
+
+void hm_cos(const double* x, double* y, size_t n) {
+  for (size_t i = 0; i < n; i++) y[i] = cos(x[i]);
+}
+
+void hm_pow(const double* x, double e, double* y, size_t n) {
+  for (size_t i = 0; i < n; i++) y[i] = pow(x[i], e);
 }
 
 static int post_checks(const Post* p, int i, int b, double* gap, double* when) {

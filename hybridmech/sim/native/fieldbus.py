@@ -232,6 +232,9 @@ def _load(extra_flags: tuple[str, ...] = ()) -> tuple[ctypes.CDLL | None, str]:
     cdll.hm_episode.argtypes = [ctypes.POINTER(Chunk), ctypes.POINTER(Post), ctypes.POINTER(Sink), ctypes.c_int, ll, _p, ctypes.POINTER(Outcome)]
     cdll.hm_any_nonfinite.restype = ctypes.c_int
     cdll.hm_any_nonfinite.argtypes = [_p, ctypes.c_size_t]
+    for name in ("hm_sin", "hm_cos"):
+        getattr(cdll, name).restype, getattr(cdll, name).argtypes = None, [_p, _p, ctypes.c_size_t]
+    cdll.hm_pow.restype, cdll.hm_pow.argtypes = None, [_p, ctypes.c_double, _p, ctypes.c_size_t]
     return cdll, ""
 
 
