@@ -3,8 +3,8 @@
 A loop is an active ``<connect>`` or ``<weld>`` equality, in either form (between two sites,
 or two bodies and an anchor). A connect closes three translational rows; a weld also its
 three rotational ones, so it removes up to six degrees of freedom. Other equalities (joint,
-tendon, flex) are constraints the simulation keeps, but they close no kinematic loop and their
-joints stay driven.
+tendon, flex) close no kinematic loop; they count in the mobility, and a mechanism where they tie
+joints together is refused at assembly (the controller drives loops only).
 """
 
 from __future__ import annotations
@@ -164,13 +164,29 @@ def assemble(model: mujoco.MjModel, data: mujoco.MjData, qpos: np.ndarray, free:
     return q
 
 
-def mobility(model: mujoco.MjModel, data: mujoco.MjData) -> int:
-    """nv minus the rank of the loop-closure Jacobian at the current pose."""
-    _, jac = loop_jacobian(model, data)
+def equality_jacobian(model: mujoco.MjModel, data: mujoco.MjData) -> np.ndarray:
+    """(rows, nv) MuJoCo's constraint rows of every active equality (loops, joint, tendon, …) at
+    the state in ``data`` (mj_forward done)."""
+    rows = np.flatnonzero(data.efc_type == mujoco.mjtConstraint.mjCNSTR_EQUALITY)
+    if mujoco.mj_isSparse(model):
+        dense = np.zeros((data.nefc, model.nv))
+        mujoco.mju_sparse2dense(dense, data.efc_J, data.efc_J_rownnz, data.efc_J_rowadr, data.efc_J_colind)
+    else:
+        dense = data.efc_J.reshape(data.nefc, model.nv)
+    return dense[rows]
+
+
+def constraint_rank(jac: np.ndarray) -> int:
     if not len(jac):
-        return model.nv
+        return 0
     sv = linalg.singular_values(jac)
-    return model.nv - int((sv > 1e-8 * max(sv.max(), 1.0)).sum())
+    return int((sv > 1e-8 * max(sv.max(), 1.0)).sum())
+
+
+def mobility(model: mujoco.MjModel, data: mujoco.MjData) -> int:
+    """nv minus the rank of every active equality constraint at the state in ``data`` (mj_forward
+    done): a joint or tendon equality removes freedom as a loop does."""
+    return model.nv - constraint_rank(equality_jacobian(model, data))
 
 
 def loop_membership(model: mujoco.MjModel, data: mujoco.MjData) -> dict[int, str]:

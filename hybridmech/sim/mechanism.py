@@ -22,7 +22,7 @@ from hybridmech.core.resources import data_dir
 from hybridmech.sim import linalg
 from hybridmech.sim import perturb as _perturb
 from hybridmech.sim.family import DOFS, FAMILY, MechanismInfo
-from hybridmech.sim.loops import assemble, loop_gaps, loop_jacobian, loop_membership, loop_points, mobility, nullspace_basis
+from hybridmech.sim.loops import LOOP_TYPES, assemble, constraint_rank, loop_gaps, loop_jacobian, loop_membership, loop_points, mobility, nullspace_basis
 from hybridmech.sim.perturb import PAYLOAD_GEOM, current_link_length
 from hybridmech.sim.quiet import quiet_mujoco
 from hybridmech.sim.user_model import EE_SITE, check_finite, drives, first_line, prepare_user_spec, user_info
@@ -175,6 +175,26 @@ def build(dof: int | None = None, path: str | Path | None = None, perturbations=
         return _build(dof, path, perturbations)
 
 
+def _refuse_hidden_couplings(model: mujoco.MjModel, loop_jac: np.ndarray, computed: int, actuated: list[int], source: str) -> None:
+    """UserError where constraints the controller does not drive tie joints together: a joint or
+    tendon equality (the mobility counts it, the loops' null space would not), or motors on
+    more joints than the mechanism has freedoms."""
+    if model.nv - constraint_rank(loop_jac) > computed:
+        other = [e for e in range(model.neq) if model.eq_active0[e] and int(model.eq_type[e]) not in LOOP_TYPES]
+        name = next((model.equality(e).name or f"equality {e}" for e in other), "an equality")
+        kind = mujoco.mjtEq(model.eq_type[other[0]]).name[5:].lower() if other else "equality"
+        raise UserError(
+            f"{source}: {kind} equality '{name}' ties joints together; hybridmech drives every joint outside the loops"
+            " (<connect>, <weld>) with its own motor: remove the equality, or close the coupling as a loop"
+        )
+    if len(actuated) > computed:
+        names = [model.joint(int(np.flatnonzero(model.jnt_dofadr == d)[0])).name for d in actuated]
+        raise UserError(
+            f"{source}: {len(actuated)} joints are driven ({', '.join(names)}) but the mechanism has {computed} degree(s) of freedom; the loops tie"
+            " driven joints together: remove the motors of the loop joints the others determine (a loop joint without one is passive)"
+        )
+
+
 def _build(dof, path, perturbations) -> Mechanism:
     spec, info, source = _load_spec(dof, path)
     if info is None:
@@ -217,6 +237,7 @@ def _build(dof, path, perturbations) -> Mechanism:
     mujoco.mj_forward(model, data)
     computed = mobility(model, data)
     _, jac = loop_jacobian(model, data)
+    _refuse_hidden_couplings(model, jac, computed, sorted(actuated_dofs), source)
     determined = not len(passive) or not len(jac) or linalg.rank(jac[:, passive], tol=1e-8) == len(passive)
     if info.mobility >= 0 and computed < info.mobility:
         raise UserError(f"{what}: removes mobility (computed {computed}, the mechanism has {info.mobility})")

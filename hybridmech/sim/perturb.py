@@ -9,8 +9,17 @@ Text syntax (CLI ``--perturb``, repeatable, or a TOML file with the same keys)::
     range:JOINT=-0.4:0.6  set the range
     mass:BODY=1.2         scale the body's mass (its geoms' density; inertia follows)
     payload=0.5           put 0.5 kg at the end effector
-    damping:JOINT=0.1     set joint damping (N·m·s/rad); JOINT may be * for all joints
+    damping:JOINT=0.1     set the joint's linear damping (N·m·s/rad; a model's polynomial terms
+                          stay as they are); JOINT may be * for all joints
     friction:JOINT=0.05   set dry friction (frictionloss, N·m); * for all joints
+
+What each edit changes in the compiled model, and nothing else (``tests/sim/test_perturb.py``
+checks every kind against MuJoCo's fields): link — the link body's children, sites and geoms
+(positions, sizes) and, through its geometry, that body's mass and inertia; range —
+``jnt_range`` (and the joint becomes limited); mass — ``body_mass`` and ``body_inertia`` of the
+body, by the factor; payload — the mass, inertia and centre of mass of the end-effector body (and
+the payload's colour); damping — ``dof_damping``; friction — ``dof_frictionloss``. Quantities MuJoCo
+derives from these (subtree masses, ``dof_M0``, ``*_invweight0``, ``actuator_acc0``) follow.
 
 A TOML file holds tables named like the kinds: ``[link] coupler = 1.05``,
 ``[range] elbow_p = 0.5`` (or ``"shift:0.1"``, or ``[-0.4, 0.6]``), ``payload = 0.5``.
@@ -185,8 +194,8 @@ def apply(spec, info, perturbations) -> None:
         else:  # damping, friction
             targets = list(joints.values()) if p.target == "*" else [_find(joints, p, "joint")]
             for joint in targets:
-                if p.kind == "damping":
-                    joint.damping = np.full_like(np.asarray(joint.damping), p.value[0])
+                if p.kind == "damping":  # the linear term; MuJoCo reads the rest of the vector as polynomial terms
+                    joint.damping = np.r_[p.value[0], np.asarray(joint.damping, dtype=float)[1:]]
                 else:
                     joint.frictionloss = p.value[0]
 

@@ -12,8 +12,9 @@ from tests.helpers.cli import assert_one_line_error, run_cli
 
 SUITE = Path(str(resources.files("dm_control") / "suite"))
 MODELS = sorted(p.stem for p in SUITE.glob("*.xml"))
-# the hinge/slide models of the suite: these must generate, not be refused
-HINGE_SLIDE = {"acrobot", "cartpole", "cheetah", "finger", "hopper", "manipulator", "pendulum", "point_mass", "reacher", "swimmer", "walker"}
+# the hinge/slide models of the suite: these must generate, not be refused (manipulator's fingers
+# are tied by a tendon equality the controller cannot drive: refused, naming it)
+HINGE_SLIDE = {"acrobot", "cartpole", "cheetah", "finger", "hopper", "pendulum", "point_mass", "reacher", "swimmer", "walker"}
 
 
 def test_the_suite_list_is_read_from_dm_control():
@@ -29,7 +30,7 @@ def test_suite_model_generates_and_verifies_or_is_refused(tmp_path, name):
     if proc.returncode:
         assert name not in HINGE_SLIDE, proc.stderr
         assert_one_line_error(proc)
-        assert any(word in proc.stderr for word in ("free joint", "ball joint", "no joints")), proc.stderr
+        assert any(word in proc.stderr for word in ("free joint", "ball joint", "no joints", "equality")), proc.stderr
         assert sorted(p.name for p in tmp_path.iterdir()) == []  # nothing left behind
         return
     checked = run_cli("verify", out, "--episodes", 2, "--frames", 20, cwd=tmp_path)

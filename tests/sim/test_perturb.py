@@ -140,3 +140,95 @@ def test_edited_models_keep_sizes_for_batching():
         assert getattr(a.model, field) == getattr(b.model, field)
     assert a.config_id != b.config_id
     assert mujoco.MjData(b.model).qpos.shape == (8,)
+
+
+# MuJoCo derives these from masses and geometry: they follow any edit of either
+DERIVED = {
+    "geom_sameframe",
+    "site_sameframe",
+    "body_sameframe",
+    "body_simple",
+    "body_subtreemass",
+    "body_invweight0",
+    "dof_invweight0",
+    "dof_M0",
+    "actuator_acc0",
+    "dof_length",
+    "light_poscom0",
+    "cam_poscom0",
+    "tendon_invweight0",
+    "tendon_length0",
+}
+MASS = {"body_mass", "body_inertia", "body_ipos", "body_iquat"}
+# what each kind of edit may change in the compiled model (the perturb module's docstring)
+FIELDS = {
+    "link": MASS | {"body_pos", "site_pos", "geom_pos", "geom_size", "geom_aabb", "geom_rbound"},
+    "range": {"jnt_range", "jnt_limited"},
+    "mass": {"body_mass", "body_inertia"},
+    "payload": MASS | {"geom_rgba"},
+    "damping": {"dof_damping"},
+    "friction": {"dof_frictionloss"},
+}
+
+
+def _numeric_fields(model):
+    out = {}
+    for name in dir(model):
+        value = getattr(model, name, None) if not name.startswith("_") else None
+        if isinstance(value, np.ndarray) and value.dtype.kind in "fiub":
+            out[name] = value.copy()
+    return out
+
+
+def _changed(before, after):
+    """Fields that differ by more than rounding."""
+    return {n for n in before if before[n].shape != after[n].shape or not np.allclose(before[n], after[n], rtol=1e-12, atol=1e-15, equal_nan=True)}
+
+
+def _edits(mech):
+    passive = (
+        next(j.name for j in mech.joints if not j.actuated and j.range is not None) if any(not j.actuated and j.range for j in mech.joints) else None
+    )
+    joint = mech.joints[1].name
+    body = mech.model.body(mech.model.jnt_bodyid[1]).name
+    return {
+        "link": f"link:{mech.info.links[0].name}=1.05",
+        "range": f"range:{passive or joint}=0.5",
+        "mass": f"mass:{body}=1.3",
+        "payload": "payload=0.4",
+        "damping": f"damping:{joint}=0.1",
+        "friction": f"friction:{joint}=0.05",
+    }
+
+
+@pytest.mark.parametrize("dof", [6, 7, 8, 9, 10])
+def test_each_kind_of_edit_sets_the_fields_its_docs_name_and_nothing_else(dof):
+    nominal = build(dof=dof)
+    before = _numeric_fields(nominal.model)
+    for kind, text in _edits(nominal).items():
+        edited = build(dof=dof, perturbations=[text])
+        changed = _changed(before, _numeric_fields(edited.model))
+        assert changed and changed <= FIELDS[kind] | DERIVED, (text, changed - FIELDS[kind] - DERIVED)
+
+
+@pytest.mark.parametrize("dof", [6, 8, 10])
+def test_damping_is_linear_and_friction_mass_and_payload_are_what_was_asked(dof):
+    nominal = build(dof=dof)
+    m0 = nominal.model
+    joint = nominal.joints[1]
+    edited = build(dof=dof, perturbations=["damping:*=0.1", f"friction:{joint.name}=0.05", "payload=0.4"]).model
+    assert np.all(edited.dof_damping == 0.1) and np.array_equal(edited.dof_dampingpoly, m0.dof_dampingpoly)
+    data = mujoco.MjData(edited)
+    data.qpos[:] = nominal.home
+    data.qvel[:] = 0.5
+    mujoco.mj_forward(edited, data)
+    np.testing.assert_allclose(data.qfrc_damper, -0.05, rtol=1e-12)  # −d·q̇ at q̇ = 0.5 rad/s, not +75 % from polynomial terms
+    assert edited.dof_frictionloss[joint.dof] == 0.05 and np.array_equal(
+        np.delete(edited.dof_frictionloss, joint.dof), np.delete(m0.dof_frictionloss, joint.dof)
+    )
+    assert edited.body_mass.sum() == pytest.approx(m0.body_mass.sum() + 0.4, rel=1e-12)
+    body = m0.jnt_bodyid[2]
+    scaled = build(dof=dof, perturbations=[f"mass:{m0.body(body).name}=1.3"]).model
+    assert scaled.body_mass[body] == pytest.approx(1.3 * m0.body_mass[body], rel=1e-12)
+    np.testing.assert_allclose(scaled.body_inertia[body], 1.3 * m0.body_inertia[body], rtol=1e-12)
+    np.testing.assert_allclose(np.delete(scaled.body_mass, body), np.delete(m0.body_mass, body), rtol=0)
