@@ -90,6 +90,11 @@ def _check_out(out: Path) -> None:
     """UserError for an ``out`` that cannot be a file in an existing folder."""
     if out.is_dir() or not out.name:
         raise UserError(f"`out` {out} is a folder; give a file name such as {out / 'data.h5'}")
+    for suffix in (".partial", ".journal", ".lock"):  # the names of gen's own working files
+        if out.name.endswith(suffix):
+            raise UserError(
+                f"`out` {out} ends in {suffix}, which gen keeps for its working files; choose another name, such as {out.name.removesuffix(suffix).removesuffix('.h5') or 'data'}.h5"
+            )
     if not out.parent.is_dir():
         raise UserError(f"{out}: folder {out.parent} does not exist; create it or choose another `out`")
     if not os.access(out.parent, os.W_OK | os.X_OK):
@@ -124,12 +129,15 @@ def _generate(dof, model, scenario: Scenario, out: Path, workers, backend, addre
     started = time.perf_counter()
     check_backend(backend, address)
     configs = configurations(dof, model, scenario)
+    partial, journal_path = out.with_name(out.name + ".partial"), out.with_name(out.name + ".partial.journal")
+    # before any per-episode table: an extra zero in --episodes is a message, not an exhausted memory
+    check_size(out, scenario, configs[0], workers, fresh=not (partial.exists() and journal_path.exists()) and not out.exists())
     tasks = tasks_for(scenario)
     sizes = chunk_sizes(len(tasks), chunk_size(scenario, configs[0]))
     run = _Run(
         out=out,
-        partial=out.with_name(out.name + ".partial"),
-        journal=out.with_name(out.name + ".partial.journal"),
+        partial=partial,
+        journal=journal_path,
         scenario=scenario,
         configs=configs,
         tasks=tasks,
@@ -138,7 +146,6 @@ def _generate(dof, model, scenario: Scenario, out: Path, workers, backend, addre
         fingerprint=fingerprint(scenario, configs),
         command=command or " ".join(shlex.quote(a) for a in ["hybridmech", *sys.argv[1:]]),
     )
-    check_size(out, scenario, configs[0], workers, fresh=not (run.partial.exists() and run.journal.exists()) and not out.exists())
     if out.exists():
         return _already_done(run, started)
     layout, done = _start_or_resume(run)

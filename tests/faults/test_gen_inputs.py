@@ -92,3 +92,21 @@ def test_two_writers_on_one_output_leave_the_lone_runs_file(tmp_path):
         assert "already complete" in second.stdout
     assert digest(both / "d.h5") == digest(lone / "d.h5")
     assert sorted(p.name for p in both.iterdir()) == ["d.h5"]
+
+
+def test_an_absurd_episode_count_is_refused_by_the_disk_check_before_any_per_episode_work(tmp_path):
+    # 1e8 episodes' task table alone is gigabytes: under a 3 GB address-space cap the refusal must come first
+    code = (
+        "import resource, sys; resource.setrlimit(resource.RLIMIT_AS, (3 << 30, 3 << 30)); "
+        "sys.argv = ['hybridmech', 'gen', '--dof', '6', '--episodes', '100000000', '--out', 'big.h5']; "
+        "from hybridmech.cli import main; main()"
+    )
+    proc = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, capture_output=True, text=True, timeout=120)
+    assert_one_line_error(proc, "needs about", "MB on disk", "--episodes")
+    assert _leftovers(tmp_path) == []
+
+
+@pytest.mark.parametrize("name", ["x.h5.partial", "x.h5.partial.journal", "x.h5.lock"])
+def test_an_out_named_like_gens_working_files_is_refused(tmp_path, name):
+    assert_one_line_error(run_cli("gen", "--out", name, *SHORT, cwd=tmp_path), "--out", "working files")
+    assert _leftovers(tmp_path) == []
