@@ -22,7 +22,17 @@ from hybridmech.core.resources import data_dir
 from hybridmech.sim import linalg
 from hybridmech.sim import perturb as _perturb
 from hybridmech.sim.family import DOFS, FAMILY, MechanismInfo
-from hybridmech.sim.loops import LOOP_TYPES, assemble, constraint_rank, loop_gaps, loop_jacobian, loop_membership, loop_points, mobility, nullspace_basis
+from hybridmech.sim.loops import (
+    LOOP_TYPES,
+    assemble,
+    constraint_rank,
+    loop_gaps,
+    loop_jacobian,
+    loop_membership,
+    loop_points,
+    mobility,
+    nullspace_basis,
+)
 from hybridmech.sim.perturb import PAYLOAD_GEOM, current_link_length
 from hybridmech.sim.quiet import quiet_mujoco
 from hybridmech.sim.user_model import EE_SITE, check_finite, drives, first_line, prepare_user_spec, user_info
@@ -30,6 +40,7 @@ from hybridmech.sim.user_model import EE_SITE, check_finite, drives, first_line,
 __all__ = ["EE_SITE", "Joint", "Mechanism", "assemble", "build", "loop_gaps", "loop_jacobian", "loop_points", "mobility", "nullspace_basis"]
 
 ASSEMBLY_TOL = 1e-9  # m: kinematic loop gap an assembled pose must reach
+UNHOLDABLE = 100  # × a motor's torque limit, to hold the home pose: beyond it an edit is refused
 
 
 @dataclass(frozen=True)
@@ -261,4 +272,25 @@ def _build(dof, path, perturbations) -> Mechanism:
     order = sorted(actuated_dofs)
     drive_actuator = np.array([by_dof[d].actuator for d in order], dtype=int)
     drive_gear = np.array([by_dof[d].gear for d in order], dtype=float)
-    return Mechanism(source, info, spec, model, joints, tuple(names), home, computed, drive_actuator, drive_gear, perturbations)
+    mech = Mechanism(source, info, spec, model, joints, tuple(names), home, computed, drive_actuator, drive_gear, perturbations)
+    if perturbations:
+        _refuse_unholdable(mech, what)
+    return mech
+
+
+def _refuse_unholdable(mech: Mechanism, what: str) -> None:
+    """UserError where an edit (a payload of 1e12 kg, a mass ×1e300) asks a motor for more than
+    ``UNHOLDABLE``× its torque limit to hold the home pose: a typo, not a drift. Within that
+    margin the run goes ahead: saturating episodes diverge and are counted, as any do."""
+    data = mech.new_data()
+    _, jac = loop_jacobian(mech.model, data)
+    basis = nullspace_basis(jac, mech.actuated_dofs, mech.passive_dofs)
+    hold = linalg.matmul(basis.T, data.qfrc_bias - data.qfrc_passive)
+    over = np.flatnonzero(~(np.abs(hold) <= UNHOLDABLE * mech.torque_limit))
+    if len(over):
+        a = int(over[0])
+        name = next(j.name for j in mech.joints if j.dof == mech.actuated_dofs[a])
+        raise UserError(
+            f"{what}: the motors cannot hold the mechanism at home: joint '{name}' needs {abs(hold[a]):.3g} N·m against gravity, "
+            f"over {UNHOLDABLE}× the {mech.torque_limit[a]:.3g} N·m its motor gives; ask for a smaller edit"
+        )

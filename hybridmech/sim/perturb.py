@@ -76,7 +76,7 @@ def _number(text: str, where: str) -> float:
         raise UserError(f"perturbation {where!r}: {text!r} is not a number") from None
     if not np.isfinite(value):
         raise UserError(f"perturbation {where!r}: the value must be finite")
-    return value
+    return value + 0.0  # -0 is 0: one edit, one model
 
 
 def parse(text: str) -> Perturbation:

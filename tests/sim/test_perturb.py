@@ -232,3 +232,12 @@ def test_damping_is_linear_and_friction_mass_and_payload_are_what_was_asked(dof)
     assert scaled.body_mass[body] == pytest.approx(1.3 * m0.body_mass[body], rel=1e-12)
     np.testing.assert_allclose(scaled.body_inertia[body], 1.3 * m0.body_inertia[body], rtol=1e-12)
     np.testing.assert_allclose(np.delete(scaled.body_mass, body), np.delete(m0.body_mass, body), rtol=0)
+
+
+@pytest.mark.parametrize("dof", [6, 8, 10])
+def test_an_edit_no_motor_could_hold_is_refused_and_one_they_strain_at_is_built(dof):
+    for absurd in ("payload=1e12", "mass:forearm=1e300"):
+        with pytest.raises(UserError, match="the motors cannot hold the mechanism at home: joint '.*' needs .* over 100×"):
+            build(dof=dof, perturbations=[absurd])
+    assert build(dof=dof, perturbations=["payload=40"]).model.body_mass.sum() > 40  # saturating, not absurd: it runs
+    assert str(parse("damping:*=-0")) == str(parse("damping:*=0"))  # -0 is 0
