@@ -72,13 +72,15 @@ class ChunkInput:
     limit: np.ndarray  # (n, na) torque limits
     inv_gear: np.ndarray  # (n, na) 1 / moment arm of each actuator on its dof (its gear for a joint motor)
     home: np.ndarray  # (n, nq) initial pose
+    controller: Mechanism | None  # the model the feed-forward uses (the nominal one); None: each episode's own
 
     @classmethod
     def build(cls, configs: list[Mechanism], tasks: list[EpisodeTask], scenario: Scenario) -> ChunkInput:
         fb, ctl = scenario.fieldbus, scenario.controller
         mechs = tuple(configs[t.config] for t in tasks)
         lead = mechs[0]
-        gains = {c: pd_gains(configs[c], ctl) for c in sorted({t.config for t in tasks})}
+        nominal = ctl.model == "nominal"
+        gains = {c: pd_gains(configs[0] if nominal else configs[c], ctl) for c in sorted({t.config for t in tasks})}
         res = encoder_resolution(lead, scenario)
         tres = fb.torque_resolution
         return cls(
@@ -106,6 +108,7 @@ class ChunkInput:
             limit=np.array([m.torque_limit for m in mechs]),
             inv_gear=1.0 / np.array([m.gear for m in mechs]),
             home=np.array([m.home for m in mechs]),
+            controller=configs[0] if nominal else None,
         )
 
     @property

@@ -72,6 +72,24 @@ class NumpyCycles:
         self.qpos[:] = inp.home
         self.qvel[:] = 0.0
         batch.forward()
+        self.controller = inp.controller
+        if inp.controller is not None:  # the feed-forward on the nominal model, at each episode's samples
+            self.ff_model = inp.controller.model
+            self.ff_data = mujoco.MjData(self.ff_model)
+            self.ff_state = np.concatenate([inp.home, np.zeros_like(inp.home)], axis=1)  # (n, 2 nv): the latest sample
+            self.ff_sample = {name: np.zeros(view.shape) for name, view in self.sample.items()}
+
+    def _controller_sample(self) -> dict[str, np.ndarray]:
+        """fieldbus.SAMPLED of the controller's model at each episode's latest sample: the calls
+        mj_step makes first, as fieldbus.c's controller_fields."""
+        data, nv = self.ff_data, self.ff_model.nv
+        for i, state in enumerate(self.ff_state):
+            data.qpos[:], data.qvel[:] = state[:nv], state[nv:]
+            mujoco.mj_fwdPosition(self.ff_model, data)
+            mujoco.mj_fwdVelocity(self.ff_model, data)
+            for name, out in self.ff_sample.items():
+                out[i] = getattr(data, name)
+        return self.ff_sample
 
     def run(self, k0, k1, b0, alive):
         """As ``fieldbus.CompiledCycles.run``: in spans that end where the feed-forward's model
@@ -83,7 +101,8 @@ class NumpyCycles:
         k = k0
         while k < k1 and alive.any():
             if self.feedforward is not Feedforward.NONE and k % P == 0:
-                a["ff_bias"][:], reduced = self.kin.feedforward_terms(self.sample, self.feedforward is Feedforward.INVERSE_DYNAMICS)
+                sample = self.sample if self.controller is None else self._controller_sample()
+                a["ff_bias"][:], reduced = self.kin.feedforward_terms(sample, self.feedforward is Feedforward.INVERSE_DYNAMICS)
                 if reduced is not None:
                     a["reduced"][:] = reduced
                 if k == 0:  # before the first command arrives the drive holds the home pose
@@ -93,6 +112,9 @@ class NumpyCycles:
             tff = feedforward_torque(a["ff_bias"], reduced, a["ddref"][:, k:end].swapaxes(0, 1))
             for i, why in self._cycles(k, end, b0, tff, end % C == 0, alive).items():
                 failed[i], alive[i] = why, False
+            if self.controller is not None:  # the span's last sample, for the next refresh
+                nv = self.ff_model.nv
+                self.ff_state[:, :nv], self.ff_state[:, nv:] = self.logs["q_exact"][:, end - 1 - b0], self.logs["qd_exact"][:, end - 1 - b0]
             k = end
         return failed
 

@@ -19,6 +19,9 @@ from hybridmech.core.resources import named_file
 
 MOTION_FAMILIES = ("smooth", "point_to_point", "scan")
 FEEDFORWARD = ("inverse_dynamics", "gravity", "none")
+# whose model the controller's feed-forward and gains come from: each episode's own configuration
+# (a drive that knows the drift exactly), or the nominal configuration 0, as a real drive's is
+CONTROLLER_MODELS = ("own", "nominal")
 
 
 @dataclass(frozen=True)
@@ -42,6 +45,7 @@ class Controller:
     damping_ratio: float = 1.0
     feedforward: str = "inverse_dynamics"
     feedforward_period_cycles: int = 10
+    model: str = "own"
 
 
 @dataclass(frozen=True)
@@ -133,6 +137,7 @@ def validate(s: Scenario, where: str = "scenario") -> Scenario:
         f"motion.ramp_s ({s.motion.ramp_s:g} s) must be ≥ 0 and shorter than duration_s ({s.duration_s:g} s); shorten the one or lengthen the other",
     )
     need(s.controller.feedforward in FEEDFORWARD, f"controller.feedforward must be one of {', '.join(FEEDFORWARD)}")
+    need(s.controller.model in CONTROLLER_MODELS, f"controller.model must be one of {', '.join(CONTROLLER_MODELS)}")
     need(s.controller.bandwidth_hz > 0 and s.controller.damping_ratio >= 0, "controller.bandwidth_hz must be > 0 and damping_ratio ≥ 0")
     need(s.controller.feedforward_period_cycles >= 1, "controller.feedforward_period_cycles must be ≥ 1")
     fb = s.fieldbus

@@ -72,6 +72,8 @@ CASES = {
     "substeps, exact encoder, no latency": (7, {"substeps": 3, "encoder_resolution_deg": 0.0, "latency_cycles": 0}, {"feedforward": "gravity"}),
     "long latency, many drops, no feed-forward": (8, {"latency_cycles": 4, "drop_probability": 0.2, "jitter_std_s": 0.0}, {"feedforward": "none"}),
     "feed-forward every 7 cycles": (9, {}, {"feedforward_period_cycles": 7}),
+    # the controller's model is the nominal configuration's, whatever each episode runs
+    "nominal-model controller, two substeps": (8, {"substeps": 2}, {"model": "nominal"}),
 }
 
 

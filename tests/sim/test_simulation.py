@@ -205,3 +205,26 @@ def test_streamed_blocks_join_into_the_episodes_a_whole_run_would_log(dof6, monk
             stored = ds.episode(row)
             for name, value in result["channels"].items():
                 assert np.array_equal(value, stored[name]), (row, name)
+
+
+def test_a_nominal_model_controller_does_not_know_the_drift():
+    """controller.model = "nominal": feed-forward and gains from configuration 0, as a real drive's.
+    Episodes of configuration 0 log the very bits of the default ("own") controller; a payload the
+    controller does not know moves the joints, where the controller that knows it cancels it."""
+    base = small(episodes=4, duration_s=1.5, chunk_episodes=4)
+    base = base.replace(structure=dataclasses.replace(base.structure, configurations=2, variants=(("payload=0.5",),)))
+    runs = {}
+    for model in ("own", "nominal"):
+        sc = base.replace(controller=dataclasses.replace(base.controller, model=model))
+        runs[model] = simulate_chunk(configurations(6, None, sc), tasks_for(sc), sc)
+    by_config = {0: [], 1: []}
+    for task, own, nominal in zip(tasks_for(base), runs["own"], runs["nominal"], strict=True):
+        assert own["status"] == nominal["status"] == "ok"
+        by_config[task.config].append((own["channels"], nominal["channels"]))
+    for own, nominal in by_config[0]:
+        assert all(np.array_equal(own[name], nominal[name]) for name in own)
+    nominal_home = configurations(6, None, base)[0]
+    for own, nominal in by_config[1]:
+        act = nominal_home.actuated_dofs
+        tracking = {k: np.sqrt(np.mean((c["q_exact"][:, act] - c["q_ref"]) ** 2)) for k, c in (("own", own), ("nominal", nominal))}
+        assert tracking["nominal"] > 10 * tracking["own"], tracking  # the unknown payload sags the arm

@@ -175,6 +175,19 @@ static Fields current(const mjData* d) {
   return (Fields){d->site_xpos, d->xpos, d->xmat, d->xaxis, d->xanchor, d->qfrc_bias, d->qfrc_passive, d->M};
 }
 
+// The feed-forward's fields from the controller's model (ff_model: the nominal configuration, as
+// a real drive knows it) at episode i's latest sample: the very calls mj_step makes first, so
+// on the episode's own model they are the bits current() reads.
+static Fields controller_fields(const Chunk* c, int i) {
+  const double* s = c->ff_state + (size_t)i * 2 * c->nv;
+  mjData* d = c->ff_data;
+  copy(d->qpos, s, c->nv);
+  copy(d->qvel, s + c->nv, c->nv);
+  mj_fwdPosition(c->ff_model, d);
+  mj_fwdVelocity(c->ff_model, d);
+  return current(d);
+}
+
 static int diverged(const Chunk* c, const mjData* d) {
   double fastest = 0.0;
   for (int v = 0; v < c->nv; v++) {
@@ -221,7 +234,7 @@ static int run_episode(const Chunk* c, int i, int k0, int k1, int b0) {
     // the feed-forward's model terms, from the latest sample: MuJoCo's fields of the last step
     // (at the start of a run they belong to another episode: the sample kept for this one)
     if (c->feedforward && k % c->period == 0) {
-      Fields f = k == k0 ? sampled(c, i) : current(d);
+      Fields f = c->ff_model ? controller_fields(c, i) : k == k0 ? sampled(c, i) : current(d);
       refresh_feedforward(c, i, &f);
       if (k == 0)  // before the first command arrives the drive holds the home pose
         for (int a = 0; a < na; a++) {
@@ -230,6 +243,10 @@ static int run_episode(const Chunk* c, int i, int k0, int k1, int b0) {
           tau = tau > limit[a] ? limit[a] : tau;
           applied[a] = tau * inv_gear[a];
         }
+    }
+    if (c->ff_model) {  // this cycle's sample, for the next refresh
+      copy(c->ff_state + (size_t)i * 2 * nv, d->qpos, nv);
+      copy(c->ff_state + (size_t)i * 2 * nv + nv, d->qvel, nv);
     }
     double ff[na];
     const double* ddref = c->ddref + ((size_t)i * c->cycles + k) * na;

@@ -37,6 +37,9 @@
   F(int, nstate)                                  /* size of a state row (mjSTATE_INTEGRATION) */   \
   F(mjModel**, models)                            /* (n) each episode's model (its own timestep) */ \
   F(mjData**, datas)                              /* (n) the mjData each runs on: one per model */  \
+  F(mjModel*, ff_model)                           /* the controller's model; NULL: each its own */  \
+  F(mjData*, ff_data)                             /* ff_model's mjData */                           \
+  F(double*, ff_state)                            /* (n, 2 nv) latest sample's qpos, qvel for it */ \
   F(double*, states)                              /* (n, nstate) each episode's state */            \
   F(const int*, act)                              /* (na) actuated dofs */                          \
   F(const int*, actuator)                         /* (na) the actuator driving each */              \

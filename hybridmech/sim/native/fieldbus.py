@@ -56,6 +56,9 @@ class Chunk(ctypes.Structure):
         ("nstate", ctypes.c_int),
         ("models", ctypes.POINTER(_p)),
         ("datas", ctypes.POINTER(_p)),
+        ("ff_model", _p),
+        ("ff_data", _p),
+        ("ff_state", _p),
         ("states", _p),
         ("act", ctypes.POINTER(ctypes.c_int)),
         ("actuator", ctypes.POINTER(ctypes.c_int)),
@@ -404,6 +407,12 @@ class CompiledCycles:
             setattr(c, _LOG_SLOTS[name], pointer(a))
         for name, a in self.sample.items():
             setattr(c, _SAMPLE_SLOTS[name], pointer(a))
+        if inp.controller is not None:  # the feed-forward on the nominal model, at each episode's samples
+            self.ff_model = copy.copy(inp.controller.model)
+            self.ff_data = mujoco.MjData(self.ff_model)
+            self.ff_state = np.concatenate([home, np.zeros_like(home)], axis=1)  # the first sample: at rest at home
+            c.ff_model, c.ff_data, c.ff_state = self.ff_model._address, self.ff_data._address, pointer(self.ff_state)
+            self._keep += [self.ff_model, self.ff_data]
         self.chunk = ctypes.byref(c)
 
     def run(self, k0: int, k1: int, b0: int, alive: np.ndarray) -> dict[int, tuple[int, str | None]]:
