@@ -35,8 +35,6 @@ from pathlib import Path
 import mujoco
 import numpy as np
 
-from hybridmech.sim.inputs import ChunkInput
-
 SOURCE = Path(__file__).with_name("fieldbus.c")
 HEADER = SOURCE.with_name("fieldbus.h")  # the structs mirrored below; fieldbus.c includes it
 BINDING = "hybridmech/sim/native/fieldbus.py"  # where a refusal sends the reader
@@ -354,11 +352,13 @@ def _pinned(a: np.ndarray, *, keep: list) -> int:
 class CompiledCycles:
     """One chunk's episodes, stepped by ``fieldbus.c``.
 
-    ``arrays`` holds the loop's inputs and state by Chunk field name (all float64, C-contiguous,
-    kept alive here), ``logs`` the block logs by schema name, (n, B, ...) each.
+    ``inp`` is the chunk's ``sim.inputs.ChunkInput`` (not imported here: inputs → control → libm
+    → this module would be a cycle); ``arrays`` holds the loop's inputs and state by Chunk field
+    name (all float64, C-contiguous, kept alive here), ``logs`` the block logs by schema name,
+    (n, B, ...) each.
     """
 
-    def __init__(self, inp: ChunkInput, *, arrays: dict[str, np.ndarray], logs: dict[str, np.ndarray]):
+    def __init__(self, inp, *, arrays: dict[str, np.ndarray], logs: dict[str, np.ndarray]):
         self.lib = library()
         models, home = [mech.model for mech in inp.mechs], inp.home
         n, m = len(models), models[0]
