@@ -32,6 +32,13 @@ def model_show(
     from hybridmech.sim.mechanism import build, loop_gaps
 
     dof, model = pick_mechanism(dof, model)
+    for flag, out in (("--xml", xml), ("--png", png)):  # before any work: a bad path is a message, not a lost table
+        if out is not None and (out.is_dir() or not out.parent.is_dir()):
+            raise UserError(
+                f"{flag} {out}: {'is a folder' if out.is_dir() else f'folder {out.parent} does not exist'}; give a file in an existing folder"
+            )
+    if png is not None and png.suffix.lower() != ".png":
+        raise UserError(f"--png {png}: name the picture *.png")
     mech = build(dof=dof, path=model, perturbations=perturb or ())
     m = mech.model
     console.print(Text.assemble((str(mech.source), "bold"), f": {mech.info.title}"))

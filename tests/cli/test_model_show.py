@@ -33,6 +33,10 @@ def test_model_show_prints_tables_and_writes_outputs(tmp_path):
         (["--perturb", "range:elbow_p=0.4:-0.2"], ["low", "high"]),
         (["--perturb", "link:coupler=3"], ["coupler", "cannot close"]),
         (["--model", "does/not/exist.xml"], ["no such"]),
+        (["--png", "/nonexistent/x.png"], ["--png", "does not exist"]),
+        (["--xml", "/"], ["--xml", "is a folder"]),
+        (["--png", "x.jpg"], ["*.png"]),
+        (["--perturb", "payload=1e12"], ["cannot hold", "over 100×"]),
     ],
 )
 def test_bad_input_is_one_line(args, words):
