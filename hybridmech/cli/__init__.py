@@ -56,6 +56,14 @@ __import__("hybridmech.cli.export", fromlist=["register"]).register(app)  # pack
 
 
 def main() -> None:
+    from hybridmech.core import interrupt
+
+    # SIGINT and SIGTERM: exit 130 and 143 with one line, never swallowed on the way (core.interrupt)
+    with interrupt.installed():
+        _main(interrupt)
+
+
+def _main(interrupt) -> None:
     try:  # typer vendors click: its exceptions live in typer._click (older typer: in click)
         from typer._click.exceptions import ClickException, NoArgsIsHelpError
     except ImportError:  # pragma: no cover
@@ -70,17 +78,23 @@ def main() -> None:
     except UserError as exc:
         if debug:
             raise
+        if interrupt.received():  # an error on the way out of an interrupted command: the interrupt is the news
+            _fail(_interrupted(), interrupt.exit_code(exc))
         _fail(exc.for_cli(FLAGS), 2)
     except NoArgsIsHelpError:
         sys.exit(2)  # the help has been printed
     except ClickException as exc:  # unknown command or option, a value of the wrong type, …
         ctx = getattr(exc, "ctx", None)
         _fail(_usage_message(exc) + (f" (see {ctx.command_path} --help)" if ctx is not None else ""), exc.exit_code)
-    except (KeyboardInterrupt, Abort):
-        _fail(_interrupted(), 130)
+    except (KeyboardInterrupt, Abort) as exc:  # Ctrl-C, SIGTERM (interrupt.Terminated)
+        _fail(_interrupted(), interrupt.exit_code(exc))
+    except SystemExit as exc:
+        if exc.code == 15:  # Ray's driver replaces the SIGTERM handler with sys.exit(SIGTERM)
+            _fail(_interrupted(), 143)
+        raise
     except Exception as exc:
-        if _caused_by_interrupt(exc):  # a library that turned Ctrl-C into an error of its own
-            _fail(_interrupted(), 130)
+        if _caused_by_interrupt(exc) or interrupt.received():  # a library that turned Ctrl-C into an error of its own
+            _fail(_interrupted(), interrupt.exit_code(exc))
         if debug or not isinstance(exc, OSError):
             raise
         if _no_space(exc):
@@ -89,8 +103,8 @@ def main() -> None:
         # a name too long, a file where a folder should be): one line naming the path and the reason
         where = f"{exc.filename}: " if exc.filename else ""
         _fail(f"{where}{exc.strerror or exc}; check the path (it must be writable where output goes) and rerun", 2)
-    if code == 130:  # typer turns Ctrl-C (KeyboardInterrupt) into exit code 130
-        _fail(_interrupted(), 130)
+    if code == 130 or interrupt.received():  # typer turns Ctrl-C (KeyboardInterrupt) into exit code 130
+        _fail(_interrupted(), interrupt.exit_code())
     sys.exit(code if isinstance(code, int) else 0)
 
 

@@ -29,8 +29,9 @@ def render(
 ):
     """Replay a logged episode headless, with the end-effector trace (and a run's predictions)."""
     from hybridmech.data import open_dataset
-    from hybridmech.view.video import check_output, load_run_predictor, replay
+    from hybridmech.view.video import check_clip, check_output, load_run_predictor, replay
 
+    check_clip(fps, seconds, width, height)  # before any work (the log's rate is checked once the data is open)
     out = check_output(out if out is not None else Path(f"episode{episode}.mp4"))
     predictor = load_run_predictor(run) if run is not None else None
     with open_dataset(data) as ds, progress_bar("render", "frames") as progress:

@@ -27,7 +27,9 @@ from pathlib import Path
 import h5py
 import numpy as np
 
+from hybridmech.core import interrupt
 from hybridmech.core.errors import UserError
+from hybridmech.core.lock import exclusive
 from hybridmech.data.reader import open_dataset
 from hybridmech.data.schema import metadata_digest
 
@@ -86,16 +88,18 @@ def pack(
         raise UserError(f"{out}: a name ending in .partial marks an unfinished file; choose another `out`")
     tmp = out.with_name(f".{out.name}.packing")
     before = src.stat().st_size if src.exists() else 0
-    with open_dataset(src) as ds:  # a one-line error for anything that is not a complete, undamaged file
+    # one writer per output, before the temporary file is made (or another pack's is touched)
+    with exclusive(out, "pack"), open_dataset(src) as ds:  # a one-line error for anything that is not a complete, undamaged file
         try:
             _copy(ds, tmp, _filters(compression, level), on_progress)
+            interrupt.check()  # an interrupt that a library callback swallowed: never publish after it
+            os.replace(tmp, out)
         except PermissionError:
             tmp.unlink(missing_ok=True)
             raise UserError(f"{out}: not writable; choose another `out`") from None
         except BaseException:
             tmp.unlink(missing_ok=True)
             raise
-    os.replace(tmp, out)
     return Packed(out, before, out.stat().st_size, compression, (4 if level is None else level) if compression == "gzip" else None)
 
 

@@ -4,6 +4,7 @@ frame rate, and the dataset's metadata (``Plan``)."""
 from __future__ import annotations
 
 import json
+import math
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -56,9 +57,11 @@ class Plan:
     @classmethod
     def of(cls, ds, fps: float) -> Plan:
         cycle = float(ds.attrs["cycle_s"])
-        if not fps > 0:
-            raise UserError("`fps` must be positive")
-        step = round(1.0 / (cycle * fps))
+        fps = float(fps)
+        if not (math.isfinite(fps) and fps > 0):
+            raise UserError(f"`fps` {fps:g} must be a positive number, a divisor of the {1 / cycle:g} Hz log (e.g. 1000, 500, 100, 50)")
+        ratio = 1.0 / (cycle * fps)  # logged frames per exported frame
+        step = round(ratio) if math.isfinite(ratio) else 0
         if step < 1 or abs(step * cycle * fps - 1) > 1e-6:
             raise UserError(f"an export at {fps:g} fps does not divide the {1 / cycle:g} Hz log; choose a divisor of it (e.g. 1000, 500, 100, 50)")
         ok = ds.episodes.valid
@@ -69,6 +72,15 @@ class Plan:
             splits += [name] * len(members)
         if not rows:
             raise UserError(f"{ds.path}: no episodes to export")
+        lengths = np.asarray(ds.episodes.length)[rows]
+        shortest = int(lengths.min())
+        if (shortest - 1) // step + 1 < 2:  # one frame: no step between frames, no action, no rate
+            rate, need = 1.0 / cycle, 1.0 / (cycle * max(shortest - 1, 1))
+            lowest = next((d for d in range(math.ceil(need - 1e-9), int(rate) + 1) if rate % d == 0), None) if rate.is_integer() else None
+            raise UserError(
+                f"an export at {fps:g} fps leaves a single frame of the shortest episode ({shortest} logged frames, {(shortest - 1) * cycle:g} s); "
+                f"choose a higher `fps`, a divisor of the {rate:g} Hz log" + (f" (at least {lowest})" if lowest else "")
+            )
         channels = [c["name"] for c in ds.schema]
         extra = [c for c in EXTRA if c in channels] + [c for c in channels if c.startswith(REFERENCE_PREFIXES)]
         configs = []

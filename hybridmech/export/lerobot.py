@@ -18,12 +18,16 @@ and chunk directories at ``chunks_size`` (1000 files), as LeRobot writes them.
 from __future__ import annotations
 
 import json
+import os
 import re
+import shutil
 from pathlib import Path
 
 import numpy as np
 
+from hybridmech.core import interrupt
 from hybridmech.core.errors import UserError
+from hybridmech.core.lock import exclusive
 from hybridmech.export.episodes import Exported, Plan, _installed
 
 CODEBASE_VERSION = "v3.0"
@@ -107,15 +111,44 @@ def _table(pa, cols: dict[str, np.ndarray]):
     return pa.table(arrays)
 
 
+def staging_path(folder: Path) -> Path:
+    """Where an export of ``folder`` is written before it is renamed into place."""
+    return folder.with_name(f".{folder.name}.partial")
+
+
 def write(ds, plan: Plan, *, folder: Path, name: str | None, on_progress=None) -> Exported:
+    """Write the LeRobot folder ``folder``: into its hidden sibling (``staging_path``) first,
+    renamed into place once complete, so an interrupted export leaves no half dataset under the
+    name (and the next one, which removes what the interrupted one left, starts afresh)."""
+    _installed("pyarrow", "LeRobot")
+    _installed("pandas", "LeRobot")
+    folder = Path(folder)
+    if not folder.name or folder.name in (".", ".."):
+        raise UserError(f"{folder}: give the export folder a name, e.g. --out {Path(folder) / 'dataset'}")
+    if not folder.parent.is_dir():
+        raise UserError(f"{folder}: folder {folder.parent} does not exist; create it or choose another --out")
+    staging = staging_path(folder)
+    with exclusive(folder, "export"):  # one writer per folder, before anything is removed or made
+        if folder.exists() and (not folder.is_dir() or any(folder.iterdir())):
+            raise UserError(f"{folder} already exists and is not an empty folder; choose another --out or delete it")
+        shutil.rmtree(staging, ignore_errors=True)  # an interrupted export's
+        try:
+            exported = _write(ds, plan, staging, name or folder.name, on_progress)
+            interrupt.check()  # an interrupt that a library callback swallowed: never publish after it
+            with interrupt.held():
+                os.replace(staging, folder)  # onto nothing, or onto an empty folder
+        except BaseException:
+            shutil.rmtree(staging, ignore_errors=True)
+            raise
+    exported.path = folder
+    return exported
+
+
+def _write(ds, plan: Plan, folder: Path, name: str, on_progress) -> Exported:
     pa = _installed("pyarrow", "LeRobot")
     pq = _installed("pyarrow.parquet", "LeRobot")
     pd = _installed("pandas", "LeRobot")
-    folder = Path(folder)
-    if folder.exists() and (not folder.is_dir() or any(folder.iterdir())):
-        raise UserError(f"{folder} already exists and is not an empty folder; choose another --out or delete it")
-    if not folder.parent.is_dir():
-        raise UserError(f"{folder}: folder {folder.parent} does not exist; create it or choose another --out")
+    folder.mkdir()
     task = f"follow the reference motion ({plan.metadata['title'] or plan.metadata['mechanism']})"
     feats = _features(plan, ds)
     episodes, frames, chunk, file, pending, pending_bytes, data_files = [], 0, 0, 0, [], 0, 0
@@ -193,5 +226,5 @@ def write(ds, plan: Plan, *, folder: Path, name: str | None, on_progress=None) -
         "features": feats,
     }
     (meta / "info.json").write_text(json.dumps(info, indent=4))
-    (meta / "hybridmech.json").write_text(json.dumps({"repo_id": name or folder.name, **plan.metadata}, indent=2))
-    return Exported("lerobot", name or folder.name, folder, len(episodes), frames, plan.fps)
+    (meta / "hybridmech.json").write_text(json.dumps({"repo_id": name, **plan.metadata}, indent=2))
+    return Exported("lerobot", name, folder, len(episodes), frames, plan.fps)

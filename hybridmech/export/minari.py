@@ -13,15 +13,43 @@ from __future__ import annotations
 import contextlib
 import os
 import re
+import shutil
 import warnings
 from pathlib import Path
 
 import numpy as np
 
+from hybridmech.core import interrupt
 from hybridmech.core.errors import UserError
+from hybridmech.core.lock import exclusive
 from hybridmech.export.episodes import Exported, Plan, _installed
 
-NAME = re.compile(r"^([A-Za-z0-9_.-]+/)?([A-Za-z0-9_.-]+/)?[A-Za-z0-9_.]+(-v\d+)$")
+# (namespace/…/)name-vN, each part letters, digits, _ and - (not first): what Minari's own
+# parse_dataset_id accepts, and nothing that leaves the datasets root as a path ("..", "/x", "a.b")
+PART = r"[A-Za-z0-9_][A-Za-z0-9_-]*"
+NAME = re.compile(rf"^(?:{PART}/)*{PART}-v\d+$")
+MAX_PART = 200  # characters of one part: a folder name, which most file systems cap at 255 bytes
+
+
+def check_name(name: str) -> None:
+    """A one-line UserError unless ``name`` is a Minari dataset id that stays inside its root."""
+    ok = bool(NAME.match(name)) and all(len(part) <= MAX_PART for part in name.split("/"))
+    if ok:
+        try:  # Minari's own rules on top (a namespace of one character is not one, for instance)
+            from minari.dataset.minari_dataset import parse_dataset_id
+            from minari.namespace import validate_namespace
+
+            namespace, _, _ = parse_dataset_id(name)
+            if namespace is not None:
+                validate_namespace(namespace)
+        except ImportError:  # pragma: no cover  (write() says the package is missing)
+            pass
+        except (ValueError, TypeError):
+            ok = False
+    if not ok:
+        raise UserError(
+            f"{name!r} is not a Minari dataset id; use (namespace/)name-vN of letters, digits, _ and - (namespace at least 2 characters, each part at most {MAX_PART}), e.g. hybridmech/dof7-v0"
+        )
 
 
 def default_name(ds) -> str:
@@ -46,15 +74,76 @@ def _root(root: Path | None):
             os.environ["MINARI_DATASETS_PATH"] = before
 
 
+def staging_path(where: Path) -> Path:
+    """The hidden datasets root a Minari export of ``where`` is written under before it is renamed
+    into place (Minari lists no hidden folder)."""
+    return where.with_name(f".{where.name}.partial")
+
+
 def write(ds, plan: Plan, *, name: str | None, root: Path | None, on_progress=None) -> Exported:
+    """Create Minari dataset ``name`` under ``root``: written whole, with hybridmech's metadata,
+    under a hidden staging root beside it (``staging_path``) and renamed into place once complete,
+    so an interrupted export leaves nothing that ``minari.load_dataset`` would take as a dataset."""
     minari = _installed("minari", "Minari")
     spaces = _installed("gymnasium.spaces", "Minari")
     from minari.data_collector import EpisodeBuffer
+    from minari.storage import get_dataset_path
 
     name = name or default_name(ds)
-    if not NAME.match(name):
-        raise UserError(f"{name!r} is not a Minari dataset id; use (namespace/)name-vN, e.g. hybridmech/dof7-v0")
-    J, A = len(plan.joint_names), len(plan.actuator_joints)
+    check_name(name)
+    with _root(root):
+        base = Path(get_dataset_path()).resolve()  # the datasets root (made if missing, as Minari does)
+    where = base.joinpath(*name.split("/"))
+    if not where.resolve().is_relative_to(base):  # a namespace folder that links elsewhere
+        raise UserError(f"a Minari dataset {name} would be written outside the datasets root {base}; choose another --name")
+    staging = staging_path(where)
+    with exclusive(where, "export", make_parents=True, elsewhere="another --name"):  # one writer per dataset, before anything is removed or made
+        if where.exists():
+            raise UserError(f"a Minari dataset {name} already exists at {where}; choose another --name (or version) or delete it")
+        shutil.rmtree(staging, ignore_errors=True)  # an interrupted export's
+        try:
+            buffers, frames = _buffers(ds, plan, EpisodeBuffer, on_progress)
+            with _root(staging), warnings.catch_warnings():
+                warnings.filterwarnings("ignore", message="env_spec is None")  # offline data: there is no gymnasium environment
+                # nor an eval environment, a code permalink or an author e-mail to recommend: one line on stderr is for errors
+                warnings.filterwarnings("ignore", message=r"`(code_permalink|author_email|eval_env)` is set to None")
+                J, A = len(plan.joint_names), len(plan.actuator_joints)
+                dataset = minari.create_dataset_from_buffers(
+                    name,
+                    buffers,
+                    observation_space=spaces.Box(-np.inf, np.inf, (3 * J,), np.float64),
+                    action_space=spaces.Box(-np.inf, np.inf, (A,), np.float64),
+                    algorithm_name="hybridmech gen: a simulated controller tracking reference motions over a 1 kHz fieldbus",
+                    author="hybridmech",
+                    description=(
+                        f"{plan.metadata['title']}: {len(buffers)} episodes at {plan.fps:g} fps exported from {Path(ds.path).name}. "
+                        "Observations: measured q, qd, tau of every joint; actions: the controller's torque command (mean over each step). "
+                        "infos: the exact channels. Episode options: configuration, split, source row. Metadata key 'hybridmech': joint names, units, splits, MJCF."
+                    ),
+                )
+                dataset.storage.update_metadata({"hybridmech": plan.metadata})
+                del dataset
+            _publish(staging.joinpath(*name.split("/")), where, name, root)
+        except BaseException:
+            shutil.rmtree(staging, ignore_errors=True)
+            raise
+        shutil.rmtree(staging, ignore_errors=True)
+    return Exported("minari", name, where, len(buffers), frames, plan.fps)
+
+
+def _publish(written: Path, where: Path, name: str, root: Path | None) -> None:
+    """Rename the finished dataset ``written`` into place at ``where``, in its namespace."""
+    from minari.namespace import create_namespace, list_local_namespaces
+
+    interrupt.check()  # an interrupt that a library callback swallowed: never publish after it
+    namespace = name.rpartition("/")[0]
+    with _root(root), interrupt.held():
+        if namespace and namespace not in list_local_namespaces():
+            create_namespace(namespace)  # its namespace_metadata.json, as Minari writes a new one
+        os.rename(written, where)
+
+
+def _buffers(ds, plan: Plan, EpisodeBuffer, on_progress):
     buffers, frames = [], 0
     for i, (row, split) in enumerate(zip(plan.rows, plan.splits, strict=True)):
         ep = plan.episode(ds, row)
@@ -84,27 +173,4 @@ def write(ds, plan: Plan, *, name: str | None, root: Path | None, on_progress=No
         frames += n
         if on_progress is not None:
             on_progress(i + 1, len(plan.rows))
-    with _root(root):
-        from minari.storage import get_dataset_path
-
-        where = Path(get_dataset_path(name))
-        if where.exists():
-            raise UserError(f"a Minari dataset {name} already exists at {where}; choose another --name (or version) or delete it")
-        with warnings.catch_warnings():
-            warnings.filterwarnings("ignore", message="env_spec is None")  # offline data: there is no gymnasium environment
-            dataset = minari.create_dataset_from_buffers(
-                name,
-                buffers,
-                observation_space=spaces.Box(-np.inf, np.inf, (3 * J,), np.float64),
-                action_space=spaces.Box(-np.inf, np.inf, (A,), np.float64),
-                algorithm_name="hybridmech gen: a simulated controller tracking reference motions over a 1 kHz fieldbus",
-                author="hybridmech",
-                description=(
-                    f"{plan.metadata['title']}: {len(buffers)} episodes at {plan.fps:g} fps exported from {Path(ds.path).name}. "
-                    "Observations: measured q, qd, tau of every joint; actions: the controller's torque command (mean over each step). "
-                    "infos: the exact channels. Episode options: configuration, split, source row. Metadata key 'hybridmech': joint names, units, splits, MJCF."
-                ),
-            )
-        dataset.storage.update_metadata({"hybridmech": plan.metadata})
-        path = Path(dataset.storage.data_path).parent
-    return Exported("minari", name, path, len(buffers), frames, plan.fps)
+    return buffers, frames

@@ -42,13 +42,19 @@ def _ctrl_c_after():
         yield
         return
     held: list[int] = []
-    previous = signal.signal(signal.SIGINT, lambda signum, frame: held.append(signum))
+    signals = (signal.SIGINT, signal.SIGTERM)  # SIGTERM too: the CLI raises for it as for Ctrl-C (core.interrupt)
+    previous = {s: signal.getsignal(s) for s in signals}
+    for s in signals:
+        if callable(previous[s]):
+            signal.signal(s, lambda signum, frame: held.append(signum))
     try:
         yield
     finally:
-        signal.signal(signal.SIGINT, previous)
-    if held and callable(previous):
-        previous(signal.SIGINT, None)  # Python's default handler raises KeyboardInterrupt
+        for s in signals:
+            if callable(previous[s]):
+                signal.signal(s, previous[s])
+    for s in dict.fromkeys(held):
+        previous[s](s, None)  # Python's default SIGINT handler raises KeyboardInterrupt, the CLI's SIGTERM one Terminated
 
 
 def load(path: Path, map_location="cpu") -> dict:

@@ -18,7 +18,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from hybridmech import __version__
+from hybridmech.core import interrupt
 from hybridmech.core.errors import UserError
+from hybridmech.core.lock import exclusive
 
 IMAGES = {".png": "image/png", ".jpg": "image/jpeg", ".jpeg": "image/jpeg", ".gif": "image/gif", ".svg": "image/svg+xml"}
 MAX_DEPTH = 2  # a run's own files and its eval/plot subfolders, not whole trees
@@ -54,6 +56,11 @@ def build_report(src: Path, out: Path, *, data: Path | None = None, on_progress=
     if not src.is_dir():
         raise UserError(f"{src}: no such run or benchmark directory; give a directory written by hybridmech train, eval or bench")
     _check_writable(out)
+    with exclusive(out, "report"):  # one writer per page, before its partial file is made
+        return _build(src, out, data, on_progress)
+
+
+def _build(src: Path, out: Path, data: Path | None, on_progress) -> Report:
     # results before the configuration that produced them; a run's own files before its subfolders'
     files = sorted((p for p in src.rglob("*") if _wanted(p, src)), key=lambda p: (p.name == "config.json", len(p.relative_to(src).parts), str(p)))
     tables = [p for p in files if p.suffix in (".json", ".jsonl", ".md")]
@@ -82,10 +89,14 @@ def build_report(src: Path, out: Path, *, data: Path | None = None, on_progress=
     tmp = out.with_name(f".{out.name}.partial")
     try:
         tmp.write_text(page, encoding="utf-8")
+        interrupt.check()  # an interrupt that a library callback swallowed: never publish after it
         os.replace(tmp, out)
     except OSError as exc:
         tmp.unlink(missing_ok=True)
         raise UserError(f"{out}: cannot write ({exc.strerror or exc}); choose another `out`") from None
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
     report.bytes = out.stat().st_size
     return report
 

@@ -17,6 +17,7 @@ interrupted render never leaves a truncated video under the requested name.
 from __future__ import annotations
 
 import json
+import math
 import os
 import subprocess
 import time
@@ -26,7 +27,9 @@ from pathlib import Path
 import mujoco
 import numpy as np
 
+from hybridmech.core import interrupt
 from hybridmech.core.errors import UserError
+from hybridmech.core.lock import exclusive
 from hybridmech.view.render import Frames, Marker, Path3, annotate
 
 FORMATS = (".mp4", ".gif")
@@ -70,6 +73,30 @@ def check_output(out: Path) -> Path:
     return out
 
 
+MIN_FPS = 1.0  # a slower clip is a slide show: GIF delays and MP4 time bases stop at about a second a frame
+MAX_SIZE = 8192  # px a side: what every GL driver renders offscreen, and 200 MB a frame already
+
+
+def check_clip(fps: float, seconds: float | None, width: int, height: int, rate_hz: float | None = None) -> None:
+    """A one-line UserError for a clip that cannot be rendered: ``fps`` not a number from
+    ``MIN_FPS`` to the log's rate ``rate_hz`` (a video has no frames between the logged ones),
+    ``seconds`` not a positive number, or a frame size outside 16…``MAX_SIZE`` px."""
+    if not (math.isfinite(fps) and fps > 0):
+        top = f" ({rate_hz:g} Hz)" if rate_hz else ""
+        raise UserError(f"`fps` {fps:g} must be a positive number of frames per second, from {MIN_FPS:g} to the log's rate{top}")
+    if fps < MIN_FPS:
+        raise UserError(f"`fps` {fps:g} is too low: a video needs at least {MIN_FPS:g} frame per second")
+    if rate_hz is not None and fps > rate_hz * (1 + 1e-9):
+        raise UserError(
+            f"`fps` {fps:g} is above the {rate_hz:g} Hz of the log: a video has no frames between the logged ones; choose at most {rate_hz:g}"
+        )
+    if seconds is not None and not (math.isfinite(seconds) and seconds > 0):
+        raise UserError(f"`seconds` {seconds:g} must be a positive number of seconds (leave it out for the whole episode)")
+    for name, n in (("width", width), ("height", height)):
+        if not 16 <= n <= MAX_SIZE:
+            raise UserError(f"frame {name} {n} px is too {'small' if n < 16 else 'large'}; use 16 to {MAX_SIZE}")
+
+
 def load_run_predictor(run: Path):
     """The deployed predictor of a training run directory (``hybridmech.load_predictor``)."""
     run = Path(run)
@@ -102,8 +129,7 @@ def replay(
     rows = len(ds.episodes.index)
     if not 0 <= row < rows:
         raise UserError(f"`episode` {row} is out of range: {ds.path} has {rows} episodes (0…{rows - 1})")
-    if fps <= 0 or (seconds is not None and seconds <= 0):
-        raise UserError("`fps` and `seconds` must be positive")
+    check_clip(fps, seconds, width, height, 1.0 / float(ds.attrs["cycle_s"]))
     out = check_output(out)
     width, height = _even(width), _even(height)  # H.264 in yuv420p needs even sizes
     config = int(ds.episodes.config[row])
@@ -123,34 +149,36 @@ def replay(
     stride = max(1, len(ep["time"]) // MAX_TRACE_POINTS)
     radius = 0.006 * model.stat.extent  # of the markers at the ends of the forecasts
     line = max(2.0, height / 120)  # px: visible at 240 px, not a smear at 1080
-    view = _View(model, ep["ee_pos"], width, height)
-    writer = None
-    started = time.perf_counter()
-    errors = []
-    try:
-        writer, note = _open_writer(out, fps)
-        for i, k in enumerate(picks):
-            data.qpos[:] = ep["q_exact"][k]
-            mujoco.mj_forward(model, data)
-            trace = np.vstack([ep["ee_pos"][: k + 1 : stride], ep["ee_pos"][k]])
-            items = [Path3(trace, TRACE, line)]
-            text = [(caption, (20, 20, 20)), (f"t = {ep['time'][k] - ep['time'][0]:.2f} s", (20, 20, 20))]
-            if overlay is not None:
-                extra, lines, err = overlay.at(int(k), line, radius)
-                items += extra
-                text += lines
-                if err is not None:
-                    errors.append(err)
-            writer.append(annotate(view.render(data, items), text))
-            if on_progress is not None:
-                on_progress(i + 1, len(picks))
-        path = writer.close()
-    except BaseException:
-        if writer is not None:
-            writer.abort()
-        raise
-    finally:
-        view.close()
+    with exclusive(out, "render"):  # one writer per video, before its partial file is made
+        view = _View(model, ep["ee_pos"], width, height)
+        writer = None
+        started = time.perf_counter()
+        errors = []
+        try:
+            writer, note = _open_writer(out, fps)
+            for i, k in enumerate(picks):
+                data.qpos[:] = ep["q_exact"][k]
+                mujoco.mj_forward(model, data)
+                trace = np.vstack([ep["ee_pos"][: k + 1 : stride], ep["ee_pos"][k]])
+                items = [Path3(trace, TRACE, line)]
+                text = [(caption, (20, 20, 20)), (f"t = {ep['time'][k] - ep['time'][0]:.2f} s", (20, 20, 20))]
+                if overlay is not None:
+                    extra, lines, err = overlay.at(int(k), line, radius)
+                    items += extra
+                    text += lines
+                    if err is not None:
+                        errors.append(err)
+                writer.append(annotate(view.render(data, items), text))
+                if on_progress is not None:
+                    on_progress(i + 1, len(picks))
+            interrupt.check()  # an interrupt that a library callback swallowed: never publish after it
+            path = writer.close()
+        except BaseException:
+            if writer is not None:
+                writer.abort()
+            raise
+        finally:
+            view.close()
     if overlay is not None and not errors:
         short = f"episode too short for the predictor ({overlay.need_s:.2f} s of past and future needed): no overlay drawn"
         note = f"{note}; {short}" if note else short

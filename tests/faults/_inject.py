@@ -2,8 +2,8 @@
 
     python _inject.py POINT SIGNAL -- gen --dof 6 ...
 
-SIGNAL is KILL or INT (INT raises KeyboardInterrupt at the next bytecode, as Ctrl-C does).
-POINT (use --workers 1, so every step runs in this process):
+SIGNAL is KILL, INT or TERM (INT raises KeyboardInterrupt at the next bytecode, as Ctrl-C does;
+TERM what ``kill PID`` sends). POINT (use --workers 1, so every step runs in this process):
 
     none                  no fault (the reference run)
     after-create          OUT.partial laid out, no journal yet
@@ -16,6 +16,25 @@ POINT (use --workers 1, so every step runs in this process):
                           copied into OUT.compact.partial
     before-rename         OUT.partial complete, not yet renamed
     after-rename          OUT in place, journal not yet removed
+
+and of the other writing commands (tests/faults/test_interrupts.py):
+
+    pack-channel:N        pack: /data channel N copied into the temporary file (N = 1, 2, …)
+    pack-swallowed:N      the same, the signal landing inside a __del__ (where Python prints
+                          "Exception ignored" and drops the KeyboardInterrupt): as a signal
+                          that arrives while h5py releases an object does
+    export-episode:N      export (both formats): episode N read (N = 1, 2, …)
+    minari-created        export --to minari: Minari's dataset written, hybridmech's metadata not yet
+    render-frame:N        render: frame N drawn (N = 1, 2, …)
+    report-table:N        report: the N-th table file read
+    eval-plots            eval: metrics.json written, the plots not yet
+
+and two that send nothing but hold the command at a point until the file PATH exists (the
+signal is unused; the command makes PATH.ready when it gets there): the test then acts on a
+command that is known to be mid-write:
+
+    pack-wait:PATH        pack: the first /data channel copied into the temporary file
+    train-wait:PATH       train: the run folder set up, the first epoch about to start
 """
 
 from __future__ import annotations
@@ -31,13 +50,143 @@ def fire(sig: int):
         os._exit(99)
 
 
+class _FireOnDelete:
+    """Delivers the signal from inside ``__del__``: the handler runs there, its exception is
+    "ignored" by Python (sys.unraisablehook), as one raised in h5py's weakref callbacks is."""
+
+    def __init__(self, sig: int):
+        self.sig = sig
+
+    def __del__(self):
+        os.kill(os.getpid(), self.sig)
+        for _ in range(10000):  # the handler runs at one of these bytecodes, still inside __del__
+            pass
+
+
+def _nth(calls: list[int], n: int) -> bool:
+    calls[0] += 1
+    return calls[0] == n
+
+
+def wait_for(path: str, timeout_s: float = 120.0) -> None:
+    """Say it is there (PATH.ready), then wait for PATH."""
+    import time
+
+    open(f"{path}.ready", "w").close()
+    deadline = time.monotonic() + timeout_s
+    while not os.path.exists(path) and time.monotonic() < deadline:
+        time.sleep(0.02)
+
+
+def install_other(kind: str, arg: str, sig: int) -> bool:
+    """The points of the commands other than gen; False for a point that is not one of them."""
+    calls = [0]
+    if kind == "pack-wait":
+        from hybridmech.data import pack
+
+        original = pack._copy_channel
+
+        def copy_channel(*a, **kw):
+            result = original(*a, **kw)
+            if _nth(calls, 1):
+                a[2].file.flush()  # the temporary file as far as it is written, on disk
+                wait_for(arg)
+            return result
+
+        pack._copy_channel = copy_channel
+    elif kind == "train-wait":
+        from hybridmech.learn import train
+
+        epoch = train.train_epoch
+
+        def train_epoch(*a, **kw):
+            if _nth(calls, 1):
+                wait_for(arg)
+            return epoch(*a, **kw)
+
+        train.train_epoch = train_epoch
+    elif kind in ("pack-channel", "pack-swallowed"):
+        from hybridmech.data import pack
+
+        original = pack._copy_channel
+
+        def copy_channel(*a, **kw):
+            result = original(*a, **kw)
+            if _nth(calls, int(arg)):
+                if kind == "pack-swallowed":
+                    victim = _FireOnDelete(sig)
+                    del victim
+                else:
+                    fire(sig)
+            return result
+
+        pack._copy_channel = copy_channel
+    elif kind == "export-episode":
+        from hybridmech.export.episodes import Plan
+
+        episode = Plan.episode
+
+        def episode_(self, ds, row):
+            out = episode(self, ds, row)
+            if _nth(calls, int(arg)):
+                fire(sig)
+            return out
+
+        Plan.episode = episode_
+    elif kind == "minari-created":
+        import minari
+
+        create = minari.create_dataset_from_buffers
+
+        def create_(*a, **kw):
+            dataset = create(*a, **kw)
+            fire(sig)
+            return dataset
+
+        minari.create_dataset_from_buffers = create_
+    elif kind == "render-frame":
+        from hybridmech.view import video
+
+        annotate = video.annotate
+
+        def annotate_(*a, **kw):
+            image = annotate(*a, **kw)
+            if _nth(calls, int(arg)):
+                fire(sig)
+            return image
+
+        video.annotate = annotate_
+    elif kind == "report-table":
+        from hybridmech.view import report
+
+        section = report._table_section
+
+        def section_(*a, **kw):
+            out = section(*a, **kw)
+            if _nth(calls, int(arg)):
+                fire(sig)
+            return out
+
+        report._table_section = section_
+    elif kind == "eval-plots":
+        from hybridmech.learn import evaluate
+
+        def plots(*a, **kw):
+            fire(sig)
+
+        evaluate.write_plots = plots
+    else:
+        return False
+    return True
+
+
 def install(point: str, sig: int) -> None:
     from hybridmech.data import writer
     from hybridmech.gen import journal
     from hybridmech.gen import run as generate
 
     kind, _, arg = point.partition(":")
-    if kind == "none":
+    if kind == "none" or install_other(kind, arg, sig):
         return
     if kind == "after-create":
         original = writer.create
@@ -116,7 +265,7 @@ def install(point: str, sig: int) -> None:
 if __name__ == "__main__":
     point, name, dashes, *args = sys.argv[1:]
     assert dashes == "--", sys.argv
-    install(point, {"KILL": signal.SIGKILL, "INT": signal.SIGINT}[name])
+    install(point, {"KILL": signal.SIGKILL, "INT": signal.SIGINT, "TERM": signal.SIGTERM}[name])
     sys.argv = ["hybridmech", *args]
     from hybridmech.cli import main
 

@@ -26,3 +26,15 @@ def small_data(tmp_path_factory) -> Path:
     proc = run(gen_args(), folder)
     assert proc.returncode == 0, proc.stderr
     return folder / "data.h5"
+
+
+@pytest.fixture(scope="session")
+def trained_run(tmp_path_factory, small_data) -> Path:
+    """A finished training run of ``small_data`` (the zero-velocity model: one quick epoch), with
+    an eval of its test split; copy it before writing into it."""
+    folder = tmp_path_factory.mktemp("trained")
+    proc = run(["train", small_data, "--model", "zero-velocity", "--logger", "none", "--out", "run"], folder, timeout=300)
+    assert proc.returncode == 0, proc.stderr
+    proc = run(["eval", "run"], folder, timeout=300)
+    assert proc.returncode == 0, proc.stderr
+    return folder / "run"
