@@ -2,7 +2,10 @@
 
 from __future__ import annotations
 
+import contextlib
 import os
+import re
+import shutil
 from pathlib import Path
 from typing import Annotated
 
@@ -11,6 +14,9 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, SpinnerColumn
 from rich.table import Table
 
 from hybridmech.cli.common import Device, Logger, ModelName, Precision, Track, complete_shipped, console, err_console, shipped
+from hybridmech.core import interrupt
+from hybridmech.core.errors import UserError
+from hybridmech.core.lock import exclusive
 
 
 def register(app: typer.Typer) -> None:
@@ -86,8 +92,11 @@ def train(
         config = dataclasses.replace(config, spec=dataclasses.replace(config.spec, **spec), logger=logger, **given)
     resolve_device(config.device)  # fail before reading any data
     lead = int(os.environ.get("RANK", "0")) == 0  # under torchrun only rank 0 reports
+    # one writer per run folder (under torchrun its ranks are one writer: rank 0 holds the lock),
+    # taken before the run folder is looked into for a run to refuse or continue
+    lock = exclusive(out, "train", make_parents=True) if lead else contextlib.nullcontext()
     # no bar where stderr is not a terminal: a log gets the epoch lines, an error no blank line first
-    with Progress(*_COLUMNS, console=err_console, transient=True, disable=not (lead and err_console.is_terminal)) as bar:
+    with lock, Progress(*_COLUMNS, console=err_console, transient=True, disable=not (lead and err_console.is_terminal)) as bar:
         result = run_training(config, data, out, resume=resume, callbacks=_progress_callbacks(bar))
     if lead:
         console.print(
@@ -140,6 +149,18 @@ def _progress_callbacks(bar: Progress):
     return Callbacks(on_start=on_start, on_epoch_start=on_epoch_start, on_step=on_step, on_epoch=on_epoch, on_stop=on_stop)
 
 
+def _publish(staging: Path, out: Path) -> None:
+    """Move every file written under ``staging`` to the same place under ``out`` (kept: files of
+    ``out`` that eval did not write), with interrupts held over the moves."""
+    interrupt.check()  # an interrupt that a library callback swallowed: never publish after it
+    files = sorted(p for p in staging.rglob("*") if p.is_file())
+    with interrupt.held():
+        for path in files:
+            target = out / path.relative_to(staging)
+            target.parent.mkdir(parents=True, exist_ok=True)
+            os.replace(path, target)
+
+
 def evaluate(
     run: Annotated[Path, typer.Argument(metavar="RUN", help="A run folder (or a checkpoint .pt) written by hybridmech train.")],
     data: Annotated[
@@ -148,17 +169,38 @@ def evaluate(
     split: Annotated[str, typer.Option("--split", help="test, val, train, ood (held-out configurations), config:K or all.")] = "test",
     out: Annotated[Path | None, typer.Option("--out", help="Folder for metrics.json and plots (default: RUN/eval-SPLIT).")] = None,
     device: Annotated[Device, typer.Option("--device", help="Where to evaluate (auto = cuda where available, as train).")] = "auto",
+    allow_changed_data: Annotated[
+        bool,
+        typer.Option(
+            "--allow-changed-data",
+            help="Evaluate even when a dataset the run was trained on has changed since (regenerated or replaced at its path: its test split may hold training episodes).",
+        ),
+    ] = False,
 ):
     """Metrics in physical units (printed with their definitions), metrics JSON and PNG plots."""
     from hybridmech.learn.evaluate import DEFINITIONS, evaluate_run
     from hybridmech.learn.train import resolve_device
 
     dev = resolve_device(device)
-    with Progress(
+    if not run.exists():
+        raise UserError(f"{run}: no such checkpoint or run folder")
+    # RUN/eval-SPLIT (config:K → eval-config-K; no split becomes a path elsewhere), also for a
+    # checkpoint file RUN/NAME.pt (the folder that holds it)
+    out = out or (run if run.is_dir() else run.parent) / f"eval-{re.sub(r'[^A-Za-z0-9_-]', '-', split)}"
+    with exclusive(out, "eval", make_parents=True), Progress(
         SpinnerColumn(), TextColumn(f"evaluating on {split}", markup=False), TimeElapsedColumn(), console=err_console, transient=True,
         disable=not err_console.is_terminal,
     ):  # fmt: skip
-        m = evaluate_run(run, [str(d) for d in data] if data else None, split, out, str(dev))
+        # written whole into a hidden sibling, then moved into place: an interrupted eval leaves
+        # the folder as it was, never new metrics beside old plots
+        staging = out.with_name(f".{out.name}.partial")
+        shutil.rmtree(staging, ignore_errors=True)  # an interrupted eval's
+        try:
+            m = evaluate_run(run, [str(d) for d in data] if data else None, split, staging, str(dev), allow_changed_data=allow_changed_data)
+            _publish(staging, out)
+        finally:
+            shutil.rmtree(staging, ignore_errors=True)
+        m["out"] = str(out)
     table = Table(
         "metric",
         "value",

@@ -25,7 +25,7 @@ def worker_init(dof, model, scenario_json, partial, layout, counter):
     init = (dof, model, scenario_json, partial, layout)
     if WORKER.get("init") != init:  # a forked worker inherits the generator's (``adopt``)
         scenario = from_json(scenario_json)
-        adopt(init, scenario, configurations(dof, model, scenario))
+        adopt(init, scenario, configurations(dof, model, scenario, check_repeats=False))  # the generator checked them
     WORKER["counter"] = counter
 
 

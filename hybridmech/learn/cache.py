@@ -21,7 +21,7 @@ import numpy as np
 import torch
 
 from hybridmech.core import resources
-from hybridmech.learn.windows import MODALITIES, Layout, WindowSpec, WindowStream, read_episode, split_episodes
+from hybridmech.learn.windows import MODALITIES, Layout, WindowSpec, WindowStream, check_windows, read_episode, split_episodes
 
 MEMORY_SHARE = 0.25  # the cache may take this share of the available memory ...
 MEMORY_CAP = 8 << 30  # ... and at most this many bytes
@@ -50,6 +50,8 @@ class WindowCache:
         self.fields, self.q_hist, self.device = set(fields), q_hist, torch.device(device)
         self.epoch, self.skip_batches = 0, 0
         self.episodes, self.config_offsets = split_episodes(layout, spec, split)
+        if not self.episodes:  # nothing to hold: say why in one line (numpy would say "need at least one array to stack")
+            check_windows(layout, spec, (split,), "the in-memory data path")
         if self.device.type == "cpu":
             resources.keep_freed_memory()  # each chunk of batches reuses freed memory, not fresh pages
         self._build()

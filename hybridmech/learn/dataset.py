@@ -46,6 +46,14 @@ def collate_windows(items: Sequence[dict[str, torch.Tensor]]) -> dict[str, torch
     return {key: torch.stack([item[key] for item in items]) for key in items[0]}
 
 
+def _whole(name: str, value) -> int:
+    """``value`` as an int when it is a whole number (numpy integers and 40.0 included); other
+    values go on as they are, for ``WindowSpec`` to refuse in one line."""
+    if isinstance(value, np.integer) or (isinstance(value, float) and value.is_integer()):
+        return int(value)
+    return value
+
+
 class WindowDataset(torch.utils.data.Dataset):
     """Every window of one split of one (or several) hybridmech datasets, one item per window."""
 
@@ -67,7 +75,15 @@ class WindowDataset(torch.utils.data.Dataset):
         unknown = set(fields) - {"kinematics", "physics"}
         if unknown:
             raise UserError(f"unknown fields {', '.join(sorted(unknown))}; choose from: kinematics, physics")
-        self.spec = WindowSpec(t_in=int(t_in), horizon=int(horizon), rate_hz=float(rate_hz), track=track, holdout_configs=list(holdout_configs))
+        if isinstance(cache_mb, bool) or not isinstance(cache_mb, int | float) or not 0 <= cache_mb < float("inf"):
+            raise UserError(f"`cache_mb` must be a finite number of megabytes ≥ 0, not {cache_mb!r}")
+        self.spec = WindowSpec(
+            t_in=_whole("t_in", t_in),
+            horizon=_whole("horizon", horizon),
+            rate_hz=float(rate_hz) if isinstance(rate_hz, int | float | np.number) and not isinstance(rate_hz, bool) else rate_hz,
+            track=track,
+            holdout_configs=list(holdout_configs),
+        )
         paths = [path] if isinstance(path, str | os.PathLike) else list(path)
         self.layout = layout if layout is not None else build_layout([Path(p) for p in paths], self.spec)  # normalizers fit on train
         self.split, self.fields, self.cache_bytes = split, set(fields), max(0.0, float(cache_mb)) * 2**20

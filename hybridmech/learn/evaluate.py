@@ -18,6 +18,7 @@ import torch
 
 from hybridmech.core.errors import UserError
 from hybridmech.learn import checkpoint
+from hybridmech.learn.checks import check_data, check_distinct_episodes, episode_identities
 from hybridmech.learn.kinematics import ForwardKinematics, matrix_to_quat
 from hybridmech.learn.windows import Layout, Normalizer, Source, WindowSpec, WindowStream, check_commanded
 
@@ -219,15 +220,26 @@ def latency_ms(model, batch: dict, repeats: int = 50) -> float:
 # evaluating a run
 
 
-def eval_layout(ckpt: dict, data: list[str] | None, spec: WindowSpec) -> Layout:
+def eval_layout(ckpt: dict, data: list[str] | None, spec: WindowSpec, allow_changed_data: bool = False) -> Layout:
     """The layout of the evaluation files, mapped onto the model's training files; a one-line
-    error when a file's joints differ from every training file's and the model cannot handle it."""
+    error when a file's joints differ from every training file's and the model cannot handle it,
+    and (unless ``allow_changed_data``) when a training file has changed since the run read it
+    (its fingerprint, as ``train --resume`` checks): regenerated with more episodes at the same
+    path, its test split would hold episodes the model trained on."""
     trained = ckpt["data"]["files"]
     normalizers = [Normalizer(**n) for n in ckpt["data"]["normalizers"]]
     for n in normalizers:
         check_commanded(n, spec, ckpt.get("path", "checkpoint"))
     paths = data or [f["path"] for f in trained]
+    resolved = [str(Path(p).resolve()) for p in paths]
+    twice = sorted({p for p in resolved if resolved.count(p) > 1})
+    if twice:
+        raise UserError(f"{twice[0]} is given twice; give each dataset once (its windows would count twice in every metric)")
     sources = [Source.open(p) for p in paths]
+    if not allow_changed_data:
+        check_unchanged(ckpt, sources)
+    check_distinct_episodes(sources, spec, "evaluate")  # an episode in two of the files would count twice
+    check_data(sources, spec)  # every episode of the channels a window reads, whichever split it is in
     slots, norms = [], []
     joint_agnostic = ckpt["model"]["name"] in ("zero-velocity", "constant-velocity")
     for src in sources:
@@ -257,13 +269,71 @@ def eval_layout(ckpt: dict, data: list[str] | None, spec: WindowSpec) -> Layout:
     return Layout(sources, norms, slots, joints)
 
 
+def check_unchanged(ckpt: dict, sources: list[Source]) -> None:
+    """A one-line UserError for an evaluation file at the path of one of the run's training files
+    whose fingerprint is no longer the one the run was trained on."""
+    trained = {f["path"]: f.get("fingerprint") for f in ckpt["data"]["files"]}
+    for src in sources:
+        then = trained.get(str(Path(src.path).resolve()))
+        if then is not None and then != src.fingerprint:
+            raise UserError(
+                f"{src.path}: the data {ckpt.get('path', 'this run')} was trained on has changed since (another fingerprint: regenerated or replaced), "
+                "so its splits may now put the run's training episodes in the one evaluated; restore the file, evaluate other data with `data`, "
+                "or pass `allow_changed_data` to evaluate it anyway"
+            )
+
+
+def check_not_trained_on(ckpt: dict, layout: Layout, spec: WindowSpec, split: str) -> None:
+    """A one-line UserError when the evaluated split (val, test or ood) holds an episode the run
+    trained on: the same seed stream and configuration as one of the training episodes of its
+    training files (read from those files where they are still there and unchanged). A file
+    generated from the training file's seed with more episodes at another path is such data."""
+    if split not in ("val", "test", "ood"):
+        return  # train, all and config:K include the training episodes by what they ask
+    seen: dict[tuple[int, str], tuple[str, int]] = {}
+    for f in ckpt["data"]["files"]:
+        path = Path(f["path"])
+        if not path.is_file():
+            continue
+        try:
+            src = Source.open(path)
+        except UserError:
+            continue
+        if src.fingerprint != f.get("fingerprint"):
+            continue  # changed since (check_unchanged refuses it unless allowed): what it trained on is not known
+        identities = episode_identities(src)
+        for row in src.rows("train", spec) if identities else ():
+            seen.setdefault(identities[row], (src.path, int(row)))
+    if not seen:
+        return
+    for src in layout.sources:
+        identities = episode_identities(src)
+        for row in src.rows(split, spec) if identities else ():
+            hit = seen.get(identities[row])
+            if hit is not None:
+                raise UserError(
+                    f"{src.path}: episode {int(row)} of the {split} split is training episode {hit[1]} of {hit[0]} (the same seed stream and configuration), "
+                    "so the model would be scored on what it trained on; evaluate on data generated with another seed"
+                )
+
+
 def evaluate_run(
-    run: str | Path, data: list[str] | None = None, split: str = "test", out: Path | None = None, device: str = "cpu", plots: bool = True
+    run: str | Path,
+    data: list[str] | None = None,
+    split: str = "test",
+    out: Path | None = None,
+    device: str = "cpu",
+    plots: bool = True,
+    allow_changed_data: bool = False,
 ) -> dict:
+    """Metrics of the run's checkpoint on ``split`` of ``data`` (default: its training files,
+    refused when they changed since the run read them unless ``allow_changed_data``)."""
     run = Path(run)
     ckpt = checkpoint.load(run)
     spec = WindowSpec(**ckpt["spec"])
-    layout = eval_layout(ckpt, data, spec)
+    layout = eval_layout(ckpt, data, spec, allow_changed_data)
+    if not allow_changed_data:
+        check_not_trained_on(ckpt, layout, spec, split)
     model = checkpoint.rebuild_model(ckpt).to(device)
     stream = WindowStream(layout, spec, split, batch_size=512, shuffle=False, fields=("physics", "kinematics"))
     if stream.windows == 0:

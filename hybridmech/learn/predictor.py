@@ -34,6 +34,21 @@ from hybridmech.learn.windows import Normalizer, WindowSpec, check_commanded
 EPISODE_BATCH = 512  # windows per forward pass in ``episode_errors`` (eval's batch size)
 
 
+class InputError(UserError, ValueError):
+    """What ``Predictor.predict`` raises for input it cannot predict from (a wrong shape, a NaN
+    or infinity): a ``UserError`` (one line in the CLI) and a ``ValueError`` (what Python callers
+    expect of a bad argument)."""
+
+
+def _check_finite(name: str, values: np.ndarray) -> None:
+    bad = ~np.isfinite(values)
+    if bad.any():
+        first = tuple(int(i) for i in np.argwhere(bad)[0])
+        raise InputError(
+            f"predict: {name} holds {int(bad.sum())} non-finite value(s) (first {values[first]} at index {first}); a NaN or infinity in one frame would make every predicted angle NaN: give finite measurements (drop or fill the bad frames)"
+        )
+
+
 class Predictor:
     def __init__(self, ckpt: dict, device: str = "cpu"):
         self.ckpt = ckpt
@@ -93,16 +108,29 @@ class Predictor:
         normalized) may be passed alone: it returns the (B, H, J) tensor of predicted angles."""
         if isinstance(q, Mapping):
             batch = {k: v.to(self.device) for k, v in q.items()}
+            for key in ("x", "q_last", "qd_last", "q_hist", "cmd"):
+                if key in batch and batch[key].is_floating_point() and not bool(torch.isfinite(batch[key]).all()):
+                    _check_finite(f"batch[{key!r}]", batch[key].detach().cpu().numpy())
             return batch["q_last"].unsqueeze(1) + self.model(batch)
+        T, J = self.spec.t_in, len(self.joint_names)
+        if qd is None or tau is None:
+            raise InputError(f"predict takes q, qd and tau, each of shape ({T}, {J}) or (B, {T}, {J}), or one batch of hybridmech.WindowDataset")
+        shapes = [np.shape(a) for a in (q, qd, tau)]
+        if len(set(shapes)) != 1:
+            raise InputError(f"predict expects q, qd, tau of one shape, ({T}, {J}) or (B, {T}, {J}); got {', '.join(map(str, shapes))}")
         single = np.ndim(q) == 2
-        hist = np.stack([np.asarray(a, np.float64) for a in (q, qd, tau)], -1)  # (B, T, J, 3)
+        try:
+            hist = np.stack([np.asarray(a, np.float64) for a in (q, qd, tau)], -1)  # (B, T, J, 3)
+        except (TypeError, ValueError) as exc:
+            raise InputError(f"predict expects numbers in q, qd, tau ({exc})") from None
         if single:
             hist = hist[None]
-        T, J = self.spec.t_in, len(self.joint_names)
         if hist.ndim != 4 or hist.shape[1:] != (T, J, 3):
-            raise UserError(
+            raise InputError(
                 f"predict expects q, qd, tau of shape ({T}, {J}) or (B, {T}, {J}) (T_in frames of {', '.join(self.joint_names)}), got {np.shape(q)}"
             )
+        for name, a in zip(("q", "qd", "tau"), np.moveaxis(hist, -1, 0), strict=True):
+            _check_finite(name, a)
         B, Jp = len(hist), self.joints_padded
         pad = ((0, 0), (0, Jp - J))
         x = np.zeros((B, T, Jp, 3), np.float32)
@@ -134,6 +162,7 @@ class Predictor:
                 f"this predictor is on the commanded track: pass future_ref, the reference angles of the next {H} frames, of shape {(*lead, H, int(act.sum()))} (actuated joints) or {(*lead, H, J)} (all joints), not {got}"
             )
         given = np.asarray(future_ref, np.float64).reshape(B, H, shape[-1])
+        _check_finite("future_ref", given)
         ref = np.zeros((B, H, J))
         ref[..., act] = given[..., act] if shape[-1] == J else given
         return ((ref - self.normalizer["cmd_mean"]) / self.normalizer["cmd_std"]) * act

@@ -19,7 +19,7 @@ import torch
 from hybridmech.core.config import from_table, read_toml
 from hybridmech.core.errors import UserError
 from hybridmech.core.resources import named_file
-from hybridmech.learn.models import MODELS, arguments_table, check_name, recipe_arguments
+from hybridmech.learn.models import MODELS, arguments_table, check_arguments, check_name, recipe_arguments
 from hybridmech.learn.windows import WindowSpec
 
 
@@ -66,11 +66,15 @@ class TrainConfig:
             "physics_rows": 0,
             "threads": 0,
             "workers": 0,
+            "seed": 0,  # any seed gen takes (train._seed_for)
         }
+        at_most = {"threads": MAX_THREADS, "workers": MAX_WORKERS, "batch_size": 1 << 24, "group_episodes": 1 << 20, "window_stride": 10**7}
         for name, low in at_least.items():
             value = getattr(self, name)
             if not isinstance(value, int) or isinstance(value, bool) or value < low:
                 raise UserError(f"`{name}` must be an integer ≥ {low}, not {value!r}")
+            if name in at_most and value > at_most[name]:
+                raise UserError(f"`{name}` must be an integer from {low} to {at_most[name]}, not {value!r}")
         positive = ("lr",)
         non_negative = (
             "checkpoint_every_s",
@@ -93,6 +97,8 @@ class TrainConfig:
             ):
                 bound = "> 0" if name in positive else "≥ 0"
                 raise UserError(f"`{name}` must be a finite number {bound}, not {value!r}")
+        if self.min_lr_fraction > 1:
+            raise UserError(f"`min_lr_fraction` is the share of lr the schedule decays to: a number from 0 to 1, not {self.min_lr_fraction!r}")
         for name, choices in {"precision": PRECISIONS, "in_memory": IN_MEMORY, "device": DEVICES}.items():
             if getattr(self, name) not in choices:
                 raise UserError(f"unknown `{name}` {getattr(self, name)!r}; choose one of: {', '.join(choices)}")
@@ -101,6 +107,8 @@ class TrainConfig:
         check(self.logger)
 
 
+MAX_THREADS = 1024  # torch intra-op threads: far above any machine's cores, far below what overflows
+MAX_WORKERS = 256  # DataLoader worker processes
 PRECISIONS = ("fp32", "bf16")
 IN_MEMORY = ("auto", "always", "never")
 DEVICES = ("auto", "cpu", "cuda")
@@ -144,6 +152,7 @@ def _model_tables(path, name: str, table) -> tuple[dict, dict, dict]:
     if args and not recipe_arguments(name):
         raise UserError(f"{where}: unknown key {sorted(args)[0]!r}; model {name} takes no arguments")
     checked = from_table(arguments_table(name), args, where)
+    check_arguments(name, {key: getattr(checked, key) for key in recipe_arguments(name)}, where)
     from_table(TrainConfig, _train_keys(train, f"{head}.train]"), f"{head}.train]")
     from_table(WindowSpec, window, f"{head}.window]")
     return {key: getattr(checked, key) for key in args}, train, window

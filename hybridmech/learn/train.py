@@ -40,7 +40,7 @@ from hybridmech.learn.cache import windows_for
 from hybridmech.learn.models import build_model, count_parameters
 from hybridmech.learn.prior import PhysicsPrior
 from hybridmech.learn.recipe import TrainConfig, load_recipe, model_arguments, resolve_device
-from hybridmech.learn.windows import Layout, Normalizer, WindowSpec, build_layout, loader
+from hybridmech.learn.windows import Layout, Normalizer, WindowSpec, build_layout, check_windows, loader
 
 __all__ = ["Callbacks", "Run", "RunInfo", "TrainConfig", "TrainResult", "load_recipe", "model_arguments", "resolve_device", "train"]
 
@@ -204,9 +204,10 @@ def setup(config: TrainConfig, data: list[str | Path], out: Path, resume: bool) 
     torch.set_num_threads(config.threads or len(os.sched_getaffinity(0)))
     if device.type == "cpu":
         torch.use_deterministic_algorithms(True, warn_only=True)
-    torch.manual_seed(config.seed)
-    np.random.seed(config.seed)
+    torch.manual_seed(_seed_for(config.seed, 64))
+    np.random.seed(_seed_for(config.seed, 32))
     layout = build_layout(data, config.spec)
+    check_windows(layout, config.spec, ("train", "val"), "training")  # before the model and any stream are built (an empty one cannot be)
     if state is not None:  # the statistics this run was started with (identical unless the data changed)
         layout.normalizers = [Normalizer(**n) for n in state["data"]["normalizers"]]
     args = model_arguments(config, layout) if state is None else state["model"]["args"]
@@ -515,6 +516,15 @@ def finish(run: Run) -> TrainResult:
 
 # ---------------------------------------------------------------------------------------------
 # helpers
+
+
+def _seed_for(seed: int, bits: int) -> int:
+    """``seed`` for a generator that takes ``bits``-bit seeds: the seed itself where it fits (so
+    every seed gen takes trains, and those that fit train as they always did), else a
+    ``bits``-bit state drawn from ``SeedSequence(seed)``."""
+    if seed < 1 << bits:
+        return seed
+    return int(np.random.SeedSequence(seed).generate_state(1, np.uint32 if bits == 32 else np.uint64)[0])
 
 
 def _distributed() -> tuple[int, int]:

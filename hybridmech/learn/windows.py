@@ -37,11 +37,13 @@ import numpy as np
 import torch
 
 from hybridmech.core.errors import UserError
-from hybridmech.data.reader import bulk
+from hybridmech.data.reader import bulk_reader, file_identity
+from hybridmech.learn.checks import check_data, check_distinct_episodes, check_holdout
 
 MODALITIES = ("q", "qd", "tau")  # the paper's three input modes: angle, velocity, torque
 TRACKS = ("forecast", "commanded")
 MIN_STD = 1e-8  # below this a channel is constant (passive-joint torque): it is centred, not scaled
+MAX_FRAMES = 10**7  # t_in, horizon, train_episodes: at most this many (a day of frames at 100 Hz)
 COMMANDED_INPUT = "q_ref"  # the channel the commanded track's ``cmd`` carries (``Normalizer.cmd_channel``)
 
 
@@ -67,8 +69,13 @@ class WindowSpec:
             value = getattr(self, name)
             if not isinstance(value, int) or isinstance(value, bool) or value < low:
                 raise UserError(f"`{name}` must be an integer ≥ {low}{unit}, not {value!r}")
-        if not isinstance(self.rate_hz, int | float) or not 0 < self.rate_hz < float("inf"):
+            if value > MAX_FRAMES:  # beyond any episode (and what a tensor dimension holds)
+                raise UserError(f"`{name}` must be an integer from {low} to {MAX_FRAMES:,}{unit}, not {value!r}")
+        if isinstance(self.rate_hz, bool) or not isinstance(self.rate_hz, int | float) or not 0 < self.rate_hz < float("inf"):
             raise UserError(f"`rate_hz` must be a finite number > 0, not {self.rate_hz!r}")
+        held = self.holdout_configs
+        if not isinstance(held, list | tuple) or any(isinstance(k, bool) or not isinstance(k, int) or k < 0 for k in held):
+            raise UserError(f"`holdout_configs` must be configuration indices (integers ≥ 0), not {held!r}")
 
 
 # ---------------------------------------------------------------------------------------------
@@ -90,6 +97,9 @@ class Source:
     splits: dict[str, np.ndarray]
     config_mjcf: list[str]
     fingerprint: str
+    identity: tuple = ()  # (device, inode, mtime, size) of the file these metadata were read from (``reader.file_identity``)
+    episode_seed: np.ndarray | None = None  # (E,) /episodes/seed: with the configuration's config_id, an episode's identity
+    config_id: list[str] = field(default_factory=list)  # /configs/<k> config_id
 
     @property
     def joints(self) -> int:
@@ -101,6 +111,7 @@ class Source:
 
         with open_dataset(path) as ds:
             ok = ds.episodes.valid
+            identity = file_identity(path)
             return cls(
                 path=str(Path(path).resolve()),
                 joint_names=list(ds.joint_names),
@@ -113,6 +124,9 @@ class Source:
                 splits={name: ds.split(name) & ok for name in ("train", "val", "test")},
                 config_mjcf=[ds.config_mjcf(k) for k in range(ds.configs)],
                 fingerprint=str(ds.attrs.get("fingerprint", "")),
+                identity=identity,
+                episode_seed=ds.episodes.seed.astype(np.uint64),
+                config_id=[_config_id(ds, k) for k in range(ds.configs)],
             )
 
     def decimation(self, rate_hz: float) -> int:
@@ -139,10 +153,26 @@ class Source:
         elif split == "all":
             mask = valid
         elif split.startswith("config:") and split[7:].isdigit():
-            mask = (self.episode_config == int(split[7:])) & valid
+            k, configs = int(split[7:]), len(self.config_mjcf)
+            if k >= configs:
+                raise UserError(
+                    f"{self.path}: split {split!r} names configuration {k}, but the file has {configs} (0…{configs - 1}); choose one of those"
+                )
+            mask = (self.episode_config == k) & valid
         else:
             raise UserError(f"unknown split {split!r}; choose one of: train, val, test, ood (held-out configurations), config:K, all")
         return np.flatnonzero(mask)
+
+
+def _config_id(ds, k: int) -> str:
+    """Configuration ``k``'s ``config_id`` (the hash of its compiled MJCF), computed from the stored
+    MJCF where a file lacks the attribute."""
+    stored = ds.file["configs"][str(k)].attrs.get("config_id")
+    if stored:
+        return str(stored)
+    import hashlib
+
+    return "mjcf:" + hashlib.sha256(ds.config_mjcf(k).encode()).hexdigest()[:16]
 
 
 # ---------------------------------------------------------------------------------------------
@@ -156,12 +186,13 @@ def read_episode(src: Source, row: int, spec: WindowSpec, fields: set[str]) -> d
     difference stencil, and ``stencil_weight`` (n,), the stencil's weight sum
     (``consistency.coarse_torque``, ``coarse_weight``); with "kinematics": ``ee`` (n, 3),
     ``ee_quat`` (n, 4) and ``anchors`` (n, J, 3)."""
-    f = bulk(src.path)
-    s, length = int(src.episode_start[row]), int(src.episode_length[row])
+    f = bulk_reader(src.path, src.identity or None)
+    length = int(src.episode_length[row])
     step = src.decimation(spec.rate_hz)
     n = (length - 1) // step + 1
-    pick = slice(s, s + (n - 1) * step + 1, step)
-    out = {name: f[name][pick].astype(np.float32) for name in ("q", "qd", "tau", "q_exact")}
+    # each channel's whole episode, checked against its CRC-32 (``reader.read_block``), then decimated
+    decimated = lambda name: f.episode(name, row)[:length][::step][:n]  # noqa: E731  the frames s, s + step, …
+    out = {name: decimated(name).astype(np.float32) for name in ("q", "qd", "tau", "q_exact")}
     if spec.track == "commanded":
         # the reference angle the controller tracked at each frame, sampled like q: known in
         # advance, unlike the closed-loop command (computed from the measurements it reacts to)
@@ -170,19 +201,19 @@ def read_episode(src: Source, row: int, spec: WindowSpec, fields: set[str]) -> d
                 f"{src.path}: no reference channel {COMMANDED_INPUT} (a file of dataset format 1.0); the commanded track needs it: regenerate the dataset with this version of hybridmech"
             )
         cmd = np.zeros((n, src.joints), np.float32)
-        cmd[:, [src.joint_names.index(name) for name in src.actuator_joints]] = f[COMMANDED_INPUT][pick]
+        cmd[:, [src.joint_names.index(name) for name in src.actuator_joints]] = decimated(COMMANDED_INPUT)
         out["cmd"] = cmd
     if "physics" in fields:
         from hybridmech.learn.consistency import coarse_torque, coarse_weight
 
-        raw = {name: f[name][s : s + length] for name in ("time", "tau_exact")}
+        raw = {name: f.episode(name, row)[:length] for name in ("time", "tau_exact")}
         out["time"] = raw["time"][::step][:n].astype(np.float64)
         out["tau_bar"] = coarse_torque(raw, step, n).astype(np.float32)
         out["stencil_weight"] = coarse_weight(raw, step, n).astype(np.float32)
     if "kinematics" in fields:
-        out["ee"] = f["ee_pos"][pick].astype(np.float32)
-        out["ee_quat"] = f["ee_quat"][pick].astype(np.float32)
-        out["anchors"] = f["joint_pos"][pick].astype(np.float32)
+        out["ee"] = decimated("ee_pos").astype(np.float32)
+        out["ee_quat"] = decimated("ee_quat").astype(np.float32)
+        out["anchors"] = decimated("joint_pos").astype(np.float32)
     return out
 
 
@@ -510,5 +541,32 @@ def build_layout(paths: list[str | Path], spec: WindowSpec) -> Layout:
     if twice:
         raise UserError(f"{twice[0]} is given twice; give each dataset once (a file given twice would count its windows twice)")
     sources = [Source.open(p) for p in paths]
-    normalizers = [Normalizer.fit(src, src.rows("train", spec), spec) for src in sources]
+    check_holdout(sources, spec)
+    check_distinct_episodes(sources, spec)
+    normalizers = [Normalizer.fit(src, src.rows("train", spec), spec) for src in sources]  # reads (and checks) the training episodes
+    check_data(sources, spec)  # and the others
     return Layout(sources, normalizers)
+
+
+def check_windows(layout: Layout, spec: WindowSpec, splits: tuple[str, ...], what: str) -> None:
+    """A one-line UserError, before any work starts, when a split that ``what`` needs holds no
+    window of ``t_in + horizon`` frames (a file of one or two episodes has no val or test split; a
+    holdout can take a split's every episode; a horizon can outgrow the episodes)."""
+    for split in splits:
+        episodes, _ = split_episodes(layout, spec, split)
+        if episodes:
+            continue
+        rows = [len(src.rows(split, spec)) for src in layout.sources]
+        names = ", ".join(src.path for src in layout.sources)
+        frames = spec.t_in + spec.horizon
+        if sum(rows) == 0:
+            held = f" once configurations {', '.join(map(str, spec.holdout_configs))} are held out" if spec.holdout_configs else ""
+            why = f"has no episodes{held}" + ("" if spec.holdout_configs else " (val and test get episodes in files of 3 or more)")
+            fix = "generate more episodes" + (" or hold out fewer configurations" if spec.holdout_configs else "")
+        else:
+            longest = max(
+                (int(src.episode_length[r]) - 1) // src.decimation(spec.rate_hz) + 1 for src in layout.sources for r in src.rows(split, spec)
+            )
+            why = f"has {sum(rows)} episode(s), the longest {longest} frames at {spec.rate_hz:g} Hz: none holds a window of t_in + horizon = {frames} frames"
+            fix = "lower `horizon` (or t_in), or generate longer episodes"
+        raise UserError(f"{names}: the {split} split {why}, and {what} needs one; {fix}")

@@ -154,18 +154,18 @@ def test_loss_becoming_non_finite_stops_and_keeps_the_last_good_checkpoint(data)
     load_all(out)
 
 
-def test_nan_in_the_data_stops_training_with_one_line(data, tmp_path):
-    """A dataset edited to hold a NaN (its checksums catch it in verify; training reads the
-    bulk data unchecked): the loss is NaN at once; one line, no traceback."""
+def test_nan_in_the_data_is_refused_before_training_with_one_line(data, tmp_path):
+    """A dataset edited to hold a NaN: its checksums catch it in verify, and training, which
+    checks what it reads (``reader.read_block``), refuses it before the first step, naming the
+    file, the channel and the episode; no run folder is made."""
     bad = data / "nan.h5"
     bad.write_bytes((data / "d.h5").read_bytes())
     with h5py.File(bad, "r+") as f:
         f["data/q"][1000, 1] = np.nan
     assert_clean_failure(run(["verify", "nan.h5"], data), "nan.h5", "/data/q", "checksum")
     proc = run(["train", "nan.h5", "--model", "lstm", "--recipe", "tiny.toml", "--out", "nan-run"], data, timeout=300)
-    line = assert_clean_failure(proc, "diverged", "epoch 1, batch 1")
-    if not (data / "nan-run" / "last.pt").exists():  # never name a checkpoint that does not exist
-        assert "keeps the last good state" not in line and "no checkpoint was written yet" in line, line
+    assert_clean_failure(proc, "nan.h5", "/data/q", "episode row", "checksum")
+    assert not (data / "nan-run").exists()
 
 
 def test_train_on_a_corrupt_dataset_writes_nothing(data, tmp_path):

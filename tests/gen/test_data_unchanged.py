@@ -49,7 +49,10 @@ def _dispatched(*levels: str) -> str:
     """numpy's dispatchable CPU features from the first of ``levels`` up (names by numpy version)."""
     from numpy._core._multiarray_umath import __cpu_dispatch__
 
-    order = "X86_V3 AVX F16C FMA3 AVX2 X86_V4 AVX512F AVX512CD AVX512_KNL AVX512_KNM AVX512_SKX AVX512_CLX AVX512_CNL AVX512_ICL AVX512_SPR".split()
+    order = [
+        "X86_V3", "AVX", "F16C", "FMA3", "AVX2",
+        "X86_V4", "AVX512F", "AVX512CD", "AVX512_KNL", "AVX512_KNM", "AVX512_SKX", "AVX512_CLX", "AVX512_CNL", "AVX512_ICL", "AVX512_SPR",
+    ]  # fmt: skip
     first = min(order.index(level) for level in levels)
     return " ".join(f for f in __cpu_dispatch__ if f not in order or order.index(f) >= first)
 

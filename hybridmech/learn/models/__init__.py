@@ -66,6 +66,41 @@ def arguments_table(name: str) -> type:
     )
 
 
+# the range of every integer argument a recipe may set (the widths and depths of the models)
+ARGUMENT_RANGES = {
+    "d": (1, 4096),
+    "layers": (1, 64),
+    "heads": (1, 256),
+    "ffn": (1, 64),
+    "patch": (1, 10_000),
+    "graph_layers": (1, 64),
+    "state": (1, 1024),
+    "expand": (1, 64),
+}
+
+
+def check_arguments(name: str, args: dict, where: str | None = None) -> None:
+    """A one-line UserError for a model argument out of range, before the model is built: an
+    integer outside ``ARGUMENT_RANGES``, a dropout outside [0, 1), or attention heads that do not
+    divide the width ``d`` (each head takes d / heads of it)."""
+    head = f"{where}: " if where else f"model {name}: "
+    params = _parameters(name)
+    values = {p: args.get(p, params[p].default) for p in recipe_arguments(name)}
+    for key, (low, high) in ARGUMENT_RANGES.items():
+        if key in args:
+            value = args[key]
+            if isinstance(value, bool) or not isinstance(value, int) or not low <= value <= high:
+                raise UserError(f"{head}{key} must be an integer from {low} to {high}, not {value!r}")
+    if "dropout" in args:
+        value = args["dropout"]
+        if isinstance(value, bool) or not isinstance(value, int | float) or not 0 <= value < 1:
+            raise UserError(f"{head}dropout must be a number ≥ 0 and < 1, not {value!r}")
+    if "heads" in values and "d" in values and isinstance(values["d"], int) and isinstance(values["heads"], int) and values["d"] % values["heads"]:
+        raise UserError(
+            f"{head}heads = {values['heads']} does not divide the width d = {values['d']} (each attention head takes d / heads of it); choose heads among the divisors of d"
+        )
+
+
 def build_model(name: str, **args):
     """The model ``name`` built from its arguments (the ones a checkpoint stores): data-derived
     arguments it does not take are left out; any other argument it does not take is refused."""
@@ -76,6 +111,7 @@ def build_model(name: str, **args):
     missing = [p for p, v in params.items() if v.default is inspect.Parameter.empty and p not in args]
     if missing:
         raise UserError(f"model {name}: argument {missing[0]!r} is missing")
+    check_arguments(name, {k: v for k, v in args.items() if k in recipe_arguments(name)})
     return MODELS[name](**{k: v for k, v in args.items() if k in params})
 
 
