@@ -93,17 +93,37 @@ def _model_modules(folder: Path, name: str) -> set[str]:
 
 
 def dataset(
-    name: str, *, dof: int = 6, episodes: int, duration_s: float, seed: int, configurations: int = 1, variants=(), workers: int | None = None
+    name: str,
+    *,
+    dof: int = 6,
+    episodes: int,
+    duration_s: float,
+    seed: int,
+    configurations: int = 1,
+    variants=(),
+    controller: str = "own",
+    workers: int | None = None,
+    repeated_configurations: bool = False,
 ) -> Path:
-    """A generated dataset in the work folder, made once per distinct content."""
+    """A generated dataset in the work folder, made once per distinct content; ``controller`` is
+    the scenario's ``controller.model`` (whose model the feed-forward and gains use).
+    ``repeated_configurations`` lets variants repeat a configuration (``gen`` refuses that; the
+    disturbance suite's nominal twin means it)."""
+    import dataclasses
+
     from hybridmech.core.errors import UserError
     from hybridmech.data import open_dataset
     from hybridmech.gen import generate
     from hybridmech.sim.scenario import Structure, load
 
     variants = tuple(tuple(v) for v in variants) if configurations > 1 else "auto"
-    scenario = load().replace(
-        episodes=episodes, duration_s=duration_s, seed=seed, structure=Structure(configurations=configurations, variants=variants)
+    base = load()
+    scenario = base.replace(
+        episodes=episodes,
+        duration_s=duration_s,
+        seed=seed,
+        structure=Structure(configurations=configurations, variants=variants),
+        controller=dataclasses.replace(base.controller, model=controller),
     )
     from hybridmech import __version__
     from hybridmech.data.schema import FORMAT_MINOR, FORMAT_VERSION
@@ -117,7 +137,12 @@ def dataset(
         except UserError:
             path.unlink()
     path.parent.mkdir(parents=True, exist_ok=True)
-    generate(dof=dof, model=None, scenario=scenario, out=path, workers=workers or os.cpu_count(), command=f"hybridmech bench (dataset {name})")
+    import contextlib
+
+    from hybridmech.gen.plan import repeated_configurations_allowed
+
+    with repeated_configurations_allowed() if repeated_configurations else contextlib.nullcontext():
+        generate(dof=dof, model=None, scenario=scenario, out=path, workers=workers or os.cpu_count(), command=f"hybridmech bench (dataset {name})")
     return path
 
 

@@ -39,13 +39,17 @@ import numpy as np
 from hybridmech.bench.ablation import nominal_data
 from hybridmech.bench.cells import train_all
 from hybridmech.bench.common import config_ids, dataset, evaluate_detail, pool_map, pyplot, rmse_mae
-from hybridmech.bench.disturbance_rows import moving_mass, perturbations, range_binding
+from hybridmech.bench.disturbance_rows import motion_shift, moving_mass, perturbations, range_binding
 from hybridmech.bench.result import Result
 from hybridmech.bench.settings import DisturbanceSettings, DisturbanceTest, with_ablation_data
 from hybridmech.core.errors import UserError
 
 __all__ = ["LeakageError", "assert_unseen", "moving_mass", "nominal_fk_error", "perturbations", "run", "training_config_ids"]
 FAMILIES = ("link", "range", "payload", "damping", "friction", "combined")
+CONTROLLERS = {
+    "nominal": "the nominal-model controller (feed-forward and gains from the nominal structure: it does not know the drift)",
+    "own": "each structure's own model (an oracle controller that knows the drift)",
+}
 
 
 class LeakageError(AssertionError):
@@ -120,9 +124,16 @@ def _test_files(dof: int, test: DisturbanceTest, tests: list[dict]) -> tuple[Pat
     """The perturbed test file (nominal + every structure of ``tests``), its nominal twin, and the
     test file's config_ids."""
     n_cfg = 1 + len(tests)
-    common = {"dof": dof, "episodes": n_cfg * test.episodes_per_config, "duration_s": test.duration_s, "seed": test.seed, "configurations": n_cfg}
+    common = {
+        "dof": dof,
+        "episodes": n_cfg * test.episodes_per_config,
+        "duration_s": test.duration_s,
+        "seed": test.seed,
+        "configurations": n_cfg,
+        "controller": test.controller,
+    }
     perturbed = dataset("disturbance", **common, variants=[tuple(t["perturb"]) for t in tests])
-    twin = dataset("disturbance-twin", **common, variants=[("payload=0",)] * len(tests))
+    twin = dataset("disturbance-twin", **common, variants=[("payload=0",)] * len(tests), repeated_configurations=True)
     ids, twin_ids = config_ids(perturbed), config_ids(twin)
     assert len(set(twin_ids)) == 1 and twin_ids[0] == ids[0], "the twin file must hold the nominal structure only"
     assert len(set(ids[1:])) == len(tests) and ids[0] not in ids[1:], "every perturbation must compile to a distinct, non-nominal structure"
@@ -154,8 +165,9 @@ def run(settings: DisturbanceSettings, *, out: Path, quick: bool) -> Result:
 
     binding = range_binding(perturbed, tests, meta["passive_joint"], dof)
     shift = _true_shift(results[(keys[0], str(perturbed))], results[(keys[0], str(twin))], n_cfg)
+    moved = motion_shift(perturbed, twin)
     curves, nominal = _score(models, seeds, runs, results, tests, perturbed, twin, settings)
-    table, summary_rows = _table(models, tests, curves, nominal, shift, binding)
+    table, summary_rows = _table(models, tests, curves, nominal, shift, binding, moved)
 
     caption = (
         "Structural disturbance (Fig. 8). Models trained on the nominal structure only (the ablation runs); every test structure is unseen "
@@ -168,7 +180,9 @@ def run(settings: DisturbanceSettings, *, out: Path, quick: bool) -> Result:
         "interval of its nominal training motion that leaves out the stated share of frames (combined rows: shifted with the joint's home pose under "
         f"the link change). Payload grades are fractions of the moving mass ({meta['moving_mass_kg']:.2f} kg = the summed mass of every body that carries a joint); "
         "damping grades raise every joint's nominal damping; friction is dry friction on each actuated joint, a share of its nominal RMS drive torque. "
+        f"Controller: {CONTROLLERS[test.controller]}. "
         "'true EE shift' = mean distance between the perturbed and twin true end-effector paths (how much the structure change moves the mechanism); "
+        "'joint shift' and 'torque shift' = RMS change of the actuated joints' angles and of their joint torques against the twins; "
         "'range binds' = share of frames the restricted joint sits at (within 0.5 % of the new width) or beyond its new limit."
     )
     plots = _plots(out, models, tests, curves, results, runs, seeds, perturbed, twin, H, spec["rate_hz"], settings)
@@ -199,7 +213,9 @@ def run(settings: DisturbanceSettings, *, out: Path, quick: bool) -> Result:
         "nominal_twin_rmse_mm": nominal,
         "curves": curves,
         "summary_rows": summary_rows,
+        "controller": test.controller,
         "true_ee_shift_mm": {tests[k - 1]["name"]: shift[k] for k in range(1, n_cfg)},
+        "motion_shift": {tests[k - 1]["name"]: moved[k] for k in range(1, n_cfg)},
         "range_binding_share": {tests[k - 1]["name"]: b["binds"] for k, b in binding.items()},
         "range_limits": {tests[k - 1]["name"]: b["limits"] for k, b in binding.items()},
         "range_overshoot": {tests[k - 1]["name"]: b["overshoot"] for k, b in binding.items()},
@@ -245,9 +261,16 @@ def _score(models, seeds, runs, results, tests, perturbed, twin, settings) -> tu
     return curves, nominal
 
 
-def _table(models, tests, curves, nominal, shift, binding) -> tuple[list[dict], list[dict]]:
+def _table(models, tests, curves, nominal, shift, binding, moved) -> tuple[list[dict], list[dict]]:
     """The markdown rows (one per structure and scoring, the nominal twins first) and ``summary_rows``."""
-    head = {"perturbation": "nominal twins (all test episodes)", "scoring": "—", "true EE shift [mm]": "0.0", "range binds [% frames]": "—"}
+    head = {
+        "perturbation": "nominal twins (all test episodes)",
+        "scoring": "—",
+        "true EE shift [mm]": "0.0",
+        "joint shift [mrad]": "0",
+        "torque shift [N·m]": "0",
+        "range binds [% frames]": "—",
+    }
     table = [{**head, **{k: v for m in models for k, v in ((f"{m} RMSE [mm]", f"{nominal[m]:.2f}"), (f"{m} ratio", "1"))}}]
     summary_rows = []
     for k, t in enumerate(tests, start=1):
@@ -257,6 +280,8 @@ def _table(models, tests, curves, nominal, shift, binding) -> tuple[list[dict], 
                 "perturbation": t["name"],
                 "scoring": scoring,
                 "true EE shift [mm]": f"{shift[k]:.1f}" if shift[k] >= 0.1 else f"{shift[k]:.2f}",
+                "joint shift [mrad]": f"{moved[k]['joint_rms_mrad']:.3g}",
+                "torque shift [N·m]": f"{moved[k]['torque_rms_nm']:.3g}",
                 "range binds [% frames]": "—" if binds is None else f"{100 * binds:.1f}",
             }
             for m in models:

@@ -178,3 +178,22 @@ def range_binding(perturbed: Path, tests: list[dict], joint: str, dof: int) -> d
         overshoot = float(max(lo - frames.min(), frames.max() - hi, 0.0)) if len(frames) else float("nan")
         out[k] = {"binds": binds, "overshoot": overshoot, "limits": [float(lo), float(hi)]}
     return out
+
+
+def motion_shift(perturbed: Path, twin: Path) -> dict[int, dict[str, float]]:
+    """Per test structure k ≥ 1, how far its episodes move from their nominal twins (the same
+    episode index: reference, noise and controller alike): the RMS change of the actuated joints'
+    angles [mrad] and of their joint torques [N·m], over every frame of the episodes valid in both."""
+    from hybridmech.data import open_dataset
+
+    sums: dict[int, np.ndarray] = {}  # k -> (Σ dq², Σ dτ², values)
+    with open_dataset(perturbed) as p, open_dataset(twin) as t:
+        act = np.flatnonzero(p.actuated)
+        twin_row = {int(e): r for r, e in enumerate(t.episodes.index) if t.episodes.valid[r]}
+        for row, (e, k) in enumerate(zip(p.episodes.index, p.episodes.config, strict=True)):
+            if k == 0 or not p.episodes.valid[row] or int(e) not in twin_row:
+                continue
+            a, b = p.episode(row, ["q_exact", "tau_exact"]), t.episode(twin_row[int(e)], ["q_exact", "tau_exact"])
+            dq, dtau = a["q_exact"][:, act] - b["q_exact"][:, act], a["tau_exact"][:, act] - b["tau_exact"][:, act]
+            sums.setdefault(int(k), np.zeros(3))[:] += [(dq**2).sum(), (dtau**2).sum(), dq.size]
+    return {k: {"joint_rms_mrad": float(np.sqrt(s[0] / s[2]) * 1e3), "torque_rms_nm": float(np.sqrt(s[1] / s[2]))} for k, s in sorted(sums.items())}

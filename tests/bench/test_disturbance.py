@@ -107,6 +107,13 @@ def test_tiny_disturbance_end_to_end(tmp_path):
     assert data["link"] == "upper_arm" and data["leakage_check"].startswith("passed")
     shifts = data["true_ee_shift_mm"]
     assert all(v > 0 for v in shifts.values())
+    # the test files run the nominal-model controller: an unknown payload moves the joints (the
+    # controller that knew it left 0.04 mrad at +25 %), and every row says by how much
+    assert data["controller"] == "nominal" and "nominal-model controller" in next(iter(result.tables))
+    moved = data["motion_shift"]
+    assert set(moved) == set(shifts) and all(m["joint_rms_mrad"] > 0 and m["torque_rms_nm"] > 0 for m in moved.values())
+    payload = {name: m["joint_rms_mrad"] for name, m in moved.items() if name.startswith("payload")}
+    assert len(payload) == 2 and min(payload.values()) > 0.4, payload
     caption, table = next(iter(result.tables.items()))
     assert "nominal" in caption and {r["scoring"] for r in table} == {"—", "oracle", "nominal"}
     for plot in result.plots:
