@@ -9,6 +9,7 @@ the logged (exact) positions.
 from __future__ import annotations
 
 import json
+import re
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -351,7 +352,8 @@ def evaluate_run(
         "horizon": spec.horizon,
         "rate_hz": spec.rate_hz,
     }
-    out = Path(out) if out else run / f"eval-{split.replace(':', '-')}"
+    # RUN/eval-SPLIT beside a checkpoint file too; a split name never becomes a path elsewhere
+    out = Path(out) if out else (run if run.is_dir() else run.parent) / f"eval-{re.sub(r'[^A-Za-z0-9_-]', '-', split)}"
     out.mkdir(parents=True, exist_ok=True)
     (out / "metrics.json").write_text(json.dumps({"definitions": DEFINITIONS, **metrics}, indent=2))
     if plots:

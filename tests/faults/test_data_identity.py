@@ -101,6 +101,9 @@ def test_eval_refuses_a_split_holding_a_training_episode_of_the_run(six, run_on_
     assert cli("eval", run_on_six, "--data", six / "other.h5", "--out", run_on_six / "z").returncode == 0
     # the train split asks for the training episodes by name: not refused
     assert cli("eval", run_on_six, "--split", "train", "--out", run_on_six / "t").returncode == 0
+    # the library's own default folder, for a checkpoint file: beside it, the split's name made safe
+    done = evaluate_run(run_on_six / "best.pt", [str(six / "other.h5")], "config:0", plots=False)
+    assert Path(done["out"]) == run_on_six / "eval-config-0" and (run_on_six / "eval-config-0" / "metrics.json").exists()
 
 
 # ---------------------------------------------------------------------------------------------
