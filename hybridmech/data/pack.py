@@ -18,9 +18,7 @@ chunks of that episode).
 
 from __future__ import annotations
 
-import json
 import os
-import zlib
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -30,7 +28,7 @@ import numpy as np
 from hybridmech.core import interrupt
 from hybridmech.core.errors import UserError
 from hybridmech.core.lock import exclusive
-from hybridmech.data.reader import open_dataset
+from hybridmech.data.reader import open_dataset, read_block
 from hybridmech.data.schema import metadata_digest
 
 COMPRESSIONS = ("gzip", "lzf", "none")
@@ -105,10 +103,6 @@ def pack(
 
 def _copy(ds, tmp: Path, filters: dict, on_progress) -> None:
     source = ds.file
-    stored, column = None, {}
-    if "checksums" in source:  # files written before checksums have none
-        table = source["checksums"]["data"]
-        stored, column = table[:], {name: c for c, name in enumerate(json.loads(table.attrs["channels"]))}
     with h5py.File(tmp, "w", libver=("earliest", "v110"), track_order=True) as f:
         _copy_attrs(source, f)
         for name in source:
@@ -121,7 +115,7 @@ def _copy(ds, tmp: Path, filters: dict, on_progress) -> None:
         _copy_attrs(source["data"], data)
         channels = list(source["data"])
         for i, name in enumerate(channels):
-            _copy_channel(ds, name, data, filters, stored, column.get(name))
+            _copy_channel(ds, name, data, filters)
             if on_progress is not None:
                 on_progress(i + 1, len(channels))
         if "checksums" in f:
@@ -140,8 +134,9 @@ def _copy_attrs(src, dst) -> None:
         dst.attrs.create(key, src.attrs[key], dtype=src.attrs.get_id(key).dtype)
 
 
-def _copy_channel(ds, name: str, group, filters: dict, stored, column) -> None:
-    """Copy ``/data/name`` into chunks of whole frames, checking every episode block's CRC."""
+def _copy_channel(ds, name: str, group, filters: dict) -> None:
+    """Copy ``/data/name`` into chunks of whole frames, every episode block checked as every reader
+    checks it (``reader.read_block``)."""
     channel = ds.file["data"][name]
     frame_bytes = max(channel.dtype.itemsize * int(np.prod(channel.shape[1:], dtype=np.int64)), 1)
     rows = max(1, min(channel.shape[0], CHUNK_BYTES // frame_bytes))
@@ -153,12 +148,7 @@ def _copy_channel(ds, name: str, group, filters: dict, stored, column) -> None:
     covered = 0
     for row in np.argsort(e.start, kind="stable"):
         s, n = int(e.start[row]), int(e.length[row])
-        block = np.ascontiguousarray(channel[s : s + n])
-        if stored is not None and column is not None and zlib.crc32(block.tobytes()) != stored[row, column]:
-            raise UserError(
-                f"{ds.path}: corrupt dataset: /data/{name} of episode row {row} (episode {int(e.index[row])}) does not match its checksum; not packed: regenerate it"
-            )
-        out[s : s + n] = block
+        out[s : s + n] = read_block(ds.path, channel, name, int(row), s, n, int(e.index[row]), ds.checksums)
         covered = max(covered, s + n)
     if covered < channel.shape[0]:  # frames outside every episode (none in a finished file): copied as they are
         out[covered:] = channel[covered:]
