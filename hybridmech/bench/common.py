@@ -137,12 +137,15 @@ def dataset(
         except UserError:
             path.unlink()
     path.parent.mkdir(parents=True, exist_ok=True)
-    import contextlib
-
-    from hybridmech.gen.plan import repeated_configurations_allowed
-
-    with repeated_configurations_allowed() if repeated_configurations else contextlib.nullcontext():
-        generate(dof=dof, model=None, scenario=scenario, out=path, workers=workers or os.cpu_count(), command=f"hybridmech bench (dataset {name})")
+    generate(
+        dof=dof,
+        model=None,
+        scenario=scenario,
+        out=path,
+        workers=workers or os.cpu_count(),
+        command=f"hybridmech bench (dataset {name})",
+        repeated_configurations=repeated_configurations,
+    )
     return path
 
 

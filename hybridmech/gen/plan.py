@@ -6,7 +6,6 @@ workers or the backend, so the arrays stay the same whatever runs them.
 
 from __future__ import annotations
 
-import contextlib
 import hashlib
 import json
 
@@ -62,26 +61,12 @@ def chunk_sizes(episodes: int, size: int) -> list[int]:
     return sizes
 
 
-_REPEATS_ALLOWED = [0]  # > 0 inside ``repeated_configurations_allowed``
-
-
-@contextlib.contextmanager
-def repeated_configurations_allowed():
-    """Within the block, ``configurations`` lets variants repeat a configuration: for callers that
-    mean it (the disturbance bench's nominal *twin*, every variant the no-op ``payload=0``, so
-    that episode i runs what episode i of the perturbed file runs, on the nominal structure).
-    A user's scenario never gets here: ``gen`` refuses such variants."""
-    _REPEATS_ALLOWED[0] += 1
-    try:
-        yield
-    finally:
-        _REPEATS_ALLOWED[0] -= 1
-
-
 def configurations(dof, model, scenario: Scenario, *, check_repeats: bool = True) -> list[Mechanism]:
-    """The run's configurations: nominal, then one per variant. With ``check_repeats`` (the
-    generator's own call; its workers rebuild what it checked) a variant that compiles to an
-    earlier configuration's model is refused (``_refuse_repeats``)."""
+    """The run's configurations: nominal, then one per variant. With ``check_repeats`` a listed
+    variant that compiles to an earlier configuration's model is refused (``_refuse_repeats``);
+    without it (``generate(repeated_configurations=True)``, the disturbance bench's nominal twin,
+    whose every variant is the no-op ``payload=0``; the workers rebuilding what was checked) it is
+    kept."""
     base = build(dof=dof, path=model)
     wanted, auto = scenario.structure.configurations, scenario.structure.variants == "auto"
     out = [base]
@@ -106,7 +91,7 @@ def configurations(dof, model, scenario: Scenario, *, check_repeats: bool = True
         out.append(mech)
     if len(out) < wanted:
         raise UserError(f"structure.configurations = {wanted}: only {len(out)} automatic variants exist; ask for fewer or list structure.variants")
-    if check_repeats and not _REPEATS_ALLOWED[0]:
+    if check_repeats:
         _refuse_repeats(out, wanted, auto)
     for mech in out:  # the stored models say which physics step ran, not the file's own timestep
         mech.set_timestep(scenario.fieldbus.cycle_s / scenario.fieldbus.substeps)

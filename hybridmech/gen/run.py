@@ -65,8 +65,12 @@ def generate(
     address: str | None = None,
     command: str | None = None,
     on_progress=None,
+    repeated_configurations: bool = False,
 ) -> Summary:
     """Generate (or resume, or recognise as done) the dataset ``out``.
+
+    ``repeated_configurations`` keeps variants that compile to an earlier configuration's model
+    (refused otherwise): for a paired twin that runs the nominal structure under every index.
 
     ``backend`` "local" runs chunks in a process pool of ``workers`` (all cores by default);
     "ray" runs them as Ray tasks, on a local Ray instance or the cluster at ``address`` (whose
@@ -77,7 +81,7 @@ def generate(
     try:
         _check_out(out)
         with exclusive(out):  # one writer per output, for the whole run
-            return _generate(dof, model, scenario, out, workers, backend, address, command, on_progress)
+            return _generate(dof, model, scenario, out, workers, backend, address, command, on_progress, repeated_configurations)
     except OSError as exc:
         if not no_space(exc):
             raise UserError(f"{out}: cannot write it ({_os_reason(exc)}); choose another `out`") from None
@@ -125,10 +129,10 @@ class _Run:
     command: str
 
 
-def _generate(dof, model, scenario: Scenario, out: Path, workers, backend, address, command, on_progress) -> Summary:
+def _generate(dof, model, scenario: Scenario, out: Path, workers, backend, address, command, on_progress, repeated_configurations) -> Summary:
     started = time.perf_counter()
     check_backend(backend, address)
-    configs = configurations(dof, model, scenario)
+    configs = configurations(dof, model, scenario, check_repeats=not repeated_configurations)
     partial, journal_path = out.with_name(out.name + ".partial"), out.with_name(out.name + ".partial.journal")
     # before any per-episode table: an extra zero in --episodes is a message, not an exhausted memory
     check_size(out, scenario, configs[0], workers, fresh=not (partial.exists() and journal_path.exists()) and not out.exists())

@@ -218,17 +218,15 @@ def test_window_dataset_reads_the_file_now_at_its_path(six, tmp_path, how):
 
 def test_repeated_configurations_only_where_a_caller_means_them():
     """The disturbance bench's nominal twin repeats configuration 0 on purpose (every variant the
-    no-op payload=0): allowed inside ``repeated_configurations_allowed`` only."""
+    no-op payload=0): kept only where the caller says so (``check_repeats=False``, which
+    ``generate(repeated_configurations=True)`` passes)."""
     import dataclasses
 
-    from hybridmech.gen.plan import configurations, repeated_configurations_allowed
+    from hybridmech.gen.plan import configurations
 
     base = load()
     scenario = base.replace(structure=dataclasses.replace(base.structure, configurations=3, variants=(("payload=0",),) * 2))
     with pytest.raises(UserError, match="variant 1 .*same model as the nominal configuration 0"):
         configurations(6, None, scenario)
-    with repeated_configurations_allowed():
-        configs = configurations(6, None, scenario)
+    configs = configurations(6, None, scenario, check_repeats=False)
     assert len({c.config_id for c in configs}) == 1
-    with pytest.raises(UserError, match="same model"):
-        configurations(6, None, scenario)  # the permission ends with the block
