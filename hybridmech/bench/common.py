@@ -59,7 +59,9 @@ def learn_code_hash(model: str) -> str:
 
 
 def code_hash(root: Path, module: str) -> str:
-    """``learn_code_hash`` of the model defined in ``root/models/{module}.py``."""
+    """``learn_code_hash`` of the model defined in ``root/models/{module}.py``: of the code's
+    meaning (its syntax tree without docstrings), so that comments, docstrings and formatting
+    leave every cell where it is."""
     needed = _model_modules(root / "models", module)
     h = hashlib.sha256()
     for path in sorted(root.rglob("*.py")):
@@ -67,8 +69,22 @@ def code_hash(root: Path, module: str) -> str:
         if relative.parts[0] == "models" and len(relative.parts) == 2 and relative.stem not in needed | {"__init__"}:
             continue
         h.update(relative.as_posix().encode())
-        h.update(path.read_bytes())
+        h.update(_meaning(path).encode())
     return h.hexdigest()[:12]
+
+
+def _meaning(path: Path) -> str:
+    """The syntax tree of a Python file without docstrings, line numbers or comments."""
+    import ast
+
+    tree = ast.parse(path.read_text(encoding="utf-8"))
+    for node in ast.walk(tree):
+        body = getattr(node, "body", None)
+        if isinstance(node, ast.Module | ast.ClassDef | ast.FunctionDef | ast.AsyncFunctionDef) and body:
+            first = body[0]
+            if isinstance(first, ast.Expr) and isinstance(first.value, ast.Constant) and isinstance(first.value.value, str):
+                node.body = body[1:] or [ast.Pass()]
+    return ast.dump(tree, include_attributes=False)
 
 
 def _model_modules(folder: Path, name: str) -> set[str]:

@@ -64,7 +64,8 @@ def test_paired_difference_cancels_what_both_models_share():
 
 
 def test_a_cell_is_keyed_by_the_code_its_model_depends_on(tmp_path):
-    """Editing one model family retrains only its cells; editing shared learning code retrains all."""
+    """Editing one model family's code retrains only its cells; editing shared learning code
+    retrains all; editing a docstring or a comment retrains none."""
     import shutil
     from pathlib import Path
 
@@ -75,14 +76,20 @@ def test_a_cell_is_keyed_by_the_code_its_model_depends_on(tmp_path):
     shutil.copytree(Path(hybridmech.learn.__file__).parent, root, ignore=shutil.ignore_patterns("__pycache__"))
     before = {m: code_hash(root, m) for m in ("baselines", "sequence", "spatiotemporal")}
     assert len(set(before.values())) == 3
+    # docstrings, comments and formatting are not what a model computes: no key moves
+    for path in (root / "models" / "sequence.py", root / "train.py", root / "windows.py"):
+        text = path.read_text()
+        first = text.index('"""') + 3
+        path.write_text(text[:first] + "Reworded. " + text[first:].replace("\n\n\n", "\n\n\n\n", 1) + "\n# a comment\n")
+    assert {m: code_hash(root, m) for m in before} == before
     with (root / "models" / "sequence.py").open("a") as f:
-        f.write("\n# an edit of lstm and mamba\n")
+        f.write("\nAN_EDIT_OF_LSTM_AND_MAMBA = 1\n")
     after = {m: code_hash(root, m) for m in before}
     assert after["sequence"] != before["sequence"]
     assert after["spatiotemporal"] == before["spatiotemporal"] and after["baselines"] == before["baselines"]
     for edited in (root / "models" / "baselines.py", root / "train.py"):  # imported by every family; shared by all
         with edited.open("a") as f:
-            f.write("\n# an edit\n")
+            f.write("\nAN_EDIT = 1\n")
         again = {m: code_hash(root, m) for m in before}
         assert all(again[m] != after[m] for m in before), edited.name
         after = again
