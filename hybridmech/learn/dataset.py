@@ -12,7 +12,7 @@ angles and velocities; ``y`` (H, J) the exact future angles [rad]; ``mask`` (J,)
 ``cmd`` (H, J), the normalized reference angles ``q_ref`` of the predicted frames (0 on passive
 joints; the file must log ``q_ref``: dataset format 1.1); with ``fields=("kinematics",)`` ``ee`` (H, 3) and ``anchors`` (H, J, 3); with
 ``"physics"`` what the physics loss needs. Batches of ``collate_windows`` are exactly the batches
-``WindowStream`` (the training fast path) and every hybridmech model take, so a hybridmech model
+``WindowStream`` (the lazy training path) and every hybridmech model take, so a hybridmech model
 or ``Predictor.predict`` accepts them as they are.
 
 Normalization is fit on the file's training episodes whatever ``split`` is read, so train, val and

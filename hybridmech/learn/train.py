@@ -116,7 +116,7 @@ class Run:
     progress: dict  # what a checkpoint resumes from: epoch, batch, step, best, history, elapsed
     started: float = 0.0  # perf_counter at the start of the run's first session, resumes included
     last_save: float = 0.0
-    prior: object = None  # physics.PhysicsPrior of models trained with the physics loss
+    prior: object = None  # prior.PhysicsPrior of models trained with the physics loss
     writer: object = None  # TensorBoard
     steps_log: object = None  # open steps.jsonl
     callbacks: Callbacks = field(default_factory=Callbacks)
