@@ -142,6 +142,11 @@ def validate(s: Scenario, where: str = "scenario") -> Scenario:
     need(s.controller.feedforward_period_cycles >= 1, "controller.feedforward_period_cycles must be ≥ 1")
     fb = s.fieldbus
     need(fb.cycle_s > 0 and fb.substeps >= 1, "fieldbus.cycle_s must be > 0 and substeps ≥ 1")
+    need(fb.cycle_s <= 1.0, f"fieldbus.cycle_s must be ≤ 1 s (a control cycle; 0.001 is 1 kHz), not {fb.cycle_s:g}")
+    need(
+        fb.cycle_s / fb.substeps >= 1e-6,
+        f"fieldbus.cycle_s / substeps is a physics step of {fb.cycle_s / fb.substeps:.3g} s, below 1 µs; use fewer substeps",
+    )
     need(fb.latency_cycles >= 0, "fieldbus.latency_cycles must be ≥ 0")
     need(0 <= fb.jitter_std_s < fb.cycle_s / 3, "fieldbus.jitter_std_s must be ≥ 0 and below cycle_s / 3")
     need(0 <= fb.drop_probability < 1, "fieldbus.drop_probability must be in [0, 1)")

@@ -41,6 +41,9 @@ def test_stored_json_round_trips():
         ("episodes = 0\n", ["episodes", "≥ 1"]),
         ("[fieldbus]\njitter_std_s = 0.001\n", ["jitter_std_s"]),
         ("episodes = [\n", ["not valid TOML"]),
+        ("[fieldbus]\nsubsteps = 1000000\n", ["physics step", "below 1 µs"]),
+        ("[fieldbus]\ncycle_s = 5.0\n", ["cycle_s", "≤ 1 s"]),
+        ("[controller]\nmodel = 'oracle'\n", ["controller.model", "own, nominal"]),
     ],
 )
 def test_bad_files_are_refused_in_one_line_that_names_the_key(tmp_path, text, words):
