@@ -78,26 +78,41 @@ def wait_for(path: str, timeout_s: float = 120.0) -> None:
         time.sleep(0.02)
 
 
+def _after_call(owner, name: str, n: int, then) -> None:
+    """Wrap ``owner.name`` so that ``then(args)`` runs right after its ``n``-th call returns."""
+    original, calls = getattr(owner, name), [0]
+
+    def wrapped(*a, **kw):
+        out = original(*a, **kw)
+        if _nth(calls, n):
+            then(a)
+        return out
+
+    setattr(owner, name, wrapped)
+
+
 def install_other(kind: str, arg: str, sig: int) -> bool:
     """The points of the commands other than gen; False for a point that is not one of them."""
-    calls = [0]
+
+    def signal(_args):
+        fire(sig)
+
+    def swallowed(_args):
+        victim = _FireOnDelete(sig)
+        del victim
+
+    def flush_and_wait(args):
+        args[2].file.flush()  # the temporary file as far as it is written, on disk
+        wait_for(arg)
+
     if kind == "pack-wait":
         from hybridmech.data import pack
 
-        original = pack._copy_channel
-
-        def copy_channel(*a, **kw):
-            result = original(*a, **kw)
-            if _nth(calls, 1):
-                a[2].file.flush()  # the temporary file as far as it is written, on disk
-                wait_for(arg)
-            return result
-
-        pack._copy_channel = copy_channel
+        _after_call(pack, "_copy_channel", 1, flush_and_wait)
     elif kind == "train-wait":
         from hybridmech.learn import train
 
-        epoch = train.train_epoch
+        calls, epoch = [0], train.train_epoch
 
         def train_epoch(*a, **kw):
             if _nth(calls, 1):
@@ -108,66 +123,23 @@ def install_other(kind: str, arg: str, sig: int) -> bool:
     elif kind in ("pack-channel", "pack-swallowed"):
         from hybridmech.data import pack
 
-        original = pack._copy_channel
-
-        def copy_channel(*a, **kw):
-            result = original(*a, **kw)
-            if _nth(calls, int(arg)):
-                if kind == "pack-swallowed":
-                    victim = _FireOnDelete(sig)
-                    del victim
-                else:
-                    fire(sig)
-            return result
-
-        pack._copy_channel = copy_channel
+        _after_call(pack, "_copy_channel", int(arg), swallowed if kind == "pack-swallowed" else signal)
     elif kind == "export-episode":
         from hybridmech.export.episodes import Plan
 
-        episode = Plan.episode
-
-        def episode_(self, ds, row):
-            out = episode(self, ds, row)
-            if _nth(calls, int(arg)):
-                fire(sig)
-            return out
-
-        Plan.episode = episode_
+        _after_call(Plan, "episode", int(arg), signal)
     elif kind == "minari-created":
         import minari
 
-        create = minari.create_dataset_from_buffers
-
-        def create_(*a, **kw):
-            dataset = create(*a, **kw)
-            fire(sig)
-            return dataset
-
-        minari.create_dataset_from_buffers = create_
+        _after_call(minari, "create_dataset_from_buffers", 1, signal)
     elif kind == "render-frame":
         from hybridmech.view import video
 
-        annotate = video.annotate
-
-        def annotate_(*a, **kw):
-            image = annotate(*a, **kw)
-            if _nth(calls, int(arg)):
-                fire(sig)
-            return image
-
-        video.annotate = annotate_
+        _after_call(video, "annotate", int(arg), signal)
     elif kind == "report-table":
         from hybridmech.view import report
 
-        section = report._table_section
-
-        def section_(*a, **kw):
-            out = section(*a, **kw)
-            if _nth(calls, int(arg)):
-                fire(sig)
-            return out
-
-        report._table_section = section_
+        _after_call(report, "_table_section", int(arg), signal)
     elif kind == "eval-plots":
         from hybridmech.learn import evaluate
 
