@@ -212,20 +212,21 @@ def evaluate_detail(run: Path, data: list[Path], split: str, *, physics: bool = 
     import torch
 
     from hybridmech.learn import checkpoint, evaluate
-    from hybridmech.learn.windows import WindowSpec, WindowStream
+    from hybridmech.learn.batches import Windows
+    from hybridmech.learn.windows import WindowSpec
 
     ckpt = checkpoint.load(run)
     spec = WindowSpec(**ckpt["spec"])
-    layout = evaluate.eval_layout(ckpt, [str(p) for p in data], spec)
+    files = evaluate.eval_files(ckpt, [str(p) for p in data], spec)
     model = checkpoint.rebuild_model(ckpt)
     fields = ("kinematics", "physics") if physics else ("kinematics",)
-    stream = WindowStream(layout, spec, split, batch_size=512, shuffle=False, fields=fields, window_stride=window_stride)
+    stream = Windows(files, spec, split, batch_size=512, shuffle=False, storage="lazy", fields=fields, window_stride=window_stride)
     pred = evaluate.run_model(model, stream, torch.device("cpu"), spec.rate_hz, with_physics=physics)
-    fks = evaluate.config_kinematics(layout)
-    names = list(max(layout.sources, key=lambda s: s.joints).joint_names)
-    names += [f"pad{j}" for j in range(len(names), layout.joints)]
+    fks = evaluate.config_kinematics(files)
+    names = list(max(files.sources, key=lambda s: s.joints).joint_names)
+    names += [f"pad{j}" for j in range(len(names), files.joints)]
     metrics, detail = evaluate.compute_metrics(pred, fks, names)
-    rows = np.array([stream.episodes[i][1] for i in pred.meta[:, 2]])
+    rows = pred.meta[:, 2]  # each window's episode row
     anchor = pred.q_anchor if pred.q_anchor is not None else pred.q_last
     return Detail(
         metrics,

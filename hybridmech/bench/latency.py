@@ -26,28 +26,29 @@ from hybridmech.bench.settings import LatencySettings
 def _setup(model_name: str, recipe: str, t_in: int, data: Path):
     import torch
 
+    from hybridmech.learn.batches import Windows
     from hybridmech.learn.models import build_model, count_parameters
     from hybridmech.learn.train import load_recipe, model_arguments
-    from hybridmech.learn.windows import WindowStream, build_layout
+    from hybridmech.learn.windows import open_files
 
     config = load_recipe(recipe, model_name)
     spec = dataclasses.replace(config.spec, t_in=t_in)
     config = dataclasses.replace(config, spec=spec)
-    layout = _layout(data, spec, build_layout)
+    files = _files(data, spec, open_files)
     torch.manual_seed(0)
-    model = build_model(model_name, **model_arguments(config, layout)).eval()
-    batch = next(iter(WindowStream(layout, spec, "train", batch_size=1, shuffle=False)))
+    model = build_model(model_name, **model_arguments(config, files)).eval()
+    batch = next(iter(Windows(files, spec, "train", batch_size=1, shuffle=False, storage="lazy")))
     return model, batch, count_parameters(model)
 
 
-_LAYOUTS: dict = {}
+_FILES: dict = {}
 
 
-def _layout(data, spec, build_layout):
+def _files(data, spec, open_files):
     key = (str(data), spec.t_in, spec.horizon)
-    if key not in _LAYOUTS:
-        _LAYOUTS[key] = build_layout([data], spec)
-    return _LAYOUTS[key]
+    if key not in _FILES:
+        _FILES[key] = open_files([data], spec)
+    return _FILES[key]
 
 
 def time_forward(model, batch, runs: int, warmup: int, device: str = "cpu") -> dict:

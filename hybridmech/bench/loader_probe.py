@@ -24,8 +24,8 @@ from pathlib import Path
 
 import torch
 
+from hybridmech.learn.batches import loader
 from hybridmech.learn.train import load_recipe, setup, train_step
-from hybridmech.learn.windows import loader
 
 
 def _run(data: str, model_name: str, recipe: str, in_memory: str, workers: int, out: Path, batch_size: int | None):
@@ -112,7 +112,7 @@ def measure_overhead(
         "model": model_name,
         "recipe": recipe,
         "parameters": sum(p.numel() for p in run.model.parameters()),
-        "data_path": type(stream).__name__,
+        "data_path": stream.storage,
         "batch_size": rows,
         "steps": wanted,
         "threads": torch.get_num_threads(),

@@ -1,4 +1,4 @@
-"""Self-describing checkpoints: a checkpoint alone rebuilds its model, its data layout and its
+"""Self-describing checkpoints: a checkpoint alone rebuilds its model, its data files and its
 normalization. Written atomically (tmp + fsync + os.replace): a kill leaves the old file or the
 new one, never half of one."""
 

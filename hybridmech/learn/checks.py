@@ -2,7 +2,7 @@
 (checksums), a held-out configuration no file has, an episode that two files share.
 
 ``sources`` are ``windows.Source`` and ``spec`` a ``windows.WindowSpec`` (not imported:
-``windows`` builds its layout through these checks)."""
+``windows`` builds its files through these checks)."""
 
 from __future__ import annotations
 

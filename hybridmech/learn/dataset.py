@@ -11,18 +11,18 @@ angles and velocities; ``y`` (H, J) the exact future angles [rad]; ``mask`` (J,)
 (J,) and ``meta`` (4,) = (file, configuration, episode row, end frame). On the commanded track
 ``cmd`` (H, J), the normalized reference angles ``q_ref`` of the predicted frames (0 on passive
 joints; the file must log ``q_ref``: dataset format 1.1); with ``fields=("kinematics",)`` ``ee`` (H, 3) and ``anchors`` (H, J, 3); with
-``"physics"`` what the physics loss needs. Batches of ``collate_windows`` are exactly the batches
-``WindowStream`` (the lazy training path) and every hybridmech model take, so a hybridmech model
-or ``Predictor.predict`` accepts them as they are.
+``"physics"`` what the physics loss needs (``batches.Batch`` lists every key). Batches of
+``collate_windows`` are exactly the batches training takes, so a hybridmech model or
+``Predictor.predict`` accepts them as they are.
 
 Normalization is fit on the file's training episodes whatever ``split`` is read, so train, val and
-test items are scaled alike. Reading is lazy and per process: an index of (episode, end frame)
-pairs is built up front; an item reads its episode's decimated channels once
-(``windows.read_episode``, through ``hybridmech.data.reader.bulk``, which opens one HDF5 handle per
-process, so DataLoader workers never share one across a fork) and keeps the decimated
-episodes that process used last in memory, up to ``cache_mb`` (256 MB; an 8 s episode of 6 joints
-at 100 Hz is ~80 kB, so most splits fit whole). Any sampler works: ``shuffle=True``,
-``DistributedSampler`` (each rank reads only the episodes of its own indices), a subset.
+test items are scaled alike. Item ``i`` is window ``i`` of the training path's own index
+(``windows.split_episodes``), gathered by its own ``batches.Frames``: one episode's frames are
+read on first use (through ``hybridmech.data.reader.bulk``, which opens one HDF5 handle per
+process, so DataLoader workers never share one across a fork) and the episodes that process used
+last stay in memory, up to ``cache_mb`` (256 MB; an 8 s episode of 6 joints at 100 Hz is ~80 kB,
+so most splits fit whole). Any sampler works: ``shuffle=True``, ``DistributedSampler`` (each rank
+reads only the episodes of its own indices), a subset.
 """
 
 from __future__ import annotations
@@ -36,7 +36,8 @@ import numpy as np
 import torch
 
 from hybridmech.core.errors import UserError
-from hybridmech.learn.windows import Layout, WindowSpec, build_layout, collate, read_episode
+from hybridmech.learn.batches import Frames
+from hybridmech.learn.windows import Files, WindowSpec, open_files, split_episodes
 
 
 def collate_windows(items: Sequence[dict[str, torch.Tensor]]) -> dict[str, torch.Tensor]:
@@ -69,7 +70,7 @@ class WindowDataset(torch.utils.data.Dataset):
         holdout_configs: Sequence[int] = (),
         fields: Sequence[str] = (),
         cache_mb: float = 256,
-        layout: Layout | None = None,
+        files: Files | None = None,
     ):
         super().__init__()
         unknown = set(fields) - {"kinematics", "physics"}
@@ -85,59 +86,44 @@ class WindowDataset(torch.utils.data.Dataset):
             holdout_configs=list(holdout_configs),
         )
         paths = [path] if isinstance(path, str | os.PathLike) else list(path)
-        self.layout = layout if layout is not None else build_layout([Path(p) for p in paths], self.spec)  # normalizers fit on train
-        self.split, self.fields, self.cache_bytes = split, set(fields), max(0.0, float(cache_mb)) * 2**20
-        files, rows, ends, configs = [], [], [], []
-        config_offset = 0
-        for k, src in enumerate(self.layout.sources):
-            step = src.decimation(self.spec.rate_hz)
-            for row in src.rows(split, self.spec):
-                n = (int(src.episode_length[row]) - 1) // step + 1
-                end = np.arange(self.spec.t_in - 1, n - self.spec.horizon)  # every window; none cross the episode
-                files.append(np.full(len(end), k))
-                rows.append(np.full(len(end), int(row)))
-                configs.append(np.full(len(end), config_offset + int(src.episode_config[row])))
-                ends.append(end)
-            config_offset += len(src.config_mjcf)
-        cat = lambda parts: np.concatenate(parts).astype(np.int64) if parts else np.zeros(0, np.int64)  # noqa: E731
-        self.index = np.stack([cat(files), cat(rows), cat(ends), cat(configs)], 1)  # (N, 4): file, row, end, global config
-        self._cache: OrderedDict[tuple[int, int], dict[str, np.ndarray]] = OrderedDict()
+        self.files = files if files is not None else open_files([Path(p) for p in paths], self.spec)  # normalizers fit on train
+        self.split, self.fields, self.cache_bytes = split, tuple(sorted(fields)), max(0.0, float(cache_mb)) * 2**20
+        self.episodes = split_episodes(self.files, self.spec, split)
+        self.first = np.cumsum([0] + [w for *_, w in self.episodes])  # (E+1,) index of each episode's first window
+        self._cache: OrderedDict[int, Frames] = OrderedDict()
         self._cached_bytes, self._pid = 0, os.getpid()
 
     @property
     def normalizer(self):
         """The training statistics of the (first) file, as ``Normalizer``."""
-        return self.layout.normalizers[0]
+        return self.files.normalizers[0]
 
     @property
     def joints(self) -> int:
-        return self.layout.joints
+        return self.files.joints
 
     def __len__(self) -> int:
-        return len(self.index)
+        return int(self.first[-1])
 
-    def _episode(self, k: int, row: int) -> dict[str, np.ndarray]:
+    def _frames(self, e: int) -> Frames:
         if self._pid != os.getpid():  # a forked worker starts its own cache (the parent's is a copy anyway)
             self._cache, self._cached_bytes, self._pid = OrderedDict(), 0, os.getpid()
-        key = (k, row)
-        if key in self._cache:
-            self._cache.move_to_end(key)
-            return self._cache[key]
-        episode = read_episode(self.layout.sources[k], row, self.spec, self.fields)
-        self._cache[key] = episode
-        self._cached_bytes += sum(a.nbytes for a in episode.values())
+        if e in self._cache:
+            self._cache.move_to_end(e)
+            return self._cache[e]
+        frames = self._cache[e] = Frames(self.files, self.spec, [self.episodes[e]], fields=self.fields)
+        self._cached_bytes += frames.bytes
         while len(self._cache) > 1 and self._cached_bytes > self.cache_bytes:  # least recently used first; the newest stays
-            _, old = self._cache.popitem(last=False)
-            self._cached_bytes -= sum(a.nbytes for a in old.values())
-        return episode
+            self._cached_bytes -= self._cache.popitem(last=False)[1].bytes
+        return frames
 
     def __getitem__(self, i: int) -> dict[str, torch.Tensor]:
-        n = len(self.index)
+        n = len(self)
         if not -n <= int(i) < n:
             raise IndexError(f"window {i} is out of range: this {self.split} split has {n} windows")
-        k, row, end, config = (int(v) for v in self.index[int(i)])
-        meta = np.array([[self.layout.slot(k), config, row]], np.int64)
-        batch = collate([self._episode(k, row)], np.zeros(1, int), np.array([end]), [k], self.layout, self.spec, meta)
+        i = int(i) % n
+        e = int(np.searchsorted(self.first, i, side="right")) - 1
+        batch = self._frames(e).gather(torch.tensor([i - int(self.first[e])]))
         return {key: value[0] for key, value in batch.items()}
 
     @staticmethod

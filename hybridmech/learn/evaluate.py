@@ -19,9 +19,10 @@ import torch
 
 from hybridmech.core.errors import UserError
 from hybridmech.learn import checkpoint
+from hybridmech.learn.batches import Windows
 from hybridmech.learn.checks import check_data, check_distinct_episodes, episode_identities
 from hybridmech.learn.kinematics import ForwardKinematics, matrix_to_quat
-from hybridmech.learn.windows import Layout, Normalizer, Source, WindowSpec, WindowStream, check_commanded
+from hybridmech.learn.windows import Files, Normalizer, Source, WindowSpec, check_commanded
 
 DEFINITIONS = {
     "ee_rmse_mm": "end-effector position error e = ‖p̂ − p‖ (Euclidean, per frame); RMSE = sqrt(mean e²) over all windows and horizon steps 1..H",
@@ -73,7 +74,7 @@ def run_model(model, stream, device: torch.device, rate_hz: float, with_physics:
     if with_physics:
         from hybridmech.learn.prior import PhysicsPrior
 
-        prior = PhysicsPrior(stream.layout, stream.spec, torch.float64).to(device)
+        prior = PhysicsPrior(stream.files, stream.spec, torch.float64).to(device)
     for batch in stream:
         batch = {k: v.to(device) for k, v in batch.items()}
         q_pred = batch["q_last"].unsqueeze(1) + model(batch)
@@ -108,9 +109,9 @@ def run_model(model, stream, device: torch.device, rate_hz: float, with_physics:
     )
 
 
-def config_kinematics(layout: Layout) -> list[ForwardKinematics]:
+def config_kinematics(files: Files) -> list[ForwardKinematics]:
     """Float64 forward kinematics of every structural configuration, in the stream's global config order."""
-    return [ForwardKinematics.from_mjcf(xml, torch.float64) for src in layout.sources for xml in src.config_mjcf]
+    return [ForwardKinematics.from_mjcf(xml, torch.float64) for src in files.sources for xml in src.config_mjcf]
 
 
 def kinematics_of(pred: Predictions, fks: list[ForwardKinematics], q: np.ndarray) -> dict[str, np.ndarray]:
@@ -221,8 +222,8 @@ def latency_ms(model, batch: dict, repeats: int = 50) -> float:
 # evaluating a run
 
 
-def eval_layout(ckpt: dict, data: list[str] | None, spec: WindowSpec, allow_changed_data: bool = False) -> Layout:
-    """The layout of the evaluation files, mapped onto the model's training files; a one-line
+def eval_files(ckpt: dict, data: list[str] | None, spec: WindowSpec, allow_changed_data: bool = False) -> Files:
+    """The files of the evaluation files, mapped onto the model's training files; a one-line
     error when a file's joints differ from every training file's and the model cannot handle it,
     and (unless ``allow_changed_data``) when a training file has changed since the run read it
     (its fingerprint, as ``train --resume`` checks): regenerated with more episodes at the same
@@ -267,7 +268,7 @@ def eval_layout(ckpt: dict, data: list[str] | None, spec: WindowSpec, allow_chan
     joints = (
         max([len(f["joint_names"]) for f in trained] + [s.joints for s in sources]) if joint_agnostic else max(len(f["joint_names"]) for f in trained)
     )
-    return Layout(sources, norms, slots, joints)
+    return Files(sources, norms, slots, joints)
 
 
 def check_unchanged(ckpt: dict, sources: list[Source]) -> None:
@@ -284,7 +285,7 @@ def check_unchanged(ckpt: dict, sources: list[Source]) -> None:
             )
 
 
-def check_not_trained_on(ckpt: dict, layout: Layout, spec: WindowSpec, split: str) -> None:
+def check_not_trained_on(ckpt: dict, files: Files, spec: WindowSpec, split: str) -> None:
     """A one-line UserError when the evaluated split (val, test or ood) holds an episode the run
     trained on: the same seed stream and configuration as one of the training episodes of its
     training files (read from those files where they are still there and unchanged). A file
@@ -307,7 +308,7 @@ def check_not_trained_on(ckpt: dict, layout: Layout, spec: WindowSpec, split: st
             seen.setdefault(identities[row], (src.path, int(row)))
     if not seen:
         return
-    for src in layout.sources:
+    for src in files.sources:
         identities = episode_identities(src)
         for row in src.rows(split, spec) if identities else ():
             hit = seen.get(identities[row])
@@ -332,21 +333,21 @@ def evaluate_run(
     run = Path(run)
     ckpt = checkpoint.load(run)
     spec = WindowSpec(**ckpt["spec"])
-    layout = eval_layout(ckpt, data, spec, allow_changed_data)
+    files = eval_files(ckpt, data, spec, allow_changed_data)
     if not allow_changed_data:
-        check_not_trained_on(ckpt, layout, spec, split)
+        check_not_trained_on(ckpt, files, spec, split)
     model = checkpoint.rebuild_model(ckpt).to(device)
-    stream = WindowStream(layout, spec, split, batch_size=512, shuffle=False, fields=("physics", "kinematics"))
+    stream = Windows(files, spec, split, batch_size=512, shuffle=False, storage="lazy", fields=("physics", "kinematics"))
     if stream.windows == 0:
-        raise UserError(f"split {split!r} of {', '.join(s.path for s in layout.sources)} has no windows")
+        raise UserError(f"split {split!r} of {', '.join(s.path for s in files.sources)} has no windows")
     pred = run_model(model, stream, torch.device(device), spec.rate_hz, with_physics=True)
-    fks = config_kinematics(layout)
-    first = next(iter(WindowStream(layout, spec, split, batch_size=1, shuffle=False)))
-    metrics, detail = compute_metrics(pred, fks, _joint_names(layout), model, {k: v.to(device) for k, v in first.items()})
+    fks = config_kinematics(files)
+    first = next(iter(Windows(files, spec, split, batch_size=1, shuffle=False, storage="lazy")))
+    metrics, detail = compute_metrics(pred, fks, _joint_names(files), model, {k: v.to(device) for k, v in first.items()})
     metrics |= {
         "model": ckpt["model"]["name"],
         "split": split,
-        "data": [s.path for s in layout.sources],
+        "data": [s.path for s in files.sources],
         "checkpoint": ckpt["path"],
         "track": spec.track,
         "horizon": spec.horizon,
@@ -357,15 +358,15 @@ def evaluate_run(
     out.mkdir(parents=True, exist_ok=True)
     (out / "metrics.json").write_text(json.dumps({"definitions": DEFINITIONS, **metrics}, indent=2))
     if plots:
-        write_plots(out, pred, detail, spec, _joint_names(layout), ckpt["model"]["name"])
+        write_plots(out, pred, detail, spec, _joint_names(files), ckpt["model"]["name"])
     metrics["out"] = str(out)
     return metrics
 
 
-def _joint_names(layout: Layout) -> list[str]:
-    widest = max(layout.sources, key=lambda s: s.joints)
+def _joint_names(files: Files) -> list[str]:
+    widest = max(files.sources, key=lambda s: s.joints)
     names = list(widest.joint_names)
-    return names + [f"pad{j}" for j in range(len(names), layout.joints)]
+    return names + [f"pad{j}" for j in range(len(names), files.joints)]
 
 
 def write_plots(out: Path, pred: Predictions, detail: dict, spec: WindowSpec, joint_names: list[str], model_name: str) -> None:
@@ -376,8 +377,8 @@ def write_plots(out: Path, pred: Predictions, detail: dict, spec: WindowSpec, jo
 
     e, ee_pred = detail["ee_error"], detail["ee_pred"]
     # one test episode, predictions tiled every H frames: the trajectory a reader can follow
-    episode = pred.meta[0, 2]
-    rows = np.flatnonzero(pred.meta[:, 2] == episode)
+    episode = pred.meta[0, 2]  # the first window's episode row (of its file)
+    rows = np.flatnonzero((pred.meta[:, [0, 2]] == pred.meta[0, [0, 2]]).all(1))
     rows = rows[np.argsort(pred.meta[rows, 3])][:: spec.horizon]
     true_path = pred.ee_true[rows].reshape(-1, 3) * 1e3
     pred_path = ee_pred[rows].reshape(-1, 3) * 1e3

@@ -180,29 +180,27 @@ class Predictor:
         predicted angle put through the forward kinematics of the episode's own configuration,
         against the logged end-effector position. Returns ``windows``, ``config``, ``ee_mae_mm``
         and ``ee_rmse_mm`` (None for an episode shorter than one window)."""
-        from hybridmech.learn.evaluate import Predictions, config_kinematics, ee_error_mm, eval_layout
-        from hybridmech.learn.windows import collate, read_episode
+        from hybridmech.learn.batches import Frames
+        from hybridmech.learn.evaluate import Predictions, config_kinematics, ee_error_mm, eval_files
 
-        layout = eval_layout(self.ckpt, [str(data)], self.spec)
-        src = layout.sources[0]
+        files = eval_files(self.ckpt, [str(data)], self.spec)
+        src = files.sources[0]
         if not 0 <= row < len(src.episode_start):
             raise UserError(f"episode row {row} is out of range: {data} has {len(src.episode_start)} episodes")
         config = int(src.episode_config[row])
-        ep = read_episode(src, row, self.spec, {"kinematics"})
-        ends = np.arange(self.spec.t_in - 1, len(ep["q"]) - self.spec.horizon)
-        if len(ends) == 0 or src.episode_length[row] == 0:
+        windows = (int(src.episode_length[row]) - 1) // src.decimation(self.spec.rate_hz) + 1 - self.spec.t_in - self.spec.horizon + 1
+        if windows <= 0 or src.episode_length[row] == 0:
             return {"windows": 0, "config": config, "ee_mae_mm": None, "ee_rmse_mm": None}
+        frames = Frames(files, self.spec, [(0, row, windows)], fields=("kinematics",))
         self.model.eval()
         parts = []
-        for start in range(0, len(ends), EPISODE_BATCH):
-            chunk = ends[start : start + EPISODE_BATCH]
-            meta = np.tile(np.array([[layout.slot(0), config, 0]], np.int64), (len(chunk), 1))
-            batch = collate([ep], np.zeros(len(chunk), int), chunk, [0], layout, self.spec, meta)
+        for ids in torch.arange(windows).split(EPISODE_BATCH):
+            batch = frames.gather(ids)
             q_pred = self.predict(batch)
             parts.append({"q": q_pred.double().cpu().numpy(), "meta": batch["meta"].numpy(), "ee": batch["ee"].double().numpy()})
         cat = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
         pred = Predictions(cat["q"], cat["q"], cat["q"][:, 0], None, np.ones((len(cat["q"]), cat["q"].shape[2]), bool), cat["meta"], cat["ee"], None)
-        e = ee_error_mm(pred, config_kinematics(layout))
+        e = ee_error_mm(pred, config_kinematics(files))
         return {"windows": int(len(e)), "config": config, "ee_mae_mm": float(e.mean()), "ee_rmse_mm": float(np.sqrt(np.mean(e**2)))}
 
 

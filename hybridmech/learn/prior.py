@@ -28,22 +28,20 @@ from torch import nn
 from hybridmech.learn.consistency import consistency_loss, loop_gap_loss
 from hybridmech.learn.dynamics import Dynamics
 from hybridmech.learn.kinematics import ForwardKinematics
-from hybridmech.learn.windows import Layout, WindowSpec
+from hybridmech.learn.windows import Files, WindowSpec
 
 
 class PhysicsPrior(nn.Module):
     """The two physics terms of a batch (module docstring), per global configuration."""
 
-    def __init__(self, layout: Layout, spec: WindowSpec, dtype: torch.dtype = torch.float32):
+    def __init__(self, files: Files, spec: WindowSpec, dtype: torch.dtype = torch.float32):
         super().__init__()
         self.rate_hz = spec.rate_hz
-        mjcf = [xml for src in layout.sources for xml in src.config_mjcf]  # the global config order of ``meta[:, 1]``
+        mjcf = [xml for src in files.sources for xml in src.config_mjcf]  # the global config order of ``meta[:, 1]``
         self.dynamics = nn.ModuleList(Dynamics.from_mjcf(x, dtype) for x in mjcf)
         self.kinematics = nn.ModuleList(ForwardKinematics.from_mjcf(x, dtype) for x in mjcf)
         # the output scale (rad) of each configuration's file: the units of the MSE term
-        scales = [
-            float(sum(n.dq_scale) / len(n.dq_scale)) for src, n in zip(layout.sources, layout.normalizers, strict=True) for _ in src.config_mjcf
-        ]
+        scales = [float(sum(n.dq_scale) / len(n.dq_scale)) for src, n in zip(files.sources, files.normalizers, strict=True) for _ in src.config_mjcf]
         self.register_buffer("scale", torch.tensor(scales, dtype=dtype), persistent=False)
         self.loop_scale = [fk.loop_lever() * s for fk, s in zip(self.kinematics, scales, strict=True)]  # metres
 

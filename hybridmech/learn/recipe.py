@@ -186,16 +186,16 @@ def resolve_device(name: str) -> torch.device:
     return torch.device(name)
 
 
-def model_arguments(config: TrainConfig, layout) -> dict:
+def model_arguments(config: TrainConfig, files) -> dict:
     """Every argument a model may take: what the data decides (``models.DATA_ARGUMENTS``; each
     constructor takes the ones it needs) and the recipe's [models.NAME] table."""
     spec = config.spec
     return {
-        "joints": layout.joints,
+        "joints": files.joints,
         "t_in": spec.t_in,
         "horizon": spec.horizon,
         "rate_hz": spec.rate_hz,
         "commanded": spec.track == "commanded",
-        "mjcf": [src.config_mjcf[0] for src in layout.sources],  # nominal geometry of each mechanism
+        "mjcf": [src.config_mjcf[0] for src in files.sources],  # nominal geometry of each mechanism
         **config.model_args,
     }

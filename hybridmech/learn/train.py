@@ -36,11 +36,11 @@ import torch
 from hybridmech.core.errors import UserError
 from hybridmech.core.lifetime import exit_with_parent
 from hybridmech.learn import checkpoint, evaluate, logging_choice
-from hybridmech.learn.cache import windows_for
+from hybridmech.learn.batches import Windows, loader, storage_for
 from hybridmech.learn.models import build_model, count_parameters
 from hybridmech.learn.prior import PhysicsPrior
 from hybridmech.learn.recipe import TrainConfig, load_recipe, model_arguments, resolve_device
-from hybridmech.learn.windows import Layout, Normalizer, WindowSpec, build_layout, check_windows, loader
+from hybridmech.learn.windows import Files, Normalizer, WindowSpec, check_windows, open_files
 
 __all__ = ["Callbacks", "Run", "RunInfo", "TrainConfig", "TrainResult", "load_recipe", "model_arguments", "resolve_device", "train"]
 
@@ -104,13 +104,13 @@ class Run:
     rank: int
     world: int
     device: torch.device
-    layout: Layout
+    files: Files
     args: dict  # the model's arguments (stored in the checkpoint)
     model: torch.nn.Module
     net: torch.nn.Module  # what the step calls: the model itself or its DDP wrapper (same parameters)
     optimizer: torch.optim.Optimizer | None
-    train_stream: object  # cache.WindowCache (in memory) or windows.WindowStream (lazy)
-    val_stream: object
+    train_stream: Windows
+    val_stream: Windows
     fks: list  # float64 kinematics of every configuration (validation in mm)
     epochs: int
     progress: dict  # what a checkpoint resumes from: epoch, batch, step, best, history, elapsed
@@ -206,18 +206,18 @@ def setup(config: TrainConfig, data: list[str | Path], out: Path, resume: bool) 
         torch.use_deterministic_algorithms(True, warn_only=True)
     torch.manual_seed(_seed_for(config.seed, 64))
     np.random.seed(_seed_for(config.seed, 32))
-    layout = build_layout(data, config.spec)
-    check_windows(layout, config.spec, ("train", "val"), "training")  # before the model and any stream are built (an empty one cannot be)
+    files = open_files(data, config.spec)
+    check_windows(files, config.spec, ("train", "val"), "training")  # before the model and any stream are built (an empty one cannot be)
     if state is not None:  # the statistics this run was started with (identical unless the data changed)
-        layout.normalizers = [Normalizer(**n) for n in state["data"]["normalizers"]]
-    args = model_arguments(config, layout) if state is None else state["model"]["args"]
+        files.normalizers = [Normalizer(**n) for n in state["data"]["normalizers"]]
+    args = model_arguments(config, files) if state is None else state["model"]["args"]
     model = build_model(config.model, **args).to(device)
     trainable = count_parameters(model) > 0
     net = model
     if world > 1 and trainable:
         net = torch.nn.parallel.DistributedDataParallel(model, device_ids=[device.index] if device.type == "cuda" else None)
     optimizer = torch.optim.AdamW(model.parameters(), lr=config.lr, weight_decay=config.weight_decay) if trainable else None
-    train_stream, val_stream = _streams(config, layout, data, model, device)
+    train_stream, val_stream = _streams(config, files, data, model, device)
     progress = {"epoch": 0, "batch": 0, "step": 0, "best_val": float("inf"), "best_epoch": -1, "bad_epochs": 0, "history": [], "elapsed_s": 0.0}
     if state is not None:
         model.load_state_dict(state["state_dict"])
@@ -225,13 +225,13 @@ def setup(config: TrainConfig, data: list[str | Path], out: Path, resume: bool) 
             optimizer.load_state_dict(state["optimizer"])
         torch.set_rng_state(state["rng"]["torch"])
         progress = state["progress"]
-    fks = evaluate.config_kinematics(layout)
+    fks = evaluate.config_kinematics(files)
     epochs = config.epochs if trainable else 1
     if config.compile:
         net = torch.compile(net)
-    run = Run(config, data, out, rank, world, device, layout, args, model, net, optimizer, train_stream, val_stream, fks, epochs, progress)
+    run = Run(config, data, out, rank, world, device, files, args, model, net, optimizer, train_stream, val_stream, fks, epochs, progress)
     if model.uses_physics_loss:
-        run.prior = PhysicsPrior(layout, config.spec).to(device)
+        run.prior = PhysicsPrior(files, config.spec).to(device)
     _open_run_folder(run)
     return run
 
@@ -286,29 +286,21 @@ def resume_config(out: Path, **given) -> TrainConfig:
     return dataclasses.replace(saved, spec=dataclasses.replace(saved.spec, **spec), **given)
 
 
-def _streams(config: TrainConfig, layout: Layout, data: list, model: torch.nn.Module, device: torch.device):
-    """The train and val batches, in memory on ``device`` when they fit (``cache.windows_for``),
+def _streams(config: TrainConfig, files: Files, data: list, model: torch.nn.Module, device: torch.device) -> tuple[Windows, Windows]:
+    """The train and val batches, in memory on ``device`` when they fit (``batches.storage_for``),
     with what ``model`` reads: the physics fields for its loss, ``q_hist`` for its kinematics (a
     model that does not say gets it)."""
-    spec = config.spec
-    common = {
-        "in_memory": config.in_memory,
-        "device": device,
-        "group_episodes": config.group_episodes,
-        "q_hist": getattr(model, "needs_q_hist", True),
-    }
-    train_stream = windows_for(
-        layout,
-        spec,
-        "train",
-        batch_size=config.batch_size,
-        shuffle=True,
-        seed=config.seed,
-        fields=("physics",) if model.uses_physics_loss else (),
-        window_stride=config.window_stride,
-        **common,
-    )
-    val_stream = windows_for(layout, spec, "val", batch_size=512, shuffle=False, fields=("kinematics",), **common)
+    spec, q_hist = config.spec, getattr(model, "needs_q_hist", True)
+
+    def windows(split, fields, **options):
+        storage = storage_for(files, spec, split, config.in_memory, fields, q_hist)
+        return Windows(
+            files, spec, split, storage=storage, device=device, group_episodes=config.group_episodes, fields=fields, q_hist=q_hist, **options
+        )
+
+    physics = ("physics",) if model.uses_physics_loss else ()
+    train_stream = windows("train", physics, batch_size=config.batch_size, shuffle=True, seed=config.seed, window_stride=config.window_stride)
+    val_stream = windows("val", ("kinematics",), batch_size=512, shuffle=False)
     if train_stream.windows == 0 or val_stream.windows == 0:
         raise UserError(
             f"{', '.join(map(str, data))}: the train or val split has no windows of {spec.t_in}+{spec.horizon} frames at {spec.rate_hz:g} Hz; generate longer or more episodes"
@@ -472,9 +464,9 @@ def payload(run: Run) -> dict:
         "data": {
             "files": [
                 {"path": s.path, "fingerprint": s.fingerprint, "joint_names": s.joint_names, "actuated": s.actuated, "config_mjcf": s.config_mjcf}
-                for s in run.layout.sources
+                for s in run.files.sources
             ],
-            "normalizers": [asdict(n) for n in run.layout.normalizers],
+            "normalizers": [asdict(n) for n in run.files.normalizers],
         },
         "config": _config_json(run.config),
         "progress": run.progress,

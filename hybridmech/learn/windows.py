@@ -1,4 +1,5 @@
-"""Windowed training data from hybridmech datasets, read lazily through the dataset layer.
+"""What a training window is, and the files it comes from: ``WindowSpec``, ``Source``, ``read_episode``,
+``Normalizer`` and ``Files`` (the files of one model), opened by ``open_files``.
 
 A *window* ends at decimated frame ``t`` of one episode: the model sees the past ``t_in`` frames of
 measured (angle, velocity, torque) per joint, frames ``t - t_in + 1 .. t``, and predicts the exact
@@ -8,20 +9,11 @@ closed-loop command ``ctrl_cmd``, which is computed from future measurements). F
 decimated from the 1 kHz log to ``rate_hz`` (every ``cycle_rate / rate_hz``-th frame, the
 instants the drives sampled); windows never cross an episode, so they never cross a split.
 
-How reading works, and why it stays fast and bounded in memory:
-
-- ``Source`` holds only a path and the file's metadata; every process (DataLoader workers
-  included) opens its own read handle on first use (``hybridmech.data.reader.bulk``: a handle
-  must not cross a fork).
-- ``WindowStream`` is an ``IterableDataset`` of whole batches. Each epoch has a *plan*: episodes
-  are shuffled (seeded by ``(seed, epoch)``), taken ``group_episodes`` at a time, and the windows of
-  each group are shuffled and cut into batches (a shuffle buffer of a few episodes, as in
-  tf.data/WebDataset). An episode is read with one contiguous read per channel, decimated and
-  reduced to float32 in numpy, and kept only while its group is in use: memory is bounded by the
-  group size, not by the dataset, and one read serves hundreds of windows.
-- Batch ``b`` of the plan goes to worker ``b % workers`` and DataLoader returns batches in plan
-  order, so the batch sequence does not depend on the number of workers, and ``skip_batches``
-  resumes an epoch in the middle without reading what it skips.
+Every process (DataLoader workers included) opens its own read handle on first use
+(``hybridmech.data.reader.bulk``: a handle must not cross a fork); ``Source`` holds only a path
+and the file's metadata. An episode is read with one contiguous read per channel, checked
+against its CRC-32, decimated and reduced to float32 in numpy (``read_episode``). How episodes
+become batches is ``hybridmech.learn.batches``.
 
 Normalization (``Normalizer``) is fit on the training episodes only, per file (each file is one
 mechanism; mixed-dof training pads J to the largest mechanism and carries a joint mask).
@@ -34,7 +26,6 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
-import torch
 
 from hybridmech.core.errors import UserError
 from hybridmech.data.reader import bulk_reader, file_identity
@@ -287,13 +278,9 @@ def check_commanded(normalizer: Normalizer, spec: WindowSpec, where: str) -> Non
         )
 
 
-# ---------------------------------------------------------------------------------------------
-# batches
-
-
 @dataclass
-class Layout:
-    """How the files map onto the padded joint axis of one model."""
+class Files:
+    """The files one model reads, mapped onto its padded joint axis."""
 
     sources: list[Source]
     normalizers: list[Normalizer]
@@ -307,232 +294,13 @@ class Layout:
     def joints(self) -> int:
         return self.joints_override or max(s.joints for s in self.sources)
 
-
-def collate(
-    episodes: list[dict[str, np.ndarray]],
-    which: np.ndarray,
-    ends: np.ndarray,
-    file_of: list[int],
-    layout: Layout,
-    spec: WindowSpec,
-    meta: np.ndarray,
-    *,
-    q_hist: bool = True,
-) -> dict[str, torch.Tensor]:
-    """Gather the windows (episode ``which[i]`` of ``episodes``, ending at ``ends[i]``) into padded
-    tensors. ``meta`` (B, 3) carries (file, global config, global episode) per window; ``q_hist``
-    False leaves out the raw angles of the input frames, which only the models that compute
-    kinematics from them read (``needs_q_hist``)."""
-    B, J, T, H = len(which), layout.joints, spec.t_in, spec.horizon
-    past = ends[:, None] + np.arange(-T + 1, 1)  # (B, T)
-    future = ends[:, None] + np.arange(1, H + 1)  # (B, H)
-    x = np.zeros((B, T, J, 3), np.float32)
-    raw_last = np.zeros((B, J, 3), np.float32)
-    angles = np.zeros((B, T, J), np.float32) if q_hist else None
-    y = np.zeros((B, H, J), np.float32)
-    mask = np.zeros((B, J), bool)
-    dq_scale = np.ones((B, J), np.float32)
-    cmd = np.zeros((B, H, J), np.float32) if spec.track == "commanded" else None
-    physics = "tau_bar" in episodes[0]
-    kinematic = "ee" in episodes[0]
-    if physics:
-        times = np.zeros((B, H + 1), np.float32)
-        tau_bar = np.zeros((B, H, J), np.float32)
-        stencil_weight = np.zeros((B, H), np.float32)
-        q_anchor = np.zeros((B, J), np.float32)
-    if kinematic:
-        ee = np.zeros((B, H, 3), np.float32)
-        ee_quat = np.zeros((B, H, 4), np.float32)
-        anchors = np.zeros((B, H, J, 3), np.float32)
-    for e in np.unique(which):
-        rows = np.flatnonzero(which == e)
-        ep, k = episodes[e], file_of[e]
-        n_j = ep["q"].shape[1]
-        norm = layout.normalizers[k].arrays()
-        p, fu = past[rows], future[rows]
-        if "x_normalized" in ep:  # normalized once per episode (``WindowStream._load_group``): the same values
-            x[rows, :, :n_j] = ep["x_normalized"][p]
-            raw_last[rows, :n_j] = np.stack([ep[m][ends[rows]] for m in MODALITIES], -1)
-            if angles is not None:
-                angles[rows, :, :n_j] = ep["q"][p]
-        else:
-            hist = np.stack([ep[m][p] for m in MODALITIES], -1)  # (b, T, J_k, 3)
-            x[rows, :, :n_j] = layout.normalizers[k].inputs(hist)
-            raw_last[rows, :n_j] = hist[:, -1]
-            if angles is not None:
-                angles[rows, :, :n_j] = hist[..., 0]
-        y[rows, :, :n_j] = ep["q_exact"][fu]
-        mask[rows, :n_j] = True
-        dq_scale[rows, :n_j] = norm["dq_scale"]
-        if cmd is not None:
-            cmd[rows, :, :n_j] = (ep["cmd"][fu] - norm["cmd_mean"]) / norm["cmd_std"]
-        if physics:
-            t0 = ep["time"][ends[rows]]
-            times[rows] = (ep["time"][np.concatenate([ends[rows, None], fu], 1)] - t0[:, None]).astype(np.float32)
-            tau_bar[rows, :, :n_j] = ep["tau_bar"][fu]
-            stencil_weight[rows] = ep["stencil_weight"][fu]
-            q_anchor[rows, :n_j] = ep["q_exact"][ends[rows]]
-        if kinematic:
-            ee[rows] = ep["ee"][fu]
-            ee_quat[rows] = ep["ee_quat"][fu]
-            anchors[rows, :, :n_j] = ep["anchors"][fu]
-    batch = {
-        "x": torch.from_numpy(x),  # (B, T, J, 3) normalized angle, velocity, torque
-        "q_last": torch.from_numpy(raw_last[..., 0].copy()),  # (B, J) raw measured angle at t
-        "qd_last": torch.from_numpy(raw_last[..., 1].copy()),  # (B, J) raw measured velocity at t
-        "mask": torch.from_numpy(mask),  # (B, J) real (not padded) joints
-        "dq_scale": torch.from_numpy(dq_scale),  # (B, J)
-        "y": torch.from_numpy(y),  # (B, H, J) exact future angles, rad
-        "meta": torch.from_numpy(np.concatenate([meta, ends[:, None]], 1)),  # (B, 4) file, config, episode, t
-    }
-    if angles is not None:
-        batch["q_hist"] = torch.from_numpy(angles)  # (B, T, J) raw measured angles (for forward kinematics)
-    if cmd is not None:
-        batch["cmd"] = torch.from_numpy(cmd)  # (B, H, J) normalized reference angles q_ref of the future frames
-    if physics:
-        batch |= {
-            "times": torch.from_numpy(times),  # (B, H+1) s since frame t, with the fieldbus jitter
-            "tau_bar": torch.from_numpy(tau_bar),  # (B, H, J) applied torque over each future frame's stencil
-            "stencil_weight": torch.from_numpy(stencil_weight),  # (B, H) ρ of each future frame's stencil
-            "q_anchor": torch.from_numpy(q_anchor),  # (B, J) exact q(t)
-        }
-    if kinematic:
-        batch |= {"ee": torch.from_numpy(ee), "ee_quat": torch.from_numpy(ee_quat), "anchors": torch.from_numpy(anchors)}
-    return batch
-
-
-def split_episodes(layout: Layout, spec: WindowSpec, split: str) -> tuple[list[tuple[int, int, int]], list[int]]:
-    """(file, row, windows) of every episode of the split that holds a window, and the global
-    index of each file's first configuration."""
-    episodes, config_offsets, config_offset = [], [], 0
-    for k, src in enumerate(layout.sources):
-        config_offsets.append(config_offset)
-        config_offset += len(src.config_mjcf)
-        step = src.decimation(spec.rate_hz)
-        for row in src.rows(split, spec):
-            n = (int(src.episode_length[row]) - 1) // step + 1
-            windows = n - spec.t_in - spec.horizon + 1
-            if windows > 0:
-                episodes.append((k, int(row), windows))
-    return episodes, config_offsets
-
-
-class WindowStream(torch.utils.data.IterableDataset):
-    """Batches of windows of one split of several files (see the module docstring)."""
-
-    def __init__(
-        self,
-        layout: Layout,
-        spec: WindowSpec,
-        split: str,
-        *,
-        batch_size: int,
-        shuffle: bool,
-        seed: int = 0,
-        group_episodes: int = 8,
-        fields: tuple[str, ...] = (),
-        window_stride: int = 1,
-        q_hist: bool = True,
-    ):
-        super().__init__()
-        self.layout, self.spec, self.split = layout, spec, split
-        self.batch_size, self.shuffle, self.seed, self.group_episodes = batch_size, shuffle, seed, group_episodes
-        self.fields, self.window_stride, self.q_hist = set(fields), window_stride, q_hist
-        self.epoch, self.skip_batches = 0, 0
-        self.episodes, self.config_offsets = split_episodes(layout, spec, split)
-
     @property
-    def windows(self) -> int:
-        return sum(len(range(self._phase(), w, self.window_stride)) for *_, w in self.episodes)
-
-    def _phase(self) -> int:
-        """First window of each episode this epoch: strided training sees every window over ``stride`` epochs."""
-        return self.epoch % self.window_stride if self.shuffle else 0
-
-    def plan(self) -> list[list[tuple[int, np.ndarray]]]:
-        """This epoch's batches: per batch, a list of (group, window indices within the group).
-        Groups are lists of episode indices; see ``groups``."""
-        groups = self.groups()
-        rng = np.random.default_rng([self.seed, self.epoch])
-        order = []  # (group, local window) in stream order
-        for g, members in enumerate(groups):
-            count = sum(len(range(self._phase(), self.episodes[e][2], self.window_stride)) for e in members)
-            local = rng.permutation(count) if self.shuffle else np.arange(count)
-            order.append(np.stack([np.full(count, g), local], 1))
-        stream = np.concatenate(order) if order else np.zeros((0, 2), int)
-        batches = []
-        for start in range(0, len(stream), self.batch_size):  # the last batch is kept: no window is ever dropped
-            chunk = stream[start : start + self.batch_size]
-            batches.append([(int(g), chunk[chunk[:, 0] == g, 1]) for g in np.unique(chunk[:, 0])])
-        return batches
-
-    def groups(self) -> list[list[int]]:
-        order = np.random.default_rng([self.seed, self.epoch, 1]).permutation(len(self.episodes)) if self.shuffle else np.arange(len(self.episodes))
-        return [order[i : i + self.group_episodes].tolist() for i in range(0, len(order), self.group_episodes)]
-
-    def __len__(self) -> int:
-        return -(-self.windows // self.batch_size)
-
-    def _load_group(self, members: list[int]):
-        """The group's episodes (with their inputs normalized once, ``x_normalized``), files, (member,
-        end frame) of its windows this epoch, and (file, global config, global episode) of each
-        member."""
-        episodes, file_of, index, meta = [], [], [], []
-        for i, e in enumerate(members):
-            k, row, windows = self.episodes[e]
-            ep = read_episode(self.layout.sources[k], row, self.spec, self.fields)
-            ep["x_normalized"] = self.layout.normalizers[k].inputs(np.stack([ep[m] for m in MODALITIES], -1))  # (n, J_k, 3): once, not per batch
-            episodes.append(ep)
-            file_of.append(k)
-            ends = np.arange(self._phase(), windows, self.window_stride) + self.spec.t_in - 1
-            index.append(np.stack([np.full(len(ends), i), ends], 1))
-            meta.append((self.layout.slot(k), self.config_offsets[k] + int(self.layout.sources[k].episode_config[row]), e))
-        return episodes, file_of, np.concatenate(index), np.asarray(meta, np.int64)
-
-    def __iter__(self):
-        info = torch.utils.data.get_worker_info()
-        worker, workers = (info.id, info.num_workers) if info else (0, 1)
-        groups = self.groups()
-        cache: dict[int, tuple] = {}
-        for b, parts in enumerate(self.plan()):
-            if b < self.skip_batches or b % workers != worker:
-                continue
-            needed = {g for g, _ in parts}
-            for g in [g for g in cache if g not in needed]:  # memory: the groups of this batch only (a batch may span several small ones)
-                del cache[g]
-            pieces = []
-            for g, local in parts:
-                if g not in cache:
-                    cache[g] = self._load_group(groups[g])
-                pieces.append((g, local, cache[g][2]))
-            yield self._collate(pieces, cache)
-
-    def _collate(self, pieces, cache):
-        episodes, file_of, which, ends, meta = [], [], [], [], []
-        for g, local, index in pieces:
-            eps, fof, _, members_meta = cache[g]
-            base = len(episodes)
-            episodes += eps
-            file_of += fof
-            which.append(index[local, 0] + base)
-            ends.append(index[local, 1])
-            meta.append(members_meta[index[local, 0]])
-        return collate(
-            episodes, np.concatenate(which), np.concatenate(ends), file_of, self.layout, self.spec, np.concatenate(meta), q_hist=self.q_hist
-        )
+    def config_offsets(self) -> list[int]:
+        """The global index of each file's first configuration (``Batch.meta[:, 1]``)."""
+        return np.cumsum([0] + [len(s.config_mjcf) for s in self.sources[:-1]]).tolist()
 
 
-def loader(stream, workers: int = 0, pin_memory: bool = False):
-    """What a training epoch iterates: a DataLoader over a lazy stream of whole batches (the stream
-    batches itself; ``pin_memory`` for non-blocking copies to a GPU), or the in-memory cache itself."""
-    if not isinstance(stream, WindowStream):
-        return stream  # cache.WindowCache: its batches already live on the training device
-    return torch.utils.data.DataLoader(
-        stream, batch_size=None, num_workers=workers, persistent_workers=False, prefetch_factor=4 if workers else None, pin_memory=pin_memory
-    )
-
-
-def build_layout(paths: list[str | Path], spec: WindowSpec) -> Layout:
+def open_files(paths: list[str | Path], spec: WindowSpec) -> Files:
     """Open the files, fit one normalizer per file on its training episodes."""
     if not paths:
         raise UserError("give at least one dataset")
@@ -545,19 +313,30 @@ def build_layout(paths: list[str | Path], spec: WindowSpec) -> Layout:
     check_distinct_episodes(sources, spec)
     normalizers = [Normalizer.fit(src, src.rows("train", spec), spec) for src in sources]  # reads (and checks) the training episodes
     check_data(sources, spec)  # and the others
-    return Layout(sources, normalizers)
+    return Files(sources, normalizers)
 
 
-def check_windows(layout: Layout, spec: WindowSpec, splits: tuple[str, ...], what: str) -> None:
+def split_episodes(files: Files, spec: WindowSpec, split: str) -> list[tuple[int, int, int]]:
+    """The window index of a split: (file, row, windows) of every episode that holds a window."""
+    episodes = []
+    for k, src in enumerate(files.sources):
+        step = src.decimation(spec.rate_hz)
+        for row in src.rows(split, spec):
+            windows = (int(src.episode_length[row]) - 1) // step + 1 - spec.t_in - spec.horizon + 1
+            if windows > 0:
+                episodes.append((k, int(row), windows))
+    return episodes
+
+
+def check_windows(files: Files, spec: WindowSpec, splits: tuple[str, ...], what: str) -> None:
     """A one-line UserError, before any work starts, when a split that ``what`` needs holds no
     window of ``t_in + horizon`` frames (a file of one or two episodes has no val or test split; a
     holdout can take a split's every episode; a horizon can outgrow the episodes)."""
     for split in splits:
-        episodes, _ = split_episodes(layout, spec, split)
-        if episodes:
+        if split_episodes(files, spec, split):
             continue
-        rows = [len(src.rows(split, spec)) for src in layout.sources]
-        names = ", ".join(src.path for src in layout.sources)
+        rows = [len(src.rows(split, spec)) for src in files.sources]
+        names = ", ".join(src.path for src in files.sources)
         frames = spec.t_in + spec.horizon
         if sum(rows) == 0:
             held = f" once configurations {', '.join(map(str, spec.holdout_configs))} are held out" if spec.holdout_configs else ""
@@ -565,7 +344,7 @@ def check_windows(layout: Layout, spec: WindowSpec, splits: tuple[str, ...], wha
             fix = "generate more episodes" + (" or hold out fewer configurations" if spec.holdout_configs else "")
         else:
             longest = max(
-                (int(src.episode_length[r]) - 1) // src.decimation(spec.rate_hz) + 1 for src in layout.sources for r in src.rows(split, spec)
+                (int(src.episode_length[r]) - 1) // src.decimation(spec.rate_hz) + 1 for src in files.sources for r in src.rows(split, spec)
             )
             why = f"has {sum(rows)} episode(s), the longest {longest} frames at {spec.rate_hz:g} Hz: none holds a window of t_in + horizon = {frames} frames"
             fix = "lower `horizon` (or t_in), or generate longer episodes"

@@ -239,7 +239,7 @@ def test_tiny_train_suite_times_every_path_in_fresh_processes(tmp_path):
     result = train_speed.run(settings, out=tmp_path, quick=True)
     for name in ("linear", "st"):
         cell = result.data[f"{name}@cpu-small"]
-        assert cell["in_memory"]["data_path"] == "WindowCache" and cell["lazy"]["data_path"] == "WindowStream"
+        assert cell["in_memory"]["data_path"] == "memory" and cell["lazy"]["data_path"] == "lazy"
         for path in cell.values():
             assert path["windows_per_s"] > 0 and path["ratio"] == path["round_ratios"][0] and path["steps"] == 2
             assert path["peak_rss_mb"] > 50  # a real process with torch in it

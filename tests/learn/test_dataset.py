@@ -9,8 +9,8 @@ import torch
 
 import hybridmech
 from hybridmech.core.errors import UserError
+from hybridmech.learn.batches import Windows
 from hybridmech.learn.models import build_model
-from hybridmech.learn.windows import WindowStream
 from tests.helpers.cli import ROOT
 
 
@@ -43,14 +43,13 @@ def test_a_dataloader_with_workers_gives_batches_of_32(train_set):
 
 
 def test_items_equal_the_training_stream_window_for_window(train_set):
-    stream = WindowStream(train_set.layout, train_set.spec, "train", batch_size=len(train_set), shuffle=False, group_episodes=10_000)
+    stream = Windows(train_set.files, train_set.spec, "train", batch_size=len(train_set), shuffle=False)
     assert stream.windows == len(train_set)
     (whole,) = list(stream)
     batch = hybridmech.collate_windows([train_set[i] for i in range(len(train_set))])
     assert set(batch) == set(whole)
-    for key in ("x", "y", "q_hist", "q_last", "qd_last", "mask", "dq_scale"):
+    for key in whole:
         assert torch.equal(batch[key], whole[key]), key
-    assert torch.equal(batch["meta"][:, [0, 1, 3]], whole["meta"][:, [0, 1, 3]])  # the stream numbers episodes, the dataset gives their rows
 
 
 def test_distributed_sampler_splits_the_windows(train_set):

@@ -42,7 +42,7 @@ def test_batches_and_losses_follow_the_model(data6, tmp_path):
 @pytest.mark.parametrize("precision", ["fp32", "bf16"])
 def test_full_trains_on_cuda(data6, tmp_path, precision):
     run = _run(data6, tmp_path, "cuda", precision)
-    assert run.device.type == "cuda" and type(run.train_stream).__name__ == "WindowCache"
+    assert run.device.type == "cuda" and run.train_stream.storage == "memory"
     batches = iter(run.train_stream)
     first = train_step(run, next(batches))[0]
     for _ in range(5):

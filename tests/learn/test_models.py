@@ -4,10 +4,11 @@ nested; the graph follows the state."""
 import pytest
 import torch
 
+from hybridmech.learn.batches import Windows
 from hybridmech.learn.models import MODELS, build_model, count_parameters
 from hybridmech.learn.prior import PhysicsPrior
 from hybridmech.learn.train import TrainConfig, masked_mse, model_arguments
-from hybridmech.learn.windows import WindowSpec, WindowStream, build_layout
+from hybridmech.learn.windows import WindowSpec, open_files
 
 SPEC = WindowSpec(t_in=20, horizon=10)
 SMALL_ARGS = {
@@ -25,24 +26,24 @@ TRAINABLE = [name for name in MODELS if name not in ("zero-velocity", "constant-
 def batches(data6, data10):
     out = {}
     for dof, path in ((6, data6), (10, data10)):
-        layout = build_layout([path], SPEC)
-        stream = WindowStream(layout, SPEC, "train", batch_size=32, shuffle=True, fields=("physics",))
-        out[dof] = (layout, next(iter(stream)))
+        files = open_files([path], SPEC)
+        stream = Windows(files, SPEC, "train", batch_size=32, shuffle=True, fields=("physics",))
+        out[dof] = (files, next(iter(stream)))
     return out
 
 
-def _model(name, layout):
+def _model(name, files):
     torch.manual_seed(0)
-    return build_model(name, **model_arguments(TrainConfig(model=name, model_args=SMALL_ARGS.get(name, {}), spec=SPEC), layout))
+    return build_model(name, **model_arguments(TrainConfig(model=name, model_args=SMALL_ARGS.get(name, {}), spec=SPEC), files))
 
 
 @pytest.mark.parametrize("dof", [6, pytest.param(10, marks=pytest.mark.slow)])
 @pytest.mark.parametrize("name", TRAINABLE)
 def test_overfits_one_batch(batches, name, dof):
-    layout, batch = batches[dof]
-    model = _model(name, layout)
+    files, batch = batches[dof]
+    model = _model(name, files)
     optimizer = torch.optim.Adam(model.parameters(), lr=1e-2)
-    prior = PhysicsPrior(layout, SPEC) if model.uses_physics_loss else None
+    prior = PhysicsPrior(files, SPEC) if model.uses_physics_loss else None
 
     def loss_of():
         q_pred = batch["q_last"].unsqueeze(1) + model(batch)
@@ -64,8 +65,8 @@ def test_overfits_one_batch(batches, name, dof):
 
 @pytest.mark.parametrize("dof", [6, 10])
 def test_parameter_free_baselines_are_what_they_say(batches, dof):
-    layout, batch = batches[dof]
-    zero, cv = _model("zero-velocity", layout), _model("constant-velocity", layout)
+    files, batch = batches[dof]
+    zero, cv = _model("zero-velocity", files), _model("constant-velocity", files)
     assert count_parameters(zero) == count_parameters(cv) == 0  # nothing to fit: they are references
     assert torch.equal(zero(batch), torch.zeros_like(batch["y"]))
     steps = torch.arange(1, SPEC.horizon + 1) / SPEC.rate_hz
@@ -75,10 +76,10 @@ def test_parameter_free_baselines_are_what_they_say(batches, dof):
 def test_learned_models_start_at_constant_velocity(batches):
     """Zero-initialized output layers: every learned model starts at constant-velocity extrapolation
     (``full`` at its loop-closed form)."""
-    layout, batch = batches[6]
-    cv = _model("constant-velocity", layout)(batch)
+    files, batch = batches[6]
+    cv = _model("constant-velocity", files)(batch)
     for name in TRAINABLE:
-        model = _model(name, layout)
+        model = _model(name, files)
         expected = model.closure(cv, batch) if name == "full" else cv
         torch.testing.assert_close(model(batch), expected, msg=name)
 
@@ -89,13 +90,13 @@ def test_a_prediction_without_grad_is_the_same_ordinary_tensor(batches, data6, d
     ``full``'s closure and the graph in MuJoCo and numpy): the same prediction to round-off, also
     for a batch of two mechanisms (padded joints), handed back as an ordinary tensor a caller may
     still use in autograd."""
-    layout, batch = batches[6]
+    files, batch = batches[6]
     if mixed:
-        layout = build_layout([data6, data10], SPEC)
-        batch = next(iter(WindowStream(layout, SPEC, "train", batch_size=64, shuffle=True)))
+        files = open_files([data6, data10], SPEC)
+        batch = next(iter(Windows(files, SPEC, "train", batch_size=64, shuffle=True)))
         assert len(batch["meta"][:, 0].unique()) == 2
     for name in TRAINABLE:
-        model = _model(name, layout).eval()
+        model = _model(name, files).eval()
         for p in model.parameters():  # away from the zero-initialized start, so every part counts
             torch.nn.init.normal_(p, std=0.05) if p.dim() > 1 else None
         with torch.no_grad():
@@ -111,10 +112,10 @@ def test_only_the_models_that_say_so_read_q_hist(batches):
     """Training leaves ``q_hist`` out of the batches of a model without ``needs_q_hist`` (it is a
     quarter of the bytes ``linear``'s data path moves): every such model of the registry predicts
     the same without it, and the ones that say they need it do read it."""
-    layout, batch = batches[6]
+    files, batch = batches[6]
     without = {k: v for k, v in batch.items() if k != "q_hist"}
     for name in MODELS:
-        model = _model(name, layout).eval()
+        model = _model(name, files).eval()
         for p in model.parameters():  # away from the zero-initialized start, so every part counts
             torch.nn.init.normal_(p, std=0.05) if p.dim() > 1 else None
         if model.needs_q_hist:
@@ -128,8 +129,8 @@ def test_the_graph_follows_the_state(batches):
     """The adjacency's off-diagonal entries change across the windows of one configuration and
     between configurations by tens of percent of their value, not by round-off (the old all-pairs
     proximity graph changed by 1e-3 of 0.33)."""
-    layout, batch = batches[6]
-    model = _model("st-dgcn", layout)
+    files, batch = batches[6]
+    model = _model("st-dgcn", files)
     q = batch["q_hist"][:, model.embed.last_frames(SPEC.t_in)]  # (B, N, J)
     C = model.graph.coupling(q, batch["meta"][:, 0])  # (B, N, J, J) mask ⊙ normalized |M_ij|
     links = model.graph.topology[0].bool()
@@ -155,12 +156,12 @@ def test_the_ladder_is_nested(batches):
     parameter counts within 10 % of each other at both recipes' sizes."""
     from hybridmech.learn.train import load_recipe
 
-    layout, _ = batches[6]
+    files, _ = batches[6]
     for recipe in ("cpu-small", "paper"):
         counts = {}
         for name in ("transformer", "st", "st-dgcn", "full"):
             config = load_recipe(recipe, name)
-            model = build_model(name, **model_arguments(config, layout))
+            model = build_model(name, **model_arguments(config, files))
             counts[name] = count_parameters(model)
             assert type(model.head).__name__ == "ForecastHead" and type(model.embed).__name__ == "PatchEmbedding"
         print(recipe, counts)
@@ -171,9 +172,9 @@ def test_the_ladder_is_nested(batches):
 def test_paper_size(batches):
     from hybridmech.learn.train import load_recipe
 
-    layout, _ = batches[6]
+    files, _ = batches[6]
     config = load_recipe("paper", "full")
-    model = build_model("full", **model_arguments(config, layout))
+    model = build_model("full", **model_arguments(config, files))
     assert 18e6 < count_parameters(model) < 22e6
 
 
@@ -224,9 +225,9 @@ def test_loop_closure_closes_the_measured_mechanism(batches, dof):
     from hybridmech.learn.evaluate import config_kinematics
     from hybridmech.learn.models.closure import LoopClosure
 
-    layout, batch = batches[dof]
-    fks = config_kinematics(layout)
-    closure = LoopClosure([src.config_mjcf[0] for src in layout.sources], layout.joints)
+    files, batch = batches[dof]
+    fks = config_kinematics(files)
+    closure = LoopClosure([src.config_mjcf[0] for src in files.sources], files.joints)
 
     def gap_and_ee(dq):  # true-geometry mean loop gap and EE positions of displacements dq (B, H, J), mm
         q = (batch["q_last"].unsqueeze(1) + dq).double()

@@ -8,26 +8,26 @@ import torch
 
 from hybridmech.data.reader import bulk
 from hybridmech.learn import physics
-from hybridmech.learn.cache import WindowCache
+from hybridmech.learn.batches import Windows
 from hybridmech.learn.kinematics import compile_mjcf
 from hybridmech.learn.prior import PhysicsPrior
-from hybridmech.learn.windows import WindowSpec, build_layout
+from hybridmech.learn.windows import WindowSpec, open_files
 
 SPEC = WindowSpec(t_in=20, horizon=10)
 
 
 def _setup(path):
-    layout = build_layout([path], SPEC)
-    batch = next(iter(WindowCache(layout, SPEC, "train", batch_size=256, shuffle=True, fields=("physics",))))
+    files = open_files([path], SPEC)
+    batch = next(iter(Windows(files, SPEC, "train", batch_size=256, shuffle=True, fields=("physics",))))
     batch = {k: v.double() if v.is_floating_point() else v for k, v in batch.items()}
-    return layout, batch, PhysicsPrior(layout, SPEC, torch.float64)
+    return files, batch, PhysicsPrior(files, SPEC, torch.float64)
 
 
 @pytest.mark.parametrize("dof", [6, 10])
 def test_floor_on_the_truth_and_far_above_it_off_it(data6, data10, dof):
-    layout, batch, prior = _setup(data6 if dof == 6 else data10)
+    files, batch, prior = _setup(data6 if dof == 6 else data10)
     eom_floor, loop_floor = (float(t) for t in prior.terms(batch["y"], batch))
-    src = layout.sources[0]
+    src = files.sources[0]
     actuated = np.flatnonzero(src.actuated)
     passive = np.flatnonzero(~np.asarray(src.actuated))
     t = batch["times"][:, 1:]  # (B, H) s since frame t
@@ -80,8 +80,8 @@ def test_the_100hz_stencil_needs_the_constraint_and_bias_forces(data6):
     """Drop a term of the equation of motion and the logged motion no longer balances over the
     100 Hz stencil: the closed-loop constraint forces and the Coriolis/centrifugal/gravity terms
     are really in it, and the instantaneous accelerations are not what a 100 Hz difference sees."""
-    layout = build_layout([data6], SPEC)
-    src = layout.sources[0]
+    files = open_files([data6], SPEC)
+    src = files.sources[0]
     f = bulk(src.path)
     n = int(src.episode_length[0])
     raw = {k: f[k][:n] for k in ("time", "M", "tau_exact", "qfrc_passive", "qfrc_constraint", "qfrc_bias")}
@@ -108,15 +108,15 @@ def test_posture_error_is_zero_on_the_truth_and_measures_a_rotation(data6):
     logged end-effector orientation, and a known rotation of the wrist shows up as its angle."""
     from hybridmech.learn.evaluate import config_kinematics, orientation_error_deg
 
-    layout = build_layout([data6], SPEC)
-    batch = next(iter(WindowCache(layout, SPEC, "val", batch_size=64, shuffle=False, fields=("kinematics",))))
-    fk = config_kinematics(layout)[int(batch["meta"][0, 1])]
+    files = open_files([data6], SPEC)
+    batch = next(iter(Windows(files, SPEC, "val", batch_size=64, shuffle=False, fields=("kinematics",))))
+    fk = config_kinematics(files)[int(batch["meta"][0, 1])]
     rows = batch["meta"][:, 1] == batch["meta"][0, 1]
     q = batch["y"][rows].double()
     _, quat = fk.ee(q)
     logged = batch["ee_quat"][rows].double()
     assert orientation_error_deg(quat.numpy(), logged.numpy()).max() < 1e-3  # float32 storage of the log
-    wrist = layout.sources[0].joint_names.index("wrist_pitch")
+    wrist = files.sources[0].joint_names.index("wrist_pitch")
     turned = q.clone()
     turned[..., wrist] += np.deg2rad(2.0)
     _, quat_turned = fk.ee(turned)
@@ -144,7 +144,7 @@ def test_the_stencil_average_is_its_per_frame_definition_bit_for_bit(data6, data
     """τ̄ and ρ of every frame at once equal the per-frame loop exactly (NaN ends included), on
     jittered 1 kHz clocks, at the training rate and at 1 kHz (a stencil of one cycle), and on an
     episode cut short of its last stencil."""
-    src = build_layout([data6 if dof == 6 else data10], SPEC).sources[0]
+    src = open_files([data6 if dof == 6 else data10], SPEC).sources[0]
     f = bulk(src.path)
     for row in src.rows("train", SPEC)[:3]:
         s, length = int(src.episode_start[row]), int(src.episode_length[row])

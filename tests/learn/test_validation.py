@@ -328,11 +328,11 @@ def test_every_shipped_bench_settings_file_passes_the_checks():
 
 
 def test_an_empty_split_in_memory_is_refused_in_one_line(one_episode):
-    from hybridmech.learn.cache import WindowCache
-    from hybridmech.learn.windows import WindowSpec, build_layout
+    from hybridmech.learn.batches import Windows
+    from hybridmech.learn.windows import WindowSpec, open_files
 
     spec = WindowSpec(t_in=20, horizon=10)
-    layout = build_layout([one_episode], spec)
+    files = open_files([one_episode], spec)
     with pytest.raises(UserError, match="the val split has no episodes"):
-        WindowCache(layout, spec, "val", batch_size=8, shuffle=False)
-    assert len(WindowCache(layout, spec, "train", batch_size=8, shuffle=False)) > 0
+        Windows(files, spec, "val", batch_size=8, shuffle=False)
+    assert len(Windows(files, spec, "train", batch_size=8, shuffle=False)) > 0

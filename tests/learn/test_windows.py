@@ -15,9 +15,10 @@ import torch
 from hybridmech.core.errors import UserError
 from hybridmech.data import open_dataset
 from hybridmech.data.schema import metadata_digest
+from hybridmech.learn.batches import Windows
 from hybridmech.learn.models import build_model
 from hybridmech.learn.predictor import Predictor
-from hybridmech.learn.windows import WindowSpec, WindowStream, build_layout, loader
+from hybridmech.learn.windows import WindowSpec, open_files
 from hybridmech.sim.channels import REFERENCE_CHANNELS
 
 SPEC = WindowSpec(t_in=20, horizon=10)
@@ -28,23 +29,23 @@ def _all(stream):
 
 
 def test_windows_stay_in_their_episode_and_split(data6):
-    layout = build_layout([data6], SPEC)
+    files = open_files([data6], SPEC)
     with open_dataset(data6) as ds:
         q_exact = ds.channel("q_exact")[:]
         q = ds.channel("q")[:]
         start = ds.episodes.start
         seen = {}
         for split in ("train", "val", "test"):
-            stream = WindowStream(layout, SPEC, split, batch_size=97, shuffle=split == "train", fields=("kinematics",))
+            stream = Windows(files, SPEC, split, batch_size=97, shuffle=split == "train", fields=("kinematics",), storage="lazy")
             batches = _all(stream)
             meta = torch.cat([b["meta"] for b in batches]).numpy()
             assert len(meta) == stream.windows  # no window dropped, the last partial batch included
-            rows = {stream.episodes[e][1] for e in meta[:, 2]}
+            rows = set(meta[:, 2])
             assert rows == set(np.flatnonzero(ds.split(split)))
             seen[split] = rows
             for b in batches[:3]:
-                for i, (_, _, e, t) in enumerate(b["meta"].numpy()):
-                    s = start[stream.episodes[e][1]]
+                for i, (_, _, row, t) in enumerate(b["meta"].numpy()):
+                    s = start[row]
                     np.testing.assert_allclose(
                         b["y"][i].numpy(), q_exact[s + 10 * (t + 1) : s + 10 * (t + 11) : 10], rtol=1e-6
                     )  # the next H frames at 100 Hz
@@ -54,8 +55,8 @@ def test_windows_stay_in_their_episode_and_split(data6):
 
 
 def test_normalization_is_fit_on_train_only_and_guards_zero_variance(data6):
-    layout = build_layout([data6], SPEC)
-    norm = layout.normalizers[0]
+    files = open_files([data6], SPEC)
+    norm = files.normalizers[0]
     with open_dataset(data6) as ds:
         rows = np.flatnonzero(ds.split("train"))
         tau = np.concatenate([ds.episode(r, ["tau"])["tau"][::10] for r in rows])
@@ -63,66 +64,20 @@ def test_normalization_is_fit_on_train_only_and_guards_zero_variance(data6):
     np.testing.assert_allclose(norm.mean[2], tau.mean(0), atol=1e-9)
     np.testing.assert_allclose(np.array(norm.std[2])[~passive], tau.std(0)[~passive], rtol=1e-6)
     assert np.all(np.array(norm.std[2])[passive] == 1.0)  # passive joints carry no torque: centred, not divided by 0
-    batch = next(iter(WindowStream(layout, SPEC, "train", batch_size=64, shuffle=True)))
+    batch = next(iter(Windows(files, SPEC, "train", batch_size=64, shuffle=True)))
     assert torch.isfinite(batch["x"]).all()
-
-
-def test_batches_do_not_depend_on_workers_and_resume_mid_epoch(data6):
-    layout = build_layout([data6], SPEC)
-
-    def stream(skip=0):
-        s = WindowStream(layout, SPEC, "train", batch_size=50, shuffle=True, seed=3, group_episodes=3)
-        s.epoch, s.skip_batches = 2, skip
-        return s
-
-    inline = [b["meta"] for b in loader(stream(), 0)]
-    parallel = [b["meta"] for b in loader(stream(), 2)]
-    assert len(inline) == len(parallel) and all(torch.equal(a, b) for a, b in zip(inline, parallel, strict=True))
-    resumed = [b["meta"] for b in loader(stream(skip=5), 0)]
-    assert all(torch.equal(a, b) for a, b in zip(inline[5:], resumed, strict=True)) and len(resumed) == len(inline) - 5
-    other_epoch = WindowStream(layout, SPEC, "train", batch_size=50, shuffle=True, seed=3, group_episodes=3)
-    assert not torch.equal(next(iter(other_epoch))["meta"], inline[0])  # epochs are shuffled differently
-
-
-def test_a_batch_may_span_many_small_episode_groups(data6):
-    """A batch larger than several groups' windows (a sparse stride, one episode per group) holds
-    every window once, the same as small batches do."""
-    layout = build_layout([data6], SPEC)
-
-    def metas(batch_size):
-        s = WindowStream(layout, SPEC, "train", batch_size=batch_size, shuffle=False, group_episodes=1, window_stride=25)
-        return torch.cat([b["meta"] for b in s])
-
-    small, large = metas(3), metas(64)
-    assert len({tuple(m) for m in large.tolist()}) == len(large) == len(small)
-    assert torch.equal(small, large)
 
 
 def test_held_out_configurations(data6):
     spec = WindowSpec(t_in=20, horizon=10, holdout_configs=[2])
-    layout = build_layout([data6], spec)
+    files = open_files([data6], spec)
     with open_dataset(data6) as ds:
         config = ds.episodes.config
     for split in ("train", "val", "test"):
-        s = WindowStream(layout, spec, split, batch_size=64, shuffle=False)
+        s = Windows(files, spec, split, batch_size=64, shuffle=False, storage="lazy")
         assert all(config[row] != 2 for _, row, _ in s.episodes)
-    ood = WindowStream(layout, spec, "ood", batch_size=64, shuffle=False)
+    ood = Windows(files, spec, "ood", batch_size=64, shuffle=False)
     assert ood.episodes and all(config[row] == 2 for _, row, _ in ood.episodes)
-
-
-def test_mixed_dof_pads_joints_with_a_mask(data6, data10):
-    layout = build_layout([data6, data10], SPEC)
-    stream = WindowStream(layout, SPEC, "train", batch_size=128, shuffle=True, group_episodes=20)
-    batch = next(iter(stream))
-    files = batch["meta"][:, 0]
-    assert set(files.tolist()) == {0, 1}
-    assert batch["x"].shape[2] == 10
-    assert batch["mask"][files == 0].sum(1).eq(6).all() and batch["mask"][files == 1].all()
-    assert batch["x"][files == 0][:, :, 6:].abs().sum() == 0
-
-
-# ---------------------------------------------------------------------------------------------
-# the commanded track: the future reference angles q_ref, never the future ctrl_cmd
 
 
 def without_reference(data: Path, out: Path) -> Path:
@@ -142,8 +97,8 @@ def without_reference(data: Path, out: Path) -> Path:
 
 def test_commanded_track_feeds_the_future_reference_angles(data6):
     spec = WindowSpec(t_in=20, horizon=10, track="commanded")
-    layout = build_layout([data6], spec)
-    norm = layout.normalizers[0]
+    files = open_files([data6], spec)
+    norm = files.normalizers[0]
     assert norm.cmd_channel == "q_ref"
     with open_dataset(data6) as ds:
         act = ds.actuated
@@ -156,12 +111,12 @@ def test_commanded_track_feeds_the_future_reference_angles(data6):
         np.testing.assert_allclose(np.array(norm.cmd_mean)[act], train.mean(0)[act], rtol=1e-5, atol=1e-6)  # float32 frames
         np.testing.assert_allclose(np.array(norm.cmd_std)[act], train.std(0)[act], rtol=1e-4)
         assert np.all(np.array(norm.cmd_mean)[~act] == 0) and np.all(np.array(norm.cmd_std)[~act] == 1)
-        stream = WindowStream(layout, spec, "val", batch_size=64, shuffle=False)
+        stream = Windows(files, spec, "val", batch_size=64, shuffle=False)
         b = next(iter(stream))
         assert b["cmd"].shape == (len(b["meta"]), spec.horizon, ds.joints)
         cmd = b["cmd"].numpy() * np.array(norm.cmd_std, np.float32) + np.array(norm.cmd_mean, np.float32)
-        for i, (_, _, e, t) in enumerate(b["meta"].numpy()):
-            s = start[stream.episodes[e][1]]
+        for i, (_, _, row, t) in enumerate(b["meta"].numpy()):
+            s = start[row]
             # the reference of the predicted frames t+1 … t+H, sampled like q (not averaged over intervals)
             np.testing.assert_allclose(cmd[i], q_ref[s + 10 * (t + 1) : s + 10 * (t + 11) : 10], atol=1e-5)
             assert np.all(b["cmd"][i].numpy()[:, ~act] == 0)
@@ -172,15 +127,15 @@ def test_commanded_track_needs_a_file_that_logs_the_reference(data6, tmp_path):
     with open_dataset(old) as ds:  # the file itself reads as before
         assert not ds.has_reference and ds.format_minor == 0
     with pytest.raises(UserError) as err:
-        build_layout([old], WindowSpec(t_in=20, horizon=10, track="commanded"))
+        open_files([old], WindowSpec(t_in=20, horizon=10, track="commanded"))
     assert "\n" not in str(err.value) and "q_ref" in str(err.value) and "regenerate the dataset with this version" in str(err.value)
-    layout = build_layout([old], SPEC)  # the forecast track needs no reference
-    assert torch.isfinite(next(iter(WindowStream(layout, SPEC, "val", batch_size=16, shuffle=False)))["x"]).all()
+    files = open_files([old], SPEC)  # the forecast track needs no reference
+    assert torch.isfinite(next(iter(Windows(files, SPEC, "val", batch_size=16, shuffle=False)))["x"]).all()
 
 
 def _commanded_checkpoint(data6, spec):
-    layout = build_layout([data6], spec)
-    src = layout.sources[0]
+    opened = open_files([data6], spec)
+    src = opened.sources[0]
     args = {"joints": src.joints, "t_in": spec.t_in, "horizon": spec.horizon, "rate_hz": spec.rate_hz, "commanded": True}
     model = build_model("linear", **args)
     torch.manual_seed(0)
@@ -188,8 +143,8 @@ def _commanded_checkpoint(data6, spec):
         for p in model.parameters():
             p.normal_(0, 0.1)  # away from the zero start, so the reference matters
     files = [{"path": src.path, "joint_names": src.joint_names, "actuated": src.actuated, "config_mjcf": src.config_mjcf}]
-    normalizers = [dataclasses.asdict(n) for n in layout.normalizers]
-    return layout, {
+    normalizers = [dataclasses.asdict(n) for n in opened.normalizers]
+    return files, {
         "spec": dataclasses.asdict(spec),
         "model": {"name": "linear", "args": args},
         "state_dict": model.state_dict(),
@@ -199,14 +154,15 @@ def _commanded_checkpoint(data6, spec):
 
 def test_predictor_takes_the_future_reference(data6):
     spec = WindowSpec(t_in=20, horizon=10, track="commanded")
-    layout, ckpt = _commanded_checkpoint(data6, spec)
+    _, ckpt = _commanded_checkpoint(data6, spec)
+    files = open_files([data6], spec)
     predictor = Predictor(ckpt)
-    stream = WindowStream(layout, spec, "val", batch_size=4, shuffle=False)
+    stream = Windows(files, spec, "val", batch_size=4, shuffle=False)
     batch = next(iter(stream))
     with open_dataset(data6) as ds:
         act = ds.actuated
-        for i, (_, _, e, t) in enumerate(batch["meta"].numpy()):
-            s = ds.episodes.start[stream.episodes[e][1]]
+        for i, (_, _, row, t) in enumerate(batch["meta"].numpy()):
+            s = ds.episodes.start[row]
             past = slice(s + 10 * (t - spec.t_in + 1), s + 10 * t + 1, 10)
             future = slice(s + 10 * (t + 1), s + 10 * (t + spec.horizon + 1), 10)
             q, qd, tau = (ds.channel(name)[past] for name in ("q", "qd", "tau"))

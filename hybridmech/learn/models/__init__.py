@@ -1,6 +1,6 @@
 """The model registry: a plain dict from name to builder, one input/output contract for all.
 
-Every model maps a batch of ``windows.collate`` to the change of every joint angle over the
+Every model maps a ``batches.Batch`` to the change of every joint angle over the
 horizon, ``Δq`` (B, H, J) in radians, added to the last measured angle. Every learned model
 predicts the same thing: a correction to constant-velocity extrapolation in units of
 ``dq_scale`` (the training RMS of what extrapolation misses at step H), so the comparison is

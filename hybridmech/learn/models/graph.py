@@ -179,5 +179,7 @@ class DynamicGraph(nn.Module):
         A = self.adjacency(q, files)  # (B, N, J, J)
         z = h
         for conv in self.convs:
-            z = F.gelu((A @ conv(z).transpose(1, 2)).transpose(1, 2))  # eq. 5, independently at every token time (einsum "bnij,bjnd->bind", without its parsing)
+            z = F.gelu(
+                (A @ conv(z).transpose(1, 2)).transpose(1, 2)
+            )  # eq. 5, independently at every token time (einsum "bnij,bjnd->bind", without its parsing)
         return self.norm(h + z)  # residual fusion of Z with H
