@@ -88,12 +88,13 @@ class Cell:
 
 
 def train_config(cell: Cell, budget: Budget):
-    from hybridmech.learn.train import load_recipe
+    from hybridmech.learn.train import load_recipe, override
 
-    config = load_recipe(budget.recipe, cell.model)
-    spec = dataclasses.replace(config.spec, horizon=cell.horizon, track=cell.track, train_episodes=cell.train_episodes)
-    return dataclasses.replace(
-        config,
+    return override(
+        load_recipe(budget.recipe, cell.model),
+        horizon=cell.horizon,
+        track=cell.track,
+        train_episodes=cell.train_episodes,
         seed=cell.seed,
         lr=cell.lr,
         epochs=budget.max_epochs,
@@ -108,7 +109,6 @@ def train_config(cell: Cell, budget: Budget):
         workers=0,
         logger="none",
         checkpoint_every_s=60.0,
-        spec=spec,
         **({} if cell.lambda_phy is None else {"lambda_phy": cell.lambda_phy}),
     )
 

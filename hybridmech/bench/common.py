@@ -213,10 +213,9 @@ def evaluate_detail(run: Path, data: list[Path], split: str, *, physics: bool = 
 
     from hybridmech.learn import checkpoint, evaluate
     from hybridmech.learn.batches import Windows
-    from hybridmech.learn.windows import WindowSpec
 
     ckpt = checkpoint.load(run)
-    spec = WindowSpec(**ckpt["spec"])
+    spec = checkpoint.spec(ckpt)
     files = evaluate.eval_files(ckpt, [str(p) for p in data], spec)
     model = checkpoint.rebuild_model(ckpt)
     fields = ("kinematics", "physics") if physics else ("kinematics",)

@@ -64,7 +64,7 @@ def training_config_ids(run: Path) -> set[str]:
     from hybridmech.learn.windows import Source
 
     ckpt = checkpoint.load(run)
-    holdout = ckpt["spec"].get("holdout_configs", [])
+    holdout = checkpoint.spec(ckpt).holdout_configs
     seen = set()
     for f in ckpt["data"]["files"]:
         src = Source.open(f["path"])

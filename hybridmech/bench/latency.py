@@ -12,7 +12,6 @@ normalizations and the Mamba scan's elementwise recurrence are not counted).
 
 from __future__ import annotations
 
-import dataclasses
 import time
 from pathlib import Path
 
@@ -28,15 +27,15 @@ def _setup(model_name: str, recipe: str, t_in: int, data: Path):
 
     from hybridmech.learn.batches import Windows
     from hybridmech.learn.models import build_model, count_parameters
-    from hybridmech.learn.train import load_recipe, model_arguments
+    from hybridmech.learn.train import load_recipe, model_config, override
     from hybridmech.learn.windows import open_files
 
     config = load_recipe(recipe, model_name)
-    spec = dataclasses.replace(config.spec, t_in=t_in)
-    config = dataclasses.replace(config, spec=spec)
+    config = override(config, t_in=t_in)
+    spec = config.spec
     files = _files(data, spec, open_files)
     torch.manual_seed(0)
-    model = build_model(model_name, **model_arguments(config, files)).eval()
+    model = build_model(model_name, model_config(config, joints=files.joints, mjcf=[s.config_mjcf[0] for s in files.sources])).eval()
     batch = next(iter(Windows(files, spec, "train", batch_size=1, shuffle=False, storage="lazy")))
     return model, batch, count_parameters(model)
 

@@ -13,7 +13,6 @@ measurement cannot inherit another's pages.
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import math
 import resource
@@ -25,15 +24,13 @@ from pathlib import Path
 import torch
 
 from hybridmech.learn.batches import loader
-from hybridmech.learn.train import load_recipe, setup, train_step
+from hybridmech.learn.train import load_recipe, override, setup, train_step
 
 
 def _run(data: str, model_name: str, recipe: str, in_memory: str, workers: int, out: Path, batch_size: int | None):
     """A real training run's state (data path, model, optimizer), built as ``hybridmech train`` builds it."""
     config = load_recipe(recipe, model_name)
-    config = dataclasses.replace(
-        config, in_memory=in_memory, workers=workers, threads=torch.get_num_threads(), batch_size=batch_size or config.batch_size
-    )
+    config = override(config, in_memory=in_memory, workers=workers, threads=torch.get_num_threads(), batch_size=batch_size or config.batch_size)
     return setup(config, [data], out, resume=False)
 
 
@@ -146,6 +143,14 @@ if __name__ == "__main__":
     if a.threads:
         torch.set_num_threads(a.threads)
     result = measure_overhead(
-        a.data, a.model, a.recipe, steps=a.steps, rounds=a.rounds, in_memory=a.in_memory, workers=a.workers, batch_size=a.batch_size, min_round_s=a.min_round_s
+        a.data,
+        a.model,
+        a.recipe,
+        steps=a.steps,
+        rounds=a.rounds,
+        in_memory=a.in_memory,
+        workers=a.workers,
+        batch_size=a.batch_size,
+        min_round_s=a.min_round_s,
     )
     print(json.dumps(result | {"peak_rss_mb": peak_rss_mb()}))

@@ -12,7 +12,7 @@ Measured on every test window (definitions also in each table caption):
 - ``smoothness_hf_ratio`` of ``hybridmech.learn.evaluate`` (the within-window spectrum of the
   second difference, bins above 1/4 of the sample rate, pred / true);
 - the physics residual L_phy of the predictions and of the truth (the finite-difference floor),
-  ``hybridmech.learn.physics``;
+  ``hybridmech.learn.stencil``;
 - the loop-closure violation of the predicted angles (mean and max gap of each loop's two sites, mm)
   against the truth's;
 - with ``lambda_phy``, the sweep of λ2 (the physics loss's weight, eq. 15) of ``full``: one cell per

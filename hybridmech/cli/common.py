@@ -17,6 +17,8 @@ import typer
 from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
+from hybridmech.learn.model_config import NAMES as MODEL_NAMES
+
 console = Console(width=max(100, Console().width), markup=False)
 err_console = Console(stderr=True, markup=False)
 
@@ -29,11 +31,10 @@ FLAGS = {
     "logger": "--logger", "holdout_configs": "--holdout-config", "allow_changed_data": "--allow-changed-data",
 }  # fmt: skip
 
-# The choices of the enumerated flags. They are spelled out here so that the CLI starts without
-# importing torch; tests/cli/test_help.py checks each against its registry
-# (hybridmech.learn.models.MODELS, learn.windows.TRACKS, learn.recipe.resolve_device,
-# gen.run.RUNNERS, learn.logging_choice.LOGGERS).
-MODEL_NAMES = ("zero-velocity", "constant-velocity", "linear", "lstm", "mamba", "transformer", "st", "st-dgcn", "full")
+# The choices of the enumerated flags, spelled out here (or read from torch-free registries) so
+# that the CLI starts without importing torch; tests/cli/test_help.py checks each against its
+# registry (learn.windows.TRACKS, learn.recipe.resolve_device, gen.run.RUNNERS,
+# learn.logging_choice.LOGGERS).
 ModelName = Literal[MODEL_NAMES]
 Track = Literal["forecast", "commanded"]
 Device = Literal["auto", "cpu", "cuda"]

@@ -65,10 +65,9 @@ def train(
     compile_model: Annotated[bool, typer.Option("--compile", help="torch.compile the model (helps on a GPU; on a CPU mostly compile time).")] = False,
 ):
     """Train a predictor; writes checkpoints, per-epoch metrics and the resolved config to the run folder."""
-    import dataclasses
 
-    from hybridmech.learn.models import check_name
-    from hybridmech.learn.train import load_recipe, resolve_device, resume_config
+    from hybridmech.learn.model_config import check_name
+    from hybridmech.learn.train import load_recipe, override, resolve_device, resume_config
     from hybridmech.learn.train import train as run_training
 
     given = {
@@ -87,9 +86,7 @@ def train(
     if resume and recipe is None:  # the run's own configuration; a given flag that changes it is refused by train
         config = resume_config(out, **given, **({"model": check_name(model)} if model else {}), logger=logger)
     else:
-        config = load_recipe(recipe or "cpu-small", check_name(model or "full"))
-        spec = {k: given.pop(k) for k in ("track", "horizon", "holdout_configs") if k in given}
-        config = dataclasses.replace(config, spec=dataclasses.replace(config.spec, **spec), logger=logger, **given)
+        config = override(load_recipe(recipe or "cpu-small", check_name(model or "full")), logger=logger, **given)
     resolve_device(config.device)  # fail before reading any data
     lead = int(os.environ.get("RANK", "0")) == 0  # under torchrun only rank 0 reports
     # one writer per run folder (under torchrun its ranks are one writer: rank 0 holds the lock),
@@ -180,6 +177,7 @@ def evaluate(
     """Metrics in physical units (printed with their definitions), metrics JSON and PNG plots."""
     from hybridmech.learn.evaluate import DEFINITIONS, evaluate_run
     from hybridmech.learn.train import resolve_device
+    from hybridmech.view import evaluation
 
     dev = resolve_device(device)
     if not run.exists():
@@ -196,7 +194,7 @@ def evaluate(
         staging = out.with_name(f".{out.name}.partial")
         shutil.rmtree(staging, ignore_errors=True)  # an interrupted eval's
         try:
-            m = evaluate_run(run, [str(d) for d in data] if data else None, split, staging, str(dev), allow_changed_data=allow_changed_data)
+            m = evaluate_run(run, [str(d) for d in data] if data else None, split, staging, str(dev), evaluation.write_plots, allow_changed_data)
             _publish(staging, out)
         finally:
             shutil.rmtree(staging, ignore_errors=True)

@@ -1,6 +1,10 @@
 """Self-describing checkpoints: a checkpoint alone rebuilds its model, its data files and its
 normalization. Written atomically (tmp + fsync + os.replace): a kill leaves the old file or the
-new one, never half of one."""
+new one, never half of one.
+
+A checkpoint holds each setting once: ``config`` is the run's ``TrainConfig`` (the model's name
+and recipe fields, the window spec), ``data`` its files (joint names, configurations' MJCF) and
+normalizers; ``model_config`` joins the two into the model's config."""
 
 from __future__ import annotations
 
@@ -15,7 +19,7 @@ import torch
 from hybridmech.core.errors import UserError
 
 FORMAT = "hybridmech.checkpoint"
-VERSION = 1
+VERSION = 2  # 2: the training config stored once (1 kept the spec and the model arguments beside it)
 
 
 def save(path: Path, payload: dict) -> None:
@@ -78,22 +82,51 @@ def load(path: Path, map_location="cpu") -> dict:
         raise UserError(f"{path}: not a hybridmech checkpoint")
     if ckpt.get("version") != VERSION:
         raise UserError(f"{path}: checkpoint version {ckpt.get('version')}, this hybridmech reads version {VERSION}; retrain with this version")
-    for key in ("model", "state_dict", "spec", "data"):
+    for key in ("config", "state_dict", "data"):
         if key not in ckpt:
             raise UserError(f"{path}: corrupt checkpoint: {key!r} is missing; retrain")
     ckpt["path"] = str(path)
     return ckpt
 
 
+def train_config(ckpt: dict):
+    """The run's ``TrainConfig``."""
+    from hybridmech.learn.recipe import TrainConfig
+    from hybridmech.learn.windows import WindowSpec
+
+    saved = dict(ckpt["config"])
+    return TrainConfig(spec=WindowSpec(**saved.pop("spec")), **saved)
+
+
+def spec(ckpt: dict):
+    """The run's ``WindowSpec``."""
+    from hybridmech.learn.windows import WindowSpec
+
+    return WindowSpec(**ckpt["config"]["spec"])
+
+
+def model_name(ckpt: dict) -> str:
+    return ckpt["config"]["model"]
+
+
+def model_config(ckpt: dict):
+    """The model's config: the run's recipe fields and spec, its training files' joints and nominal MJCF."""
+    from hybridmech.learn.recipe import model_config
+
+    files = ckpt["data"]["files"]
+    return model_config(train_config(ckpt), joints=max(len(f["joint_names"]) for f in files), mjcf=[f["config_mjcf"][0] for f in files])
+
+
 def rebuild_model(ckpt: dict):
     """The model of a checkpoint, with its weights, in eval mode."""
     from hybridmech.learn.models import build_model
 
-    model = build_model(ckpt["model"]["name"], **ckpt["model"]["args"])
+    name = model_name(ckpt)
+    model = build_model(name, model_config(ckpt))
     try:
         model.load_state_dict(ckpt["state_dict"])
     except RuntimeError as exc:
         raise UserError(
-            f"{ckpt.get('path', 'checkpoint')}: weights do not fit model {ckpt['model']['name']} ({str(exc).splitlines()[0][:120]}); the checkpoint is corrupt"
+            f"{ckpt.get('path', 'checkpoint')}: weights do not fit model {name} ({str(exc).splitlines()[0][:120]}); the checkpoint is corrupt"
         ) from None
     return model.eval()

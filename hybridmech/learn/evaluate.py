@@ -11,6 +11,7 @@ from __future__ import annotations
 import json
 import re
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -39,7 +40,7 @@ DEFINITIONS = {
     "smoothness_hf_ratio": "high-frequency energy of the predicted acceleration (second difference over the horizon, anchored at q(t); spectral bins above 1/4 of the sample rate) divided by that of the true acceleration; 1 = as smooth as the truth",
     "ee_orient_rmse_deg": "end-effector orientation error: geodesic angle 2·acos|⟨q̂, q⟩| between the predicted (forward kinematics) and logged orientation; RMSE over all windows and steps",
     "ee_orient_mae_deg": "mean of the same angle",
-    "physics_residual": "label-free equation-of-motion residual L_eom of the predictions (prior.py): the Lagrange equation at the predicted angles with the applied torque, projected on the loop-consistent directions, mean squared in the MSE term's units; needs no future state",
+    "physics_residual": "label-free equation-of-motion residual L_eom of the predictions (physics_loss.py): the Lagrange equation at the predicted angles with the applied torque, projected on the loop-consistent directions, mean squared in the MSE term's units; needs no future state",
     "physics_residual_true": "the same residual of the true future (its finite-difference floor)",
     "parameters": "trainable parameters",
     "latency_ms": "median wall time of one prediction at batch 1 (input window to future angles), current torch threads",
@@ -72,7 +73,7 @@ def run_model(model, stream, device: torch.device, rate_hz: float, with_physics:
     count = 0
     prior = None
     if with_physics:
-        from hybridmech.learn.prior import PhysicsPrior
+        from hybridmech.learn.physics_loss import PhysicsPrior
 
         prior = PhysicsPrior(stream.files, stream.spec, torch.float64).to(device)
     for batch in stream:
@@ -243,7 +244,7 @@ def eval_files(ckpt: dict, data: list[str] | None, spec: WindowSpec, allow_chang
     check_distinct_episodes(sources, spec, "evaluate")  # an episode in two of the files would count twice
     check_data(sources, spec)  # every episode of the channels a window reads, whichever split it is in
     slots, norms = [], []
-    joint_agnostic = ckpt["model"]["name"] in ("zero-velocity", "constant-velocity")
+    joint_agnostic = checkpoint.model_name(ckpt) in ("zero-velocity", "constant-velocity")
     for src in sources:
         match = [k for k, f in enumerate(trained) if f["joint_names"] == src.joint_names]
         if match:
@@ -263,7 +264,7 @@ def eval_files(ckpt: dict, data: list[str] | None, spec: WindowSpec, allow_chang
         else:
             want = " / ".join(",".join(f["joint_names"]) for f in trained)
             raise UserError(
-                f"{src.path}: its joints ({','.join(src.joint_names)}) differ from the joints model {ckpt['model']['name']} was trained on ({want}); evaluate on a dataset of the same mechanism or retrain"
+                f"{src.path}: its joints ({','.join(src.joint_names)}) differ from the joints model {checkpoint.model_name(ckpt)} was trained on ({want}); evaluate on a dataset of the same mechanism or retrain"
             )
     joints = (
         max([len(f["joint_names"]) for f in trained] + [s.joints for s in sources]) if joint_agnostic else max(len(f["joint_names"]) for f in trained)
@@ -319,20 +320,33 @@ def check_not_trained_on(ckpt: dict, files: Files, spec: WindowSpec, split: str)
                 )
 
 
+@dataclass
+class Evaluation:
+    """What an evaluation drew its metrics from, for plots."""
+
+    out: Path
+    pred: Predictions
+    detail: dict  # ``compute_metrics``' per-window errors
+    spec: WindowSpec
+    joint_names: list[str]
+    model: str
+
+
 def evaluate_run(
     run: str | Path,
     data: list[str] | None = None,
     split: str = "test",
     out: Path | None = None,
     device: str = "cpu",
-    plots: bool = True,
+    plots: Callable[[Evaluation], None] | None = None,
     allow_changed_data: bool = False,
 ) -> dict:
     """Metrics of the run's checkpoint on ``split`` of ``data`` (default: its training files,
-    refused when they changed since the run read them unless ``allow_changed_data``)."""
+    refused when they changed since the run read them unless ``allow_changed_data``), written to
+    ``out``/metrics.json; ``plots`` (``hybridmech.view.evaluation.write_plots``) draws from them."""
     run = Path(run)
     ckpt = checkpoint.load(run)
-    spec = WindowSpec(**ckpt["spec"])
+    spec = checkpoint.spec(ckpt)
     files = eval_files(ckpt, data, spec, allow_changed_data)
     if not allow_changed_data:
         check_not_trained_on(ckpt, files, spec, split)
@@ -345,7 +359,7 @@ def evaluate_run(
     first = next(iter(Windows(files, spec, split, batch_size=1, shuffle=False, storage="lazy")))
     metrics, detail = compute_metrics(pred, fks, _joint_names(files), model, {k: v.to(device) for k, v in first.items()})
     metrics |= {
-        "model": ckpt["model"]["name"],
+        "model": checkpoint.model_name(ckpt),
         "split": split,
         "data": [s.path for s in files.sources],
         "checkpoint": ckpt["path"],
@@ -357,8 +371,8 @@ def evaluate_run(
     out = Path(out) if out else (run if run.is_dir() else run.parent) / f"eval-{re.sub(r'[^A-Za-z0-9_-]', '-', split)}"
     out.mkdir(parents=True, exist_ok=True)
     (out / "metrics.json").write_text(json.dumps({"definitions": DEFINITIONS, **metrics}, indent=2))
-    if plots:
-        write_plots(out, pred, detail, spec, _joint_names(files), ckpt["model"]["name"])
+    if plots is not None:
+        plots(Evaluation(out, pred, detail, spec, _joint_names(files), checkpoint.model_name(ckpt)))
     metrics["out"] = str(out)
     return metrics
 
@@ -367,67 +381,3 @@ def _joint_names(files: Files) -> list[str]:
     widest = max(files.sources, key=lambda s: s.joints)
     names = list(widest.joint_names)
     return names + [f"pad{j}" for j in range(len(names), files.joints)]
-
-
-def write_plots(out: Path, pred: Predictions, detail: dict, spec: WindowSpec, joint_names: list[str], model_name: str) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    e, ee_pred = detail["ee_error"], detail["ee_pred"]
-    # one test episode, predictions tiled every H frames: the trajectory a reader can follow
-    episode = pred.meta[0, 2]  # the first window's episode row (of its file)
-    rows = np.flatnonzero((pred.meta[:, [0, 2]] == pred.meta[0, [0, 2]]).all(1))
-    rows = rows[np.argsort(pred.meta[rows, 3])][:: spec.horizon]
-    true_path = pred.ee_true[rows].reshape(-1, 3) * 1e3
-    pred_path = ee_pred[rows].reshape(-1, 3) * 1e3
-    t = (pred.meta[rows, 3][:, None] + np.arange(1, spec.horizon + 1)).reshape(-1) / spec.rate_hz
-
-    fig = plt.figure(figsize=(6, 5))
-    ax = fig.add_subplot(projection="3d")
-    ax.plot(*true_path.T, color="tab:blue", label="true")
-    ax.plot(*pred_path.T, "--", color="tab:red", label=f"{model_name} (every {spec.horizon}-step forecast)")
-    ax.scatter(*true_path[0], color="green", label="start")
-    ax.scatter(*true_path[-1], color="black", label="end")
-    ax.set_xlabel("x [mm]"), ax.set_ylabel("y [mm]"), ax.set_zlabel("z [mm]")
-    ax.legend(fontsize=7)
-    ax.set_title(f"end-effector trajectory, test episode {episode}")
-    fig.tight_layout()
-    fig.savefig(out / "ee_trajectory_3d.png", dpi=120)
-    plt.close(fig)
-
-    fig, axes = plt.subplots(3, 1, figsize=(8, 6), sharex=True)
-    for i, axis in enumerate("xyz"):
-        axes[i].plot(t, true_path[:, i], color="tab:blue", label="true")
-        axes[i].plot(t, pred_path[:, i], "--", color="tab:red", label="predicted")
-        axes[i].set_ylabel(f"{axis} [mm]")
-    axes[0].legend(fontsize=8)
-    axes[-1].set_xlabel("time [s]")
-    fig.suptitle("end-effector position: x / y / z time response")
-    fig.tight_layout()
-    fig.savefig(out / "ee_xyz_time.png", dpi=120)
-    plt.close(fig)
-
-    fig, ax = plt.subplots(figsize=(8, 4))
-    joint_e = detail["joint_error"]
-    data = [joint_e[:, :, j][pred.mask[:, j]].ravel() for j in range(len(joint_names)) if pred.mask[:, j].any()]
-    ax.boxplot(data, showfliers=False)
-    ax.set_xticks(range(1, len(data) + 1), [n for j, n in enumerate(joint_names) if pred.mask[:, j].any()], rotation=30)
-    ax.set_ylabel("joint position error [mm]")
-    ax.set_title("per-joint position error (forward kinematics), all windows and steps")
-    fig.tight_layout()
-    fig.savefig(out / "joint_error_box.png", dpi=120)
-    plt.close(fig)
-
-    fig, ax = plt.subplots(figsize=(6, 4))
-    steps = np.arange(1, e.shape[1] + 1)
-    ax.plot(steps * 1e3 / spec.rate_hz, np.sqrt((e**2).mean(0)), "o-", label="RMSE at step k")
-    ax.plot(steps * 1e3 / spec.rate_hz, e.mean(0), "s-", label="MAE at step k")
-    ax.set_xlabel("horizon [ms]")
-    ax.set_ylabel("end-effector error [mm]")
-    ax.set_title("error vs horizon")
-    ax.legend()
-    fig.tight_layout()
-    fig.savefig(out / "error_vs_horizon.png", dpi=120)
-    plt.close(fig)

@@ -29,7 +29,7 @@ import torch
 from hybridmech.core.errors import UserError
 from hybridmech.learn import checkpoint
 from hybridmech.learn.kinematics import ForwardKinematics
-from hybridmech.learn.windows import Normalizer, WindowSpec, check_commanded
+from hybridmech.learn.windows import Normalizer, check_commanded
 
 EPISODE_BATCH = 512  # windows per forward pass in ``episode_errors`` (eval's batch size)
 
@@ -52,7 +52,7 @@ def _check_finite(name: str, values: np.ndarray) -> None:
 class Predictor:
     def __init__(self, ckpt: dict, device: str = "cpu"):
         self.ckpt = ckpt
-        self.spec = WindowSpec(**ckpt["spec"])
+        self.spec = checkpoint.spec(ckpt)
         self.model = checkpoint.rebuild_model(ckpt).to(device)
         self.device = torch.device(device)
         first = ckpt["data"]["files"][0]
@@ -62,7 +62,7 @@ class Predictor:
         check_commanded(normalizer, self.spec, ckpt.get("path", "checkpoint"))
         self.normalizer = normalizer.arrays()
         self.actuated = np.array(first["actuated"], bool)  # (J,) the joints with a reference (q_ref's columns)
-        self.joints_padded = int(ckpt["model"]["args"]["joints"])
+        self.joints_padded = checkpoint.model_config(ckpt).joints
         self._kinematics: dict[str, ForwardKinematics] = {}
 
     @property

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import typing
 from dataclasses import dataclass, field
 
 import torch
@@ -19,14 +20,15 @@ import torch
 from hybridmech.core.config import from_table, read_toml
 from hybridmech.core.errors import UserError
 from hybridmech.core.resources import named_file
-from hybridmech.learn.models import MODELS, arguments_table, check_arguments, check_name, recipe_arguments
+from hybridmech.learn import model_config as registry
+from hybridmech.learn.model_config import ModelConfig, check_name
 from hybridmech.learn.windows import WindowSpec
 
 
 @dataclass
 class TrainConfig:
     model: str = "full"
-    model_args: dict = field(default_factory=dict)  # overrides of the model's defaults (recipe [models.NAME])
+    model_args: dict = field(default_factory=dict)  # the model's recipe fields (``model_config``; recipe [models.NAME] over the defaults)
     epochs: int = 20
     batch_size: int = 256
     lr: float = 1e-3
@@ -39,7 +41,7 @@ class TrainConfig:
     lambda_phy: float = 0.5  # λ2 of eq. 15 (models with the physics loss only)
     seed: int = 0
     physics_rows: int = 0  # score the physics loss on the batch's first N rows only (a random subset: batches are shuffled); 0 = all
-    lambda_loop: float = 1.0  # weight of the loop-closure term of the physics loss (prior.py), in the MSE's units
+    lambda_loop: float = 1.0  # weight of the loop-closure term of the physics loss (physics_loss.py), in the MSE's units
     device: str = "auto"  # auto | cpu | cuda
     precision: str = "fp32"  # fp32 | bf16 (bf16 autocast on CUDA only)
     compile: bool = False  # torch.compile the model's forward
@@ -132,13 +134,13 @@ def load_recipe(name_or_path: str, model: str) -> TrainConfig:
         raise UserError(f"{path}: [models] must be a table of [models.NAME] tables")
     tables = {}
     for name, table in models.items():
-        if name not in MODELS:
-            raise UserError(f"{path}: [models.{name}] names no model; choose one of: {', '.join(MODELS)}")
+        if name not in registry.NAMES:
+            raise UserError(f"{path}: [models.{name}] names no model; choose one of: {', '.join(registry.NAMES)}")
         tables[name] = _model_tables(path, name, table)
     args, train, window = tables.get(model, ({}, {}, {}))
     spec = _strict(WindowSpec, [(recipe.get("window", {}), f"{path} [window]"), (window, f"{path} [models.{model}.window]")])
     config = _strict(TrainConfig, [(recipe.get("train", {}), f"{path} [train]"), (train, f"{path} [models.{model}.train]")])
-    return dataclasses.replace(config, model=model, model_args=args, spec=spec)
+    return dataclasses.replace(config, model=model, model_args=registry.recipe_defaults(model) | args, spec=spec)
 
 
 def _model_tables(path, name: str, table) -> tuple[dict, dict, dict]:
@@ -149,13 +151,21 @@ def _model_tables(path, name: str, table) -> tuple[dict, dict, dict]:
         raise UserError(f"{where}: must be a table")
     args = dict(table)
     train, window = args.pop("train", {}), args.pop("window", {})
-    if args and not recipe_arguments(name):
+    if args and not registry.recipe_fields(name):
         raise UserError(f"{where}: unknown key {sorted(args)[0]!r}; model {name} takes no arguments")
-    checked = from_table(arguments_table(name), args, where)
-    check_arguments(name, {key: getattr(checked, key) for key in recipe_arguments(name)}, where)
+    checked = from_table(_fields_table(name), args, where)
+    registry.check(name, {key: getattr(checked, key) for key in args}, where)
     from_table(TrainConfig, _train_keys(train, f"{head}.train]"), f"{head}.train]")
     from_table(WindowSpec, window, f"{head}.window]")
     return {key: getattr(checked, key) for key in args}, train, window
+
+
+def _fields_table(name: str) -> type:
+    """A dataclass of model ``name``'s recipe fields, for the strict TOML loader."""
+    cls = registry.CONFIGS[name]
+    types = typing.get_type_hints(cls)
+    fields = [(f.name, types[f.name], dataclasses.field(default=f.default)) for f in dataclasses.fields(cls) if f.name in registry.recipe_fields(name)]
+    return dataclasses.make_dataclass("ModelFields", fields, kw_only=True)
 
 
 def _train_keys(table, where: str):
@@ -186,16 +196,30 @@ def resolve_device(name: str) -> torch.device:
     return torch.device(name)
 
 
-def model_arguments(config: TrainConfig, files) -> dict:
-    """Every argument a model may take: what the data decides (``models.DATA_ARGUMENTS``; each
-    constructor takes the ones it needs) and the recipe's [models.NAME] table."""
+def model_config(config: TrainConfig, *, joints: int, mjcf: list[str]) -> ModelConfig:
+    """The config of ``config.model``: the spec's window and track, the files' ``joints`` and
+    nominal ``mjcf``, and the recipe's ``model_args``."""
     spec = config.spec
-    return {
-        "joints": files.joints,
-        "t_in": spec.t_in,
-        "horizon": spec.horizon,
-        "rate_hz": spec.rate_hz,
-        "commanded": spec.track == "commanded",
-        "mjcf": [src.config_mjcf[0] for src in files.sources],  # nominal geometry of each mechanism
-        **config.model_args,
-    }
+    return registry.of(
+        config.model,
+        config.model_args,
+        joints=joints,
+        t_in=spec.t_in,
+        horizon=spec.horizon,
+        rate_hz=spec.rate_hz,
+        commanded=spec.track == "commanded",
+        mjcf=mjcf,
+    )
+
+
+def override(config: TrainConfig, **flags) -> TrainConfig:
+    """``config`` with ``flags`` set, wherever each lives: a window field in ``spec``, a model
+    field in ``model_args``, any other in the config itself (the CLI's flags, a resume, a bench
+    cell); every value is checked as a recipe's would be."""
+    window = {f.name for f in dataclasses.fields(WindowSpec)}
+    model = flags.get("model", config.model)
+    spec = {k: flags.pop(k) for k in list(flags) if k in window}
+    args = {k: flags.pop(k) for k in list(flags) if k in registry.recipe_fields(check_name(model))}
+    if args:
+        registry.check(model, args)
+    return dataclasses.replace(config, spec=dataclasses.replace(config.spec, **spec), model_args=config.model_args | args, **flags)

@@ -21,7 +21,6 @@ writes files and reports.
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import math
 import os
@@ -38,11 +37,12 @@ from hybridmech.core.lifetime import exit_with_parent
 from hybridmech.learn import checkpoint, evaluate, logging_choice
 from hybridmech.learn.batches import Windows, loader, storage_for
 from hybridmech.learn.models import build_model, count_parameters
-from hybridmech.learn.prior import PhysicsPrior
-from hybridmech.learn.recipe import TrainConfig, load_recipe, model_arguments, resolve_device
+from hybridmech.learn.physics_loss import PhysicsPrior
+from hybridmech.learn.recipe import TrainConfig, load_recipe, model_config, override, resolve_device
+from hybridmech.learn.resume import resume_config, resumed
 from hybridmech.learn.windows import Files, Normalizer, WindowSpec, check_windows, open_files
 
-__all__ = ["Callbacks", "Run", "RunInfo", "TrainConfig", "TrainResult", "load_recipe", "model_arguments", "resolve_device", "train"]
+__all__ = ["Callbacks", "Run", "RunInfo", "TrainConfig", "TrainResult", "load_recipe", "model_config", "override", "resolve_device", "resume_config", "train"]
 
 
 def _ignore(*_args) -> None:
@@ -105,7 +105,6 @@ class Run:
     world: int
     device: torch.device
     files: Files
-    args: dict  # the model's arguments (stored in the checkpoint)
     model: torch.nn.Module
     net: torch.nn.Module  # what the step calls: the model itself or its DDP wrapper (same parameters)
     optimizer: torch.optim.Optimizer | None
@@ -195,7 +194,7 @@ def setup(config: TrainConfig, data: list[str | Path], out: Path, resume: bool) 
     """The run: resumed state, process group and device, seeds, data, model, optimizer, streams;
     then the run folder (created only once the data has been read and found usable)."""
     out = Path(out)
-    config, data, state = _resumed(config, data, out, resume)
+    config, data, state = resumed(config, data, out, resume)
     device = resolve_device(config.device)
     if device.type == "cuda":  # before the process group: NCCL binds each rank to the current device
         device = torch.device("cuda", int(os.environ.get("LOCAL_RANK", 0)))
@@ -210,8 +209,7 @@ def setup(config: TrainConfig, data: list[str | Path], out: Path, resume: bool) 
     check_windows(files, config.spec, ("train", "val"), "training")  # before the model and any stream are built (an empty one cannot be)
     if state is not None:  # the statistics this run was started with (identical unless the data changed)
         files.normalizers = [Normalizer(**n) for n in state["data"]["normalizers"]]
-    args = model_arguments(config, files) if state is None else state["model"]["args"]
-    model = build_model(config.model, **args).to(device)
+    model = build_model(config.model, model_config(config, joints=files.joints, mjcf=[src.config_mjcf[0] for src in files.sources])).to(device)
     trainable = count_parameters(model) > 0
     net = model
     if world > 1 and trainable:
@@ -229,61 +227,11 @@ def setup(config: TrainConfig, data: list[str | Path], out: Path, resume: bool) 
     epochs = config.epochs if trainable else 1
     if config.compile:
         net = torch.compile(net)
-    run = Run(config, data, out, rank, world, device, files, args, model, net, optimizer, train_stream, val_stream, fks, epochs, progress)
+    run = Run(config, data, out, rank, world, device, files, model, net, optimizer, train_stream, val_stream, fks, epochs, progress)
     if model.uses_physics_loss:
         run.prior = PhysicsPrior(files, config.spec).to(device)
     _open_run_folder(run)
     return run
-
-
-# what may change between a run and its resume: where and how it runs, not what it computes
-RESUME_MAY_DIFFER = ("device", "threads", "workers", "logger", "in_memory", "compile", "checkpoint_every_s")
-
-
-def _resumed(config: TrainConfig | None, data: list, out: Path, resume: bool) -> tuple[TrainConfig, list, dict | None]:
-    """(config, data, checkpoint): a resumed run's own, from its ``last.pt``, once what the caller
-    gives (``config``, ``data``; None and [] mean "the run's own") is checked against it and the
-    data files are found unchanged (their fingerprints)."""
-    last = out / "last.pt"
-    if not resume:
-        if last.exists():
-            raise UserError(f"{out} already holds a run; continue it with `resume`, or choose another `out`")
-        return config, data, None
-    if not last.exists():
-        raise UserError(f"{out}: nothing to resume (no last.pt); start the run without `resume`")
-    state = checkpoint.load(last)
-    saved, files = _config_from(state["config"]), state["data"]["files"]
-    paths = [f["path"] for f in files]
-    if data and [str(Path(d).resolve()) for d in data] != paths:
-        raise UserError(f"`resume`: {out} was trained on {', '.join(paths)}, not {', '.join(map(str, data))}; give the same data or start a new run")
-    if config is not None:
-        mine, theirs = asdict(config), asdict(saved) | {"model": state["model"]["name"]}
-        for key in mine:
-            if key not in RESUME_MAY_DIFFER and mine[key] != theirs.get(key):
-                raise UserError(
-                    f"`resume`: {out} was started with {key} = {theirs.get(key)!r}, this run gives {mine[key]!r}; leave it out to continue, or start a new run"
-                )
-        saved = dataclasses.replace(saved, **{k: getattr(config, k) for k in RESUME_MAY_DIFFER})
-    from hybridmech.learn.windows import Source
-
-    for f in files:
-        now = Source.open(f["path"]).fingerprint if Path(f["path"]).exists() else None
-        if now != f["fingerprint"]:
-            what = "is gone" if now is None else "has changed (another fingerprint: regenerated or replaced)"
-            raise UserError(f"`resume`: {f['path']}, the data {out} was trained on, {what}; restore it or start a new run")
-    return saved, paths, state
-
-
-def resume_config(out: Path, **given) -> TrainConfig:
-    """The configuration the run in ``out`` was started with, with ``given`` settings on top (the
-    CLI's flags given next to ``--resume``; ``train`` then refuses those that change the run)."""
-    last = Path(out) / "last.pt"
-    if not last.exists():
-        raise UserError(f"{out}: nothing to resume (no last.pt); start the run without `resume`")
-    state = checkpoint.load(last)
-    saved = dataclasses.replace(_config_from(state["config"]), model=state["model"]["name"])
-    spec = {k: given.pop(k) for k in ("track", "horizon", "holdout_configs") if k in given}
-    return dataclasses.replace(saved, spec=dataclasses.replace(saved.spec, **spec), **given)
 
 
 def _streams(config: TrainConfig, files: Files, data: list, model: torch.nn.Module, device: torch.device) -> tuple[Windows, Windows]:
@@ -315,8 +263,7 @@ def _open_run_folder(run: Run) -> None:
     if not run.lead:
         return
     run.out.mkdir(parents=True, exist_ok=True)
-    resolved = {k: v for k, v in run.args.items() if k != "mjcf"}
-    config = {"model": run.config.model, "model_args_resolved": resolved, "data": [str(d) for d in run.data], **_config_json(run.config)}
+    config = {"data": [str(d) for d in run.data], **asdict(run.config)}
     (run.out / "config.json").write_text(json.dumps(config, indent=2))
     run.writer = logging_choice.writer(run.out, run.config.logger)
     run.steps_log = open(run.out / "steps.jsonl", "a")  # noqa: SIM115  per-step loss (DDP equivalence), closed by train()
@@ -458,9 +405,8 @@ def end_epoch(run: Run, stats: EpochStats, val: dict) -> tuple[dict, bool, bool]
 def payload(run: Run) -> dict:
     """A self-describing checkpoint of the run as it stands."""
     return {
-        "model": {"name": run.config.model, "args": run.args},
+        "config": asdict(run.config),
         "state_dict": run.model.state_dict(),
-        "spec": asdict(run.spec),
         "data": {
             "files": [
                 {"path": s.path, "fingerprint": s.fingerprint, "joint_names": s.joint_names, "actuated": s.actuated, "config_mjcf": s.config_mjcf}
@@ -468,7 +414,6 @@ def payload(run: Run) -> dict:
             ],
             "normalizers": [asdict(n) for n in run.files.normalizers],
         },
-        "config": _config_json(run.config),
         "progress": run.progress,
         "optimizer": run.optimizer.state_dict() if run.optimizer is not None else None,
         "rng": {"torch": torch.get_rng_state()},
@@ -551,16 +496,6 @@ def _log_scalars(run: Run, record: dict) -> None:
         for key, value in record.items():
             if isinstance(value, int | float) and key != "epoch":
                 run.writer.add_scalar(key, value, record["epoch"])
-
-
-def _config_json(config: TrainConfig) -> dict:
-    return asdict(config)
-
-
-def _config_from(saved: dict) -> TrainConfig:
-    saved = dict(saved)
-    spec = WindowSpec(**saved.pop("spec"))
-    return TrainConfig(spec=spec, **saved)
 
 
 def _write_jsonl(path: Path, history: list[dict]) -> None:

@@ -175,7 +175,7 @@ def read_episode(src: Source, row: int, spec: WindowSpec, fields: set[str]) -> d
     commanded track, the reference angle ``q_ref`` of each frame (0 on passive joints); with
     "physics": ``time`` (n,), ``tau_bar`` (n, J), the applied torque averaged over each frame's
     difference stencil, and ``stencil_weight`` (n,), the stencil's weight sum
-    (``consistency.coarse_torque``, ``coarse_weight``); with "kinematics": ``ee`` (n, 3),
+    (``residual.coarse_torque``, ``coarse_weight``); with "kinematics": ``ee`` (n, 3),
     ``ee_quat`` (n, 4) and ``anchors`` (n, J, 3)."""
     f = bulk_reader(src.path, src.identity or None)
     length = int(src.episode_length[row])
@@ -195,7 +195,7 @@ def read_episode(src: Source, row: int, spec: WindowSpec, fields: set[str]) -> d
         cmd[:, [src.joint_names.index(name) for name in src.actuator_joints]] = decimated(COMMANDED_INPUT)
         out["cmd"] = cmd
     if "physics" in fields:
-        from hybridmech.learn.consistency import coarse_torque, coarse_weight
+        from hybridmech.learn.residual import coarse_torque, coarse_weight
 
         raw = {name: f.episode(name, row)[:length] for name in ("time", "tau_exact")}
         out["time"] = raw["time"][::step][:n].astype(np.float64)

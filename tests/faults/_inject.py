@@ -141,12 +141,12 @@ def install_other(kind: str, arg: str, sig: int) -> bool:
 
         _after_call(report, "_table_section", int(arg), signal)
     elif kind == "eval-plots":
-        from hybridmech.learn import evaluate
+        from hybridmech.view import evaluation
 
         def plots(*a, **kw):
             fire(sig)
 
-        evaluate.write_plots = plots
+        evaluation.write_plots = plots
     else:
         return False
     return True

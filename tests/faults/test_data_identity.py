@@ -94,7 +94,7 @@ def test_eval_refuses_a_split_holding_a_training_episode_of_the_run(six, run_on_
     from hybridmech.learn.evaluate import evaluate_run
 
     with pytest.raises(UserError, match="training episode 5"):
-        evaluate_run(run_on_six, [str(six / "seven.h5")], "test", out=run_on_six / "x", plots=False)
+        evaluate_run(run_on_six, [str(six / "seven.h5")], "test", out=run_on_six / "x")
     proc = cli("eval", run_on_six, "--data", six / "seven.h5", "--out", run_on_six / "y")
     assert_clean_failure(proc, "seven.h5", "episode 5", "another seed")
     # data of another seed shares nothing with the run: evaluates
@@ -102,7 +102,7 @@ def test_eval_refuses_a_split_holding_a_training_episode_of_the_run(six, run_on_
     # the train split asks for the training episodes by name: not refused
     assert cli("eval", run_on_six, "--split", "train", "--out", run_on_six / "t").returncode == 0
     # the library's own default folder, for a checkpoint file: beside it, the split's name made safe
-    done = evaluate_run(run_on_six / "best.pt", [str(six / "other.h5")], "config:0", plots=False)
+    done = evaluate_run(run_on_six / "best.pt", [str(six / "other.h5")], "config:0")
     assert Path(done["out"]) == run_on_six / "eval-config-0" and (run_on_six / "eval-config-0" / "metrics.json").exists()
 
 

@@ -33,7 +33,29 @@ def test_train_writes_a_self_describing_run(run6):
     assert [h["epoch"] for h in history] == [1, 2]
     assert all(np.isfinite(h["val_ee_rmse_mm"]) and h["train_phy"] is not None for h in history)
     ckpt = torch.load(run6 / "best.pt", weights_only=True)
-    assert ckpt["model"]["name"] == "full" and ckpt["model"]["args"]["t_in"] == 20 and ckpt["data"]["normalizers"]
+    assert ckpt["config"]["model"] == "full" and ckpt["config"]["spec"]["t_in"] == 20 and ckpt["data"]["normalizers"]
+
+
+def test_a_checkpoint_holds_each_model_setting_once(run6):
+    """Every field of the model's config is stored in one place of the checkpoint: the window and
+    track in the spec, the widths in the recipe fields, the joints and MJCF in the data files."""
+    from hybridmech.learn import checkpoint
+
+    ckpt = torch.load(run6 / "best.pt", weights_only=True)
+    config = checkpoint.model_config(ckpt)
+
+    def places(value, tree, path=""):  # every path in the checkpoint's settings that holds ``value``
+        if isinstance(tree, dict):
+            return [p for key, sub in tree.items() for p in places(value, sub, f"{path}/{key}")]
+        if isinstance(tree, list | tuple):
+            return [p for i, sub in enumerate(tree) for p in places(value, sub, f"{path}/{i}")]
+        return [path] if type(tree) is type(value) and tree == value else []
+
+    settings = {k: v for k, v in ckpt.items() if k not in ("state_dict", "optimizer", "rng", "progress")}
+    for name in ("t_in", "horizon", "rate_hz", "d", "layers", "heads", "graph_layers", "loop_closure"):
+        found = [p for p in places(getattr(config, name), settings) if p.endswith(f"/{name}")]
+        assert len(found) == 1, (name, found)
+    assert places(config.mjcf[0], settings) == ["/data/files/0/config_mjcf/0"]  # the nominal MJCF once, with the file's configurations
 
 
 def test_eval_writes_metrics_and_plots(run6):

@@ -12,7 +12,7 @@ import torch
 
 from hybridmech.core.errors import UserError
 from hybridmech.data import open_dataset
-from hybridmech.learn import consistency
+from hybridmech.learn import residual as consistency
 from hybridmech.learn.dynamics import Dynamics
 from hybridmech.learn.kinematics import ForwardKinematics
 from hybridmech.sim.mechanism import build

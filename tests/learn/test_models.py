@@ -6,8 +6,8 @@ import torch
 
 from hybridmech.learn.batches import Windows
 from hybridmech.learn.models import MODELS, build_model, count_parameters
-from hybridmech.learn.prior import PhysicsPrior
-from hybridmech.learn.train import TrainConfig, masked_mse, model_arguments
+from hybridmech.learn.physics_loss import PhysicsPrior
+from hybridmech.learn.train import TrainConfig, masked_mse, model_config
 from hybridmech.learn.windows import WindowSpec, open_files
 
 SPEC = WindowSpec(t_in=20, horizon=10)
@@ -32,9 +32,13 @@ def batches(data6, data10):
     return out
 
 
+def _config(config, files):
+    return model_config(config, joints=files.joints, mjcf=[src.config_mjcf[0] for src in files.sources])
+
+
 def _model(name, files):
     torch.manual_seed(0)
-    return build_model(name, **model_arguments(TrainConfig(model=name, model_args=SMALL_ARGS.get(name, {}), spec=SPEC), files))
+    return build_model(name, _config(TrainConfig(model=name, model_args=SMALL_ARGS.get(name, {}), spec=SPEC), files))
 
 
 @pytest.mark.parametrize("dof", [6, pytest.param(10, marks=pytest.mark.slow)])
@@ -161,7 +165,7 @@ def test_the_ladder_is_nested(batches):
         counts = {}
         for name in ("transformer", "st", "st-dgcn", "full"):
             config = load_recipe(recipe, name)
-            model = build_model(name, **model_arguments(config, files))
+            model = build_model(name, _config(config, files))
             counts[name] = count_parameters(model)
             assert type(model.head).__name__ == "ForecastHead" and type(model.embed).__name__ == "PatchEmbedding"
         print(recipe, counts)
@@ -174,7 +178,7 @@ def test_paper_size(batches):
 
     files, _ = batches[6]
     config = load_recipe("paper", "full")
-    model = build_model("full", **model_arguments(config, files))
+    model = build_model("full", _config(config, files))
     assert 18e6 < count_parameters(model) < 22e6
 
 

@@ -4,7 +4,9 @@ constructor does not take is refused in one line that names it and lists the val
 import pytest
 
 from hybridmech.core.errors import UserError
-from hybridmech.learn.models import DATA_ARGUMENTS, MODELS, build_model, recipe_arguments
+from hybridmech.learn.model_config import DATA_FIELDS as DATA_ARGUMENTS
+from hybridmech.learn.model_config import recipe_fields as recipe_arguments
+from hybridmech.learn.models import MODELS, build_model
 from hybridmech.learn.train import load_recipe
 
 ARGS = {"joints": 6, "t_in": 20, "horizon": 10, "rate_hz": 100.0, "commanded": False, "mjcf": None}

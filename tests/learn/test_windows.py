@@ -18,6 +18,7 @@ from hybridmech.data.schema import metadata_digest
 from hybridmech.learn.batches import Windows
 from hybridmech.learn.models import build_model
 from hybridmech.learn.predictor import Predictor
+from hybridmech.learn.recipe import TrainConfig
 from hybridmech.learn.windows import WindowSpec, open_files
 from hybridmech.sim.channels import REFERENCE_CHANNELS
 
@@ -145,8 +146,7 @@ def _commanded_checkpoint(data6, spec):
     files = [{"path": src.path, "joint_names": src.joint_names, "actuated": src.actuated, "config_mjcf": src.config_mjcf}]
     normalizers = [dataclasses.asdict(n) for n in opened.normalizers]
     return files, {
-        "spec": dataclasses.asdict(spec),
-        "model": {"name": "linear", "args": args},
+        "config": dataclasses.asdict(TrainConfig(model="linear", spec=spec)),
         "state_dict": model.state_dict(),
         "data": {"files": files, "normalizers": normalizers},
     }
@@ -196,5 +196,5 @@ def test_a_run_of_the_earlier_commanded_track_is_refused(data6):
         del n["cmd_channel"]  # as checkpoints of the earlier version stored it
     with pytest.raises(UserError, match="earlier commanded track.*retrain"):
         Predictor(ckpt)
-    ckpt["spec"]["track"] = "forecast"  # the forecast track never read it
+    ckpt["config"]["spec"]["track"] = "forecast"  # the forecast track never read it
     Predictor(ckpt)

@@ -35,7 +35,7 @@ def perturbed_run(tmp_path_factory):
 
 def test_report_prints_the_error_eval_gives_for_the_episode(perturbed_run, tmp_path):
     data, run, row, config = perturbed_run
-    metrics = evaluate_run(run, [str(data)], split=f"config:{config}", out=tmp_path / "eval", plots=False)
+    metrics = evaluate_run(run, [str(data)], split=f"config:{config}", out=tmp_path / "eval")
     proc = run_cli("report", run, "--out", tmp_path / "report.html")
     assert proc.returncode == 0, proc.stderr
     found = re.search(r"configuration (\d+), its own kinematics, all (\d+) windows.*?mean ([\d.]+) mm, RMSE ([\d.]+) mm", proc.stdout)
@@ -47,7 +47,7 @@ def test_report_prints_the_error_eval_gives_for_the_episode(perturbed_run, tmp_p
 
 def test_render_and_the_predictor_use_the_configuration_kinematics(perturbed_run, tmp_path):
     data, run, row, config = perturbed_run
-    metrics = evaluate_run(run, [str(data)], split=f"config:{config}", out=tmp_path / "eval", plots=False)
+    metrics = evaluate_run(run, [str(data)], split=f"config:{config}", out=tmp_path / "eval")
     predictor = hybridmech.load_predictor(run)
     errors = predictor.episode_errors(data, row)
     assert errors["config"] == config and errors["windows"] == metrics["windows"]

@@ -7,6 +7,8 @@ import functools
 import torch
 from torch import nn
 
+from hybridmech.learn.model_config import ModelConfig
+
 
 class ZeroVelocity(nn.Module):
     """The future equals the last measured angle (the end effector stays at FK of the last q)."""
@@ -14,9 +16,9 @@ class ZeroVelocity(nn.Module):
     uses_physics_loss = False
     needs_q_hist = False
 
-    def __init__(self, *, horizon: int):
+    def __init__(self, config: ModelConfig):
         super().__init__()
-        self.horizon = horizon
+        self.horizon = config.horizon
 
     def forward(self, batch: dict[str, torch.Tensor]) -> torch.Tensor:
         q_last = batch["q_last"]  # (B, J)
@@ -69,9 +71,9 @@ class ConstantVelocity(nn.Module):
     uses_physics_loss = False
     needs_q_hist = False
 
-    def __init__(self, *, horizon: int, rate_hz: float):
+    def __init__(self, config: ModelConfig):
         super().__init__()
-        self.register_buffer("steps", horizon_steps(horizon, rate_hz), persistent=False)
+        self.register_buffer("steps", horizon_steps(config.horizon, config.rate_hz), persistent=False)
 
     def forward(self, batch):
         return extrapolate(batch, self.steps)  # (B, H, J)
@@ -84,13 +86,14 @@ class Linear(nn.Module):
     uses_physics_loss = False
     needs_q_hist = False
 
-    def __init__(self, *, joints: int, t_in: int, horizon: int, rate_hz: float, commanded: bool = False):
+    def __init__(self, config: ModelConfig):
         super().__init__()
-        features = 3 * t_in + (horizon if commanded else 0)
-        self.commanded = commanded
-        self.weight = nn.Parameter(torch.zeros(joints, features, horizon))  # (J, F, H): zero = the constant-velocity start
-        self.bias = nn.Parameter(torch.zeros(joints, horizon))
-        self.register_buffer("steps", horizon_steps(horizon, rate_hz), persistent=False)
+        J, H = config.joints, config.horizon
+        self.commanded = config.commanded
+        features = 3 * config.t_in + (H if self.commanded else 0)
+        self.weight = nn.Parameter(torch.zeros(J, features, H))  # (J, F, H): zero = the constant-velocity start
+        self.bias = nn.Parameter(torch.zeros(J, H))
+        self.register_buffer("steps", horizon_steps(H, config.rate_hz), persistent=False)
 
     @inference_mode_when_no_grad
     def forward(self, batch):

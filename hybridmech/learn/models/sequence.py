@@ -10,6 +10,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from hybridmech.learn.model_config import LSTMConfig, MambaConfig
 from hybridmech.learn.models.baselines import inference_mode_when_no_grad
 from hybridmech.learn.models.spatiotemporal import ForecastHead
 
@@ -41,22 +42,12 @@ class LSTMForecaster(nn.Module):
     uses_physics_loss = False
     needs_q_hist = False
 
-    def __init__(
-        self,
-        *,
-        joints: int,
-        t_in: int,
-        horizon: int,
-        rate_hz: float,
-        commanded: bool = False,
-        d: int = 64,
-        layers: int = 2,
-        dropout: float = 0.0,
-    ):
+    def __init__(self, config: LSTMConfig):
         super().__init__()
-        self.lstm = nn.LSTM(3 * joints, d, num_layers=layers, batch_first=True, dropout=dropout if layers > 1 else 0.0)
-        self.features = JointFeatures(t_in, horizon, d, joints)
-        self.head = ForecastHead(self.features.features, horizon, rate_hz, commanded)
+        c = config
+        self.lstm = nn.LSTM(3 * c.joints, c.d, num_layers=c.layers, batch_first=True, dropout=c.dropout if c.layers > 1 else 0.0)
+        self.features = JointFeatures(c.t_in, c.horizon, c.d, c.joints)
+        self.head = ForecastHead(self.features.features, c)
 
     @inference_mode_when_no_grad
     def forward(self, batch):
@@ -160,26 +151,15 @@ class MambaForecaster(nn.Module):
     uses_physics_loss = False
     needs_q_hist = False
 
-    def __init__(
-        self,
-        *,
-        joints: int,
-        t_in: int,
-        horizon: int,
-        rate_hz: float,
-        commanded: bool = False,
-        d: int = 64,
-        layers: int = 2,
-        state: int = 16,
-        expand: int = 2,
-    ):
+    def __init__(self, config: MambaConfig):
         super().__init__()
-        self.embed = nn.Linear(3 * joints, d)
-        self.blocks = nn.ModuleList(SelectiveScan(d, state, expand) for _ in range(layers))
-        self.norms = nn.ModuleList(nn.RMSNorm(d) for _ in range(layers))
-        self.norm = nn.RMSNorm(d)
-        self.features = JointFeatures(t_in, horizon, d, joints)
-        self.head = ForecastHead(self.features.features, horizon, rate_hz, commanded)
+        c = config
+        self.embed = nn.Linear(3 * c.joints, c.d)
+        self.blocks = nn.ModuleList(SelectiveScan(c.d, c.state, c.expand) for _ in range(c.layers))
+        self.norms = nn.ModuleList(nn.RMSNorm(c.d) for _ in range(c.layers))
+        self.norm = nn.RMSNorm(c.d)
+        self.features = JointFeatures(c.t_in, c.horizon, c.d, c.joints)
+        self.head = ForecastHead(self.features.features, c)
 
     @inference_mode_when_no_grad
     def forward(self, batch):

@@ -4,7 +4,7 @@ the same width and the same output head, and adds exactly one component to the r
     transformer   temporal attention per joint                    (eq. 2)
     st            + spatial attention per token time, fused       (eq. 3–4)
     st-dgcn       + dynamic graph convolution over the joints     (eq. 5–6, ``graph.py``)
-    full          + the physics loss in training                  (eq. 7–15, ``prior.py``)
+    full          + the physics loss in training                  (eq. 7–15, ``physics_loss.py``)
 
 Tokens (``PatchEmbedding``). The input X ∈ R^{T×J×3} (angle, velocity, torque per joint, eq. 1
 normalized) is cut into N = ⌈T/P⌉ temporal patches of P frames per joint (PatchTST): one token
@@ -32,6 +32,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from hybridmech.learn.model_config import GraphConfig, ModelConfig, PhysicsConfig, TransformerConfig
 from hybridmech.learn.models.baselines import horizon_steps, inference_mode_when_no_grad, learned_output, zero_
 
 
@@ -98,11 +99,11 @@ class SpatioTemporalLayer(nn.Module):
 class ForecastHead(nn.Module):
     """(B, J, F) per-joint features (+ the commanded track's (B, H, J) future reference) -> (B, H, J)."""
 
-    def __init__(self, features: int, horizon: int, rate_hz: float, commanded: bool):
+    def __init__(self, features: int, config: ModelConfig):
         super().__init__()
-        self.commanded = commanded
-        self.linear = zero_(nn.Linear(features + (horizon if commanded else 0), horizon))
-        self.register_buffer("steps", horizon_steps(horizon, rate_hz), persistent=False)
+        self.commanded, H = config.commanded, config.horizon
+        self.linear = zero_(nn.Linear(features + (H if self.commanded else 0), H))
+        self.register_buffer("steps", horizon_steps(H, config.rate_hz), persistent=False)
 
     def forward(self, z: torch.Tensor, batch) -> torch.Tensor:
         if self.commanded:
@@ -117,27 +118,14 @@ class SpatioTemporal(nn.Module):
     spatial = True
     uses_physics_loss = False
 
-    def __init__(
-        self,
-        *,
-        joints: int,
-        t_in: int,
-        horizon: int,
-        rate_hz: float,
-        commanded: bool = False,
-        d: int = 32,
-        layers: int = 2,
-        heads: int = 2,
-        ffn: int = 2,
-        patch: int = 10,
-        dropout: float = 0.0,
-    ):
+    def __init__(self, config: TransformerConfig):
         super().__init__()
-        self.t_in = t_in
-        self.embed = PatchEmbedding(joints=joints, t_in=t_in, patch=patch, d=d)
-        self.layers = nn.ModuleList(SpatioTemporalLayer(d, heads, ffn, dropout, self.spatial) for _ in range(layers))
+        c = config
+        self.t_in = c.t_in
+        self.embed = PatchEmbedding(joints=c.joints, t_in=c.t_in, patch=c.patch, d=c.d)
+        self.layers = nn.ModuleList(SpatioTemporalLayer(c.d, c.heads, c.ffn, c.dropout, self.spatial) for _ in range(c.layers))
         self.graph = None
-        self.head = ForecastHead(self.embed.patches * d, horizon, rate_hz, commanded)
+        self.head = ForecastHead(self.embed.patches * c.d, c)
 
     @property
     def needs_q_hist(self) -> bool:
@@ -166,84 +154,26 @@ class SpatioTemporalGraph(SpatioTemporal):
     """``st-dgcn``: ``st`` plus the dynamic graph convolution over the joints (eq. 5–6), on the
     topology and inertia of the training files' mechanisms (``mjcf``, one per file)."""
 
-    def __init__(
-        self,
-        *,
-        joints: int,
-        t_in: int,
-        horizon: int,
-        rate_hz: float,
-        mjcf: list[str],
-        commanded: bool = False,
-        d: int = 32,
-        layers: int = 2,
-        heads: int = 2,
-        ffn: int = 2,
-        patch: int = 10,
-        graph_layers: int = 2,
-        dropout: float = 0.0,
-    ):
-        super().__init__(
-            joints=joints,
-            t_in=t_in,
-            horizon=horizon,
-            rate_hz=rate_hz,
-            commanded=commanded,
-            d=d,
-            layers=layers,
-            heads=heads,
-            ffn=ffn,
-            patch=patch,
-            dropout=dropout,
-        )
+    def __init__(self, config: GraphConfig):
+        super().__init__(config)
         from hybridmech.learn.models.graph import DynamicGraph
 
-        self.graph = DynamicGraph(d, graph_layers, rate_hz / patch, mjcf, joints)
+        c = config
+        self.graph = DynamicGraph(c.d, c.graph_layers, c.rate_hz / c.patch, list(c.mjcf), c.joints)
 
 
 class SpatioTemporalPhysics(SpatioTemporalGraph):
     """``full``: ``st-dgcn`` with the physics prior: trained with the physics loss (eq. 7–15,
-    ``prior.py``), and its predictions closed onto the mechanism's loops (``closure.py``; off with
+    ``physics_loss.py``), and its predictions closed onto the mechanism's loops (``closure.py``; off with
     ``loop_closure = false``, the paper's loss-only form)."""
 
     uses_physics_loss = True
 
-    def __init__(
-        self,
-        *,
-        joints: int,
-        t_in: int,
-        horizon: int,
-        rate_hz: float,
-        mjcf: list[str],
-        commanded: bool = False,
-        d: int = 32,
-        layers: int = 2,
-        heads: int = 2,
-        ffn: int = 2,
-        patch: int = 10,
-        graph_layers: int = 2,
-        dropout: float = 0.0,
-        loop_closure: bool = True,
-    ):
-        super().__init__(
-            joints=joints,
-            t_in=t_in,
-            horizon=horizon,
-            rate_hz=rate_hz,
-            mjcf=mjcf,
-            commanded=commanded,
-            d=d,
-            layers=layers,
-            heads=heads,
-            ffn=ffn,
-            patch=patch,
-            graph_layers=graph_layers,
-            dropout=dropout,
-        )
+    def __init__(self, config: PhysicsConfig):
+        super().__init__(config)
         from hybridmech.learn.models.closure import LoopClosure
 
-        self.closure = LoopClosure(mjcf, joints) if loop_closure else None
+        self.closure = LoopClosure(list(config.mjcf), config.joints) if config.loop_closure else None
 
     @inference_mode_when_no_grad
     def forward(self, batch):

@@ -4,14 +4,14 @@ configuration of the training files and scores a batch of predicted angles with
 
     L_phy = L_eom + λ_loop · L_loop
 
-- L_eom, the equation of motion at the prediction (``consistency.consistency_loss``): the
+- L_eom, the equation of motion at the prediction (``residual.consistency_loss``): the
   Lagrange equation of the closed-loop mechanism evaluated at the predicted angles q̂ of frames
   t+1 … t+H, differenced over predicted frames only (no stencil mixes the quantized measured
   q(t) with predicted samples), with the applied torque τ̄ averaged over each stencil as the
   integrator applied it, projected on the loop-consistent directions N(q̂) so the unknown
   constraint forces drop out, and expressed as the position misfit it implies over one frame in
   units of the file's output scale (the MSE term's units).
-- L_loop, the holonomic constraint (``consistency.loop_gap_loss``): the squared gap of every loop
+- L_loop, the holonomic constraint (``residual.loop_gap_loss``): the squared gap of every loop
   closure at the predicted angles, in units of the gap an angle error of the output scale opens
   (lever × output scale), so it weighs like the MSE at every horizon.
 
@@ -25,9 +25,9 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from hybridmech.learn.consistency import consistency_loss, loop_gap_loss
 from hybridmech.learn.dynamics import Dynamics
 from hybridmech.learn.kinematics import ForwardKinematics
+from hybridmech.learn.residual import consistency_loss, loop_gap_loss
 from hybridmech.learn.windows import Files, WindowSpec
 
 

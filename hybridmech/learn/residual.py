@@ -6,14 +6,14 @@ the model (``Dynamics``) and the known actuation: it can be evaluated where no l
 
 1. Discrete equation of motion. MuJoCo's semi-implicit step makes the second difference of the
    100 Hz positions an exact weighted sum of the 1 kHz accelerations,
-   D2(q)_k = Σ_m w_m a_m / S_k (``physics.stencil_average``; S_k = (T⁺ + T⁻)/2), and at every cycle
+   D2(q)_k = Σ_m w_m a_m / S_k (``stencil.stencil_average``; S_k = (T⁺ + T⁻)/2), and at every cycle
    (M + h·D) a_m = τ_m + f_passive,m + Jᵀλ_m − c_m. So, with the forces of the state frozen at the
    frame k over its 20 ms stencil,
 
        (M(q̂_k) + h·D) D2(q̂)_k + ρ_k·(c(q̂_k, q̂̇_k) − f_passive(q̂_k, q̂̇_k)) − τ̄_k = Jᵀλ̄_k
 
    with q̂̇, D2(q̂) the central differences on the real (jittered) instants
-   (``physics.second_difference``), τ̄_k = Σ_m w_m τ_m / S_k the actuation averaged with the same
+   (``stencil.second_difference``), τ̄_k = Σ_m w_m τ_m / S_k the actuation averaged with the same
    weights (``coarse_torque``, from the ``tau_exact`` channel), and ρ_k = Σ_m w_m / S_k
    (``coarse_weight``). ρ is 1 on a uniform clock but the fieldbus jitter moves it by up to
    1.3e-3, which against a gravity torque of ~10 N·m is a 0.01 N·m error: without ρ the floor
@@ -68,7 +68,7 @@ import torch
 
 from hybridmech.learn.dynamics import Dynamics
 from hybridmech.learn.kinematics import ForwardKinematics
-from hybridmech.learn.physics import second_difference, stencil_average
+from hybridmech.learn.stencil import second_difference, stencil_average
 
 
 def coarse_torque(raw: dict[str, np.ndarray], step: int, n: int) -> np.ndarray:

@@ -1,5 +1,5 @@
 """The 100 Hz difference stencil and what the 1 kHz simulation puts into it: the shared numerics of
-the physics loss (``prior.py``, ``consistency.py``) and of the physics benchmark.
+the physics loss (``physics_loss.py``, ``residual.py``) and of the physics benchmark.
 
 1. Velocities and accelerations of a 100 Hz angle sequence by central differences on the *real*
    sample instants (the log's timestamps carry the fieldbus jitter), eq. 7–8:

@@ -1,4 +1,4 @@
-"""The physics loss of ``full`` as training sees it (``prior.PhysicsPrior`` on real batches): at
+"""The physics loss of ``full`` as training sees it (``physics_loss.PhysicsPrior`` on real batches): at
 its floor on the exact future, far above it for an acceleration error or an opened loop, and its
 gradient leads back to the truth; the 100 Hz stencil needs every term of the equation of motion."""
 
@@ -7,10 +7,10 @@ import pytest
 import torch
 
 from hybridmech.data.reader import bulk
-from hybridmech.learn import physics
+from hybridmech.learn import stencil as physics
 from hybridmech.learn.batches import Windows
 from hybridmech.learn.kinematics import compile_mjcf
-from hybridmech.learn.prior import PhysicsPrior
+from hybridmech.learn.physics_loss import PhysicsPrior
 from hybridmech.learn.windows import WindowSpec, open_files
 
 SPEC = WindowSpec(t_in=20, horizon=10)
@@ -124,7 +124,7 @@ def test_posture_error_is_zero_on_the_truth_and_measures_a_rotation(data6):
 
 
 def _stencil_average_per_frame(t, values, step, n):
-    """The definition of ``physics.stencil_average``, one frame at a time: its reference."""
+    """The definition of ``stencil.stencil_average``, one frame at a time: its reference."""
     h = np.diff(t)
     out = np.full((n, values.shape[1]), np.nan)
     for i in range(1, n - 1):
