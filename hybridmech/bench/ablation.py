@@ -1,4 +1,4 @@
-"""Ablation beside the paper (seed-paper §V.A, Fig. 3): every registry model at horizons
+"""Ablation beside the paper (the paper's §V.A, Fig. 3): every registry model at horizons
 H ∈ settings.horizons on the forecast track and the learned ones on the commanded track, trained
 to convergence under one rule (``cells.Budget``: early stopping on validation, a learning rate
 chosen per model on validation), several seeds; end-effector RMSE/MAE with 95 % bootstrap CIs,
@@ -172,7 +172,7 @@ def _captions(settings: AblationSettings, windows: int) -> tuple[str, str, str]:
         f"the test episodes ({settings.bootstrap} resamples) of the seed-mean. Training rule, the same for every learned model: recipe {budget.recipe}, batch {budget.batch_size}, "
         f"an epoch = every {budget.window_stride}th training window, early stopping after {budget.patience} epochs without a better validation EE RMSE (caps {budget.max_epochs} epochs, "
         f"{budget.max_minutes:g} min), the learning rate chosen from {list(budget.lrs)} on validation (seed 0, H = {budget.sweep_horizon}). orient = end-effector orientation RMSE over every window. "
-        "The commanded track also sees the future reference angles q_ref of the horizon. Paper: seed-paper Fig. 3 (their data and test set; not comparable in absolute terms)."
+        "The commanded track also sees the future reference angles q_ref of the horizon. Paper: its Fig. 3 (their data and test set; not comparable in absolute terms)."
     )
     paired_caption = (
         "Paired differences: RMSE of a − RMSE of b (mm) with a 95 % bootstrap CI over seeds × test episodes, resampled together for a and b "

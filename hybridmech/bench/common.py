@@ -21,7 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
-# the paper's published numbers (seed-paper §V, Figs. 3, 7 and 10); nothing else here is a
+# the paper's published numbers (the paper's §V, Figs. 3, 7 and 10); nothing else here is a
 # hard-coded result: every number of ours is measured in the run
 PAPER_FIG3 = {  # end-effector RMSE / MAE in mm on the paper's standard test set
     "lstm": (3.87, 2.95),

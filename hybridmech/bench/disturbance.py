@@ -1,4 +1,4 @@
-"""Structural-disturbance robustness (seed-paper §V.C, Fig. 8; SPEC §8): train on the nominal
+"""Structural-disturbance robustness (the paper's §V.C, Fig. 8): train on the nominal
 structure only, test on structures the models never saw, at graded severities chosen so that every
 row changes what the mechanism does (``disturbance_rows``; grades set from the nominal training data):
 

@@ -1,4 +1,4 @@
-"""Generator throughput (SPEC §9): end-to-end ``gen`` against bare ``mj_step``, same run.
+"""Generator throughput (target: ≤ 1.6× the bare simulation's time): end-to-end ``gen`` against bare ``mj_step``, same run.
 
 Bare is a single-process Python loop of ``mj_step`` on the same compiled model, replaying the
 commands of a generated episode open loop, so both paths integrate the same kind of motion.
@@ -6,8 +6,8 @@ End-to-end is the whole ``generate`` call on all cores: process start, reference
 fieldbus loop (compiled where it can be built: the result records which), every channel, HDF5
 writing and the final statistics.
 
-Bare runs twice: as MuJoCo's Python bindings run ``mj_step`` (their profiler on: the SPEC's
-baseline, and this benchmark's since it was written), and with the profiler off, as ``gen`` runs
+Bare runs twice: as MuJoCo's Python bindings run ``mj_step`` (their profiler on: the
+published baseline of this benchmark), and with the profiler off, as ``gen`` runs
 (``fieldbus.profiler_off``). The ratio to the second is like for like: what the generator costs
 beyond the very same physics.
 

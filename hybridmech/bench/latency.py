@@ -1,4 +1,4 @@
-"""Latency and complexity (seed-paper §V.B and §V.E, Figs. 7 and 10; SPEC §9).
+"""Latency and complexity (the paper's §V.B and §V.E, Figs. 7 and 10; target: ``full`` at batch 1 under the paper's 18.7 ms).
 
 Every registry model is built at the ``cpu-small`` and the ``paper`` recipe's sizes for input
 lengths T_in = 10..100 frames (the weights are untrained: latency does not depend on their
@@ -164,7 +164,7 @@ def run(settings: LatencySettings, *, out: Path, quick: bool) -> Result:
     verdict = ""
     if target_key in curves and t_max in curves[target_key]:
         v = curves[target_key][t_max]["median_ms"]
-        verdict = f" SPEC §9 target: full (cpu-small) at {t_max} input frames, batch 1, {target_key.split('|')[-1]} CPU threads: median {v:.2f} ms vs the paper's 18.7 ms — {'met' if v < 18.7 else 'NOT met'}."
+        verdict = f" Target: full (cpu-small) at {t_max} input frames, batch 1, {target_key.split('|')[-1]} CPU threads: median {v:.2f} ms vs the paper's 18.7 ms — {'met' if v < 18.7 else 'NOT met'}."
     pk = f"full|paper|cpu|{paper_threads}"
     if pk in curves and t_max in curves[pk]:
         verdict += f" At the paper's size (≈20M parameters) the same measurement gives {curves[pk][t_max]['median_ms']:.1f} ms."

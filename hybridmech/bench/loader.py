@@ -1,4 +1,4 @@
-"""The lazy data path (SPEC §9): a training step fed by the lazy HDF5 loader (``in_memory =
+"""The lazy data path (target: ≤ 1.1× the step on pre-gathered batches): a training step fed by the lazy HDF5 loader (``in_memory =
 "never"``, the path for data larger than memory) against the same step on batches already in
 memory, and peak memory of training on datasets of growing size. The default in-memory path is
 measured by the ``train`` suite.
@@ -21,7 +21,7 @@ from hybridmech.bench.common import dataset
 from hybridmech.bench.result import Result
 from hybridmech.bench.settings import LoaderSettings
 
-TARGET = 1.1  # SPEC §9: a step with the loader ≤ 1.1 × the step on in-memory tensors
+TARGET = 1.1  # a step with the loader ≤ 1.1 × the step on in-memory tensors
 
 
 def probe(data: Path, model: str, *args: str) -> dict:

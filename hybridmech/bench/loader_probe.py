@@ -1,4 +1,4 @@
-"""The measurements behind the ``train`` and ``loader`` suites (SPEC §9): the real training step
+"""The measurements behind the ``train`` and ``loader`` suites: the real training step
 (``learn.train.train_step`` on a run built by ``learn.train.setup``) fed by the run's own data
 path against the same step on batches gathered beforehand, and the process's peak memory.
 

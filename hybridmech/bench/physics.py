@@ -1,4 +1,4 @@
-"""Physics consistency of the predictions (seed-paper §V.D, Fig. 9): the same network trained with
+"""Physics consistency of the predictions (the paper's §V.D, Fig. 9): the same network trained with
 (``full``) and without (``st-dgcn``) the Lagrangian physics loss; the ablation runs are reused.
 
 Measured on every test window (definitions also in each table caption):

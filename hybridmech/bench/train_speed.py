@@ -1,4 +1,4 @@
-"""Training speed (SPEC §9, issue #17): windows per second of the real training step of every
+"""Training speed (target: the data path ≤ 1.1× the step on pre-gathered batches): windows per second of the real training step of every
 registry model at the ``cpu-small`` sizes and of ``full`` at the paper's, on the default path
 (the decimated splits held in memory, ``learn.cache``) and on the lazy path, each against the same
 step on batches gathered beforehand, with the peak memory of the process.

@@ -58,10 +58,9 @@ def keep_freed_memory() -> bool:
     """Have glibc serve blocks of up to 32 MB from the heap and keep up to 256 MB of freed heap,
     instead of mapping each large block afresh and handing freed memory back to the kernel. The
     in-memory data path allocates a new ~16 MB chunk of batches every few steps; with glibc's
-    dynamic thresholds those chunks came from fresh pages, faulted in one by one: 25–150 minor
-    faults per step in the loader probe, ~0.2 ms per batch on a 2-core VM (~6 % of ``linear``'s
-    step), and ~0 faults with this. Process-wide, once; False where the C library has no
-    ``mallopt`` (not glibc)."""
+    dynamic thresholds those chunks come from fresh pages, faulted in one by one, a cost a small
+    model's step feels (the loader probe reports page faults per step). Process-wide, once; False
+    where the C library has no ``mallopt`` (not glibc)."""
     try:
         mallopt = ctypes.CDLL("libc.so.6").mallopt
     except (OSError, AttributeError):

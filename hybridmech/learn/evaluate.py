@@ -1,4 +1,4 @@
-"""Metrics in physical units (SPEC §5) and the plots a reader of the paper expects.
+"""Metrics in physical units (millimetres of end-effector error, radians of joint angle) and the plots a reader of the paper expects.
 
 Every metric is computed on every window of the split (none dropped) and printed next to its
 definition (``DEFINITIONS``). End-effector and joint positions come from forward kinematics of

@@ -1,4 +1,4 @@
-"""The physics loss of ``full`` (seed-paper eq. 7–15), as a label-free residual at the predicted
+"""The physics loss of ``full`` (the paper's eq. 7–15), as a label-free residual at the predicted
 state: ``PhysicsPrior`` holds the differentiable dynamics and kinematics of every structural
 configuration of the training files and scores a batch of predicted angles with
 

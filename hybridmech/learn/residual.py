@@ -1,8 +1,8 @@
 """The label-free physics residual of a predicted trajectory, and its holonomic (loop-gap) term.
 
-Unlike the loss it replaced (linearized about the ground truth, so it needed the logged M, ā and
-constraint forces, and carried no information beyond the labels), this residual needs only the predicted angles q̂ (B, K, J) on their instants,
-the model (``Dynamics``) and the known actuation: it can be evaluated where no label exists.
+The residual needs only the predicted angles q̂ (B, K, J) on their instants, the model
+(``Dynamics``) and the applied torque over the horizon (the closed loop's, known at training
+time): it reads no future state label.
 
 1. Discrete equation of motion. MuJoCo's semi-implicit step makes the second difference of the
    100 Hz positions an exact weighted sum of the 1 kHz accelerations,

@@ -50,9 +50,8 @@ from hybridmech.sim.post import BlockPost, CompiledBlockPost
 from hybridmech.sim.scenario import Scenario
 from hybridmech.sim.scratch import scratch
 
-# cycles logged between two hand-offs to ``write``: memory no longer grows with the episode. 1000
-# rather than 250: the page cache takes a channel's 80 kB pieces ~20 % cheaper per byte than 20 kB
-# ones, 3 % of a 10-joint worker's time (docs/benchmarks.md)
+# cycles logged between two hand-offs to ``write``, so memory does not grow with the episode; large
+# enough that a channel's pieces are written in ~80 kB blocks, which the page cache takes cheaply
 BLOCK_CYCLES = 1000
 
 

@@ -1,8 +1,8 @@
 """One input contract for a chunk: ``ChunkInput``, derived once from the scenario and the chunk's
 mechanisms, read by both loops (``numpy_loop``, ``native``) and both post-processors (``post``).
 
-Everything that used to be re-derived beside each of them (encoder resolutions and their
-inverses, windows, gains, limits, the feed-forward mode) is computed here, once.
+What all four need (encoder resolutions and their inverses, windows, gains, limits, the
+feed-forward mode) is computed here, once, so the loops cannot disagree about it.
 """
 
 from __future__ import annotations

@@ -75,5 +75,5 @@ def test_per_model_overrides_win(tmp_path):
         "[train]\nepochs = 3\nlr = 1\n[window]\nhorizon = 5\n[models.lstm]\nd = 8\n[models.lstm.train]\nepochs = 4\n[models.lstm.window]\nhorizon = 7\n"
     )
     config = load_recipe(str(path), "lstm")
-    assert (config.epochs, config.lr, config.spec.horizon, config.model_args) == (4, 1.0, 7, {"d": 8})
+    assert (config.epochs, config.lr, config.spec.horizon, config.model_args) == (4, 1.0, 7, {"d": 8, "layers": 2, "dropout": 0.0})  # the defaults filled in
     assert load_recipe(str(path), "full").epochs == 3

@@ -5,7 +5,7 @@ horizon, ``Δq`` (B, H, J) in radians, added to the last measured angle. Every l
 predicts the same thing: a correction to constant-velocity extrapolation in units of
 ``dq_scale`` (the training RMS of what extrapolation misses at step H), so the comparison is
 about the models, not about their output parameterization, and every model starts at the
-strongest trivial baseline (benchmark pitfall 11). Models with ``uses_physics_loss`` are trained with L = λ1·MSE + λ2·L_phy.
+strongest trivial baseline: a model that does not beat it has learned nothing. Models with ``uses_physics_loss`` are trained with L = λ1·MSE + λ2·L_phy.
 Only the models with ``needs_q_hist`` (the graph's kinematics, the loop closure) read the batch's
 ``q_hist``; training gathers it for them alone.
 """

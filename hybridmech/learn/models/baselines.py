@@ -1,4 +1,5 @@
-"""Baselines every table needs (benchmark pitfall 11): they show how hard the task really is."""
+"""Baselines every table needs: they show how hard the task really is, and a learned model that
+does not beat them has learned nothing."""
 
 from __future__ import annotations
 

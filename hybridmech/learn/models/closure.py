@@ -14,17 +14,15 @@ the data is not the nominal one (the family perturbs link lengths), so its true 
 close the nominal loops: they leave a gap of ~3 mm, and closing onto the nominal manifold would
 cost ~7–15 mm of EE error. So the target is r₀, the nominal violation of the last
 ``OFFSET_FRAMES`` measured frames: the step keeps the loops as far from nominal closure as the
-measured mechanism is now. On `gen --dof 6`/`8` validation windows the true-geometry gap of
-constant-velocity extrapolation drops from 0.27/0.20 mm to 0.02/0.03 mm at H = 10 (0.09 mm at
-H = 50), while closing the exact future costs 0.03 mm of EE error.
+measured mechanism is now (tests/learn measure the gap it leaves and what it costs the truth).
 
 Newton's error is quadratic in the gap, so one step suffices. The step is computed without
 autograd at q̂ and differentiated as its linearization (r ≈ r(q̂) + J·(q − q̂), J and the gain
 constant), so the gradient that reaches the actuated predictions is the implicit one,
 ∂q_p/∂q_a = −J_p⁺ J_a: training sees every actuated joint move the passive ones as the mechanism
 does, and the raw passive outputs get none. μ (1e-9 of the mean diagonal) only guards a singular
-J_p. In training it costs ~40 % of `full`'s forward and backward at H = 10 on a CPU (~60 % at
-H = 50); evaluation and prediction on a CPU take MuJoCo's kinematics and numpy instead (``_close_mujoco``).
+J_p. Evaluation and prediction on a CPU take MuJoCo's kinematics and numpy instead
+(``_close_mujoco``): the torch tree's many small operations dominate a batch-1 prediction.
 """
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""The dynamic graph convolution of ``st-dgcn`` and ``full`` (seed-paper eq. 5–6), on a graph that
+"""The dynamic graph convolution of ``st-dgcn`` and ``full`` (the paper's eq. 5–6), on a graph that
 follows the state.
 
 Which joints are neighbours comes from the mechanism, not from a learned or all-pairs guess

@@ -1,4 +1,4 @@
-"""The paper's model family (seed-paper §III) as a nested ladder: every rung has the same tokens,
+"""The paper's model family (the paper's §III) as a nested ladder: every rung has the same tokens,
 the same width and the same output head, and adds exactly one component to the rung below.
 
     transformer   temporal attention per joint                    (eq. 2)
