@@ -7,6 +7,8 @@ styles are given explicitly (``rich.text.Text``, or ``markup=True`` on one print
 
 from __future__ import annotations
 
+import json
+import math
 import os
 import time
 from contextlib import contextmanager
@@ -47,6 +49,8 @@ Perturb = Annotated[
     list[str] | None,
     typer.Option("--perturb", "-p", help="Structural edit, e.g. link:coupler=1.05, range:elbow_p=0.5, payload=0.5, or a TOML file. Repeatable."),
 ]
+
+JsonFlag = Annotated[bool, typer.Option("--json", help="Print the result as one JSON object on stdout (progress and errors stay on stderr).")]
 
 
 def shipped(folder: str) -> list[str]:
@@ -105,8 +109,10 @@ class ProgressLines:
 
 @contextmanager
 def progress_bar(label: str, unit: str = ""):
-    """A transient bar on stderr (none where stderr is not a terminal, so a log or an error
-    message gets no blank line where it was); yields the ``on_progress(done, total)`` callback."""
+    """A transient bar on stderr where stderr is a terminal; elsewhere (a log, a pipe) no bar, so
+    an error message gets no blank line where it was, and ``ProgressLines`` ("LABEL: UNIT 3/8,
+    0:05 elapsed") instead. Yields the ``on_progress(done, total)`` callback."""
+    lines = None if err_console.is_terminal else ProgressLines(f"{label}: {unit}" if unit else label)
     with Progress(
         TextColumn(label, style="bold", markup=False),
         BarColumn(),
@@ -118,4 +124,30 @@ def progress_bar(label: str, unit: str = ""):
         disable=not err_console.is_terminal,
     ) as bar:
         task = bar.add_task(label, total=None)
-        yield lambda done, total: bar.update(task, completed=done, total=total)
+
+        def on_progress(done: int, total: int) -> None:
+            bar.update(task, completed=done, total=total)
+            if lines:
+                lines(done, total)
+
+        yield on_progress
+
+
+def print_json(value) -> None:
+    """``value`` as one JSON object on stdout (what ``--json`` prints): numpy numbers as numbers,
+    paths as strings, a non-finite float (an unbounded limit) as null, so any JSON parser reads it."""
+    print(json.dumps(_plain(value), allow_nan=False, ensure_ascii=False), flush=True)
+
+
+def _plain(value):
+    if isinstance(value, dict):
+        return {str(k): _plain(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [_plain(v) for v in value]
+    if isinstance(value, Path):
+        return str(value)
+    if hasattr(value, "tolist"):  # a numpy scalar or array
+        return _plain(value.tolist())
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    return value

@@ -3,12 +3,10 @@
 from __future__ import annotations
 
 import dataclasses
-import json
 import time
 from pathlib import Path
 from typing import Annotated
 
-import numpy as np
 import typer
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 from rich.table import Table
@@ -17,12 +15,14 @@ from rich.text import Text
 from hybridmech.cli.common import (
     Backend,
     Dof,
+    JsonFlag,
     ModelPath,
     ProgressLines,
     complete_shipped,
     console,
     err_console,
     pick_mechanism,
+    print_json,
     progress_bar,
     shipped,
 )
@@ -65,6 +65,7 @@ def gen(
         ),
     ] = None,
     pack: Annotated[bool, typer.Option("--pack", help="At the end, rewrite the file chunked and compressed (hybridmech pack).")] = False,
+    as_json: JsonFlag = False,
 ):
     """Simulate episodes under the 1 kHz fieldbus loop and write one HDF5 dataset (resumable)."""
     from hybridmech.gen import generate
@@ -116,151 +117,139 @@ def gen(
                 lines(done, total, f"{steps / elapsed / 1e3:.0f}k sim-steps/s")
 
         summary = generate(dof=dof, model=model, scenario=sc, out=out, workers=workers, backend=backend, address=address, on_progress=progress)
-    if summary.already_complete:
-        console.print(f"{out} is already complete (same scenario, seed and model): nothing to do")
-        _pack_after_gen(out, pack)
-        return
-    table = Table(title=f"generated {out}", show_header=False)
-    for key, value in (
-        ("episodes", f"{summary.episodes} written, {summary.diverged} diverged/rejected"),
-        ("configurations", _configurations(summary)),
-        ("frames", f"{summary.frames:,} at {1 / sc.fieldbus.cycle_s:g} Hz ({summary.frames * sc.fieldbus.cycle_s:.0f} s of motion)"),
-        (
-            "throughput",
-            f"{summary.steps_per_second / 1e3:.0f}k sim-steps/s over {summary.seconds:.1f} s"
-            + (f" (resumed {summary.resumed_chunks} chunks)" if summary.resumed_chunks else ""),
-        ),
-        ("file", f"{summary.bytes / 1e6:.1f} MB at {out}"),
-    ):
-        table.add_row(key, value)
-    console.print(table)
-    _pack_after_gen(out, pack)
-
-
-def _pack_after_gen(out: Path, pack: bool) -> None:
-    """``gen --pack``: ``hybridmech pack OUT``, unless the file is packed already."""
-    if pack:
+    result = _gen_result(summary, sc, out)
+    if not as_json:
+        _print_gen(result)
+    if pack:  # in --json, the pack's result goes into the summary instead of a line of its own
         from hybridmech.cli.export import pack_after_gen
 
-        pack_after_gen(out)
+        result["packed"] = pack_after_gen(out, echo=not as_json)
+    if as_json:
+        print_json(result)
 
 
-def _configurations(summary) -> str:
-    """The summary's configurations row: their number, and any that got no episode."""
+def _gen_result(summary, sc, out: Path) -> dict:
+    """gen's closing summary as plain data (``--json`` prints it, the table shows it)."""
     from hybridmech.data import open_dataset
 
     with open_dataset(summary.out) as ds:
         empty = [k for k, n in enumerate(ds.episodes_per_config()) if n == 0]
+    return {
+        "out": str(out),
+        "already_complete": summary.already_complete,
+        "episodes": summary.episodes,
+        "diverged": summary.diverged,
+        "configurations": summary.configurations,
+        "configurations_without_episodes": empty,
+        "frames": summary.frames,
+        "rate_hz": 1 / sc.fieldbus.cycle_s,
+        "motion_s": summary.frames * sc.fieldbus.cycle_s,
+        "sim_steps": summary.sim_steps,
+        "sim_steps_per_s": summary.steps_per_second,
+        "seconds": summary.seconds,
+        "resumed_chunks": summary.resumed_chunks,
+        "bytes": summary.bytes,
+        "packed": None,
+    }
+
+
+def _print_gen(r: dict) -> None:
+    if r["already_complete"]:
+        console.print(f"{r['out']} is already complete (same scenario, seed and model): nothing to do")
+        return
+    table = Table(title=f"generated {r['out']}", show_header=False)
+    for key, value in (
+        ("episodes", f"{r['episodes']} written, {r['diverged']} diverged/rejected"),
+        ("configurations", _configurations(r)),
+        ("frames", f"{r['frames']:,} at {r['rate_hz']:g} Hz ({r['motion_s']:.0f} s of motion)"),
+        (
+            "throughput",
+            f"{r['sim_steps_per_s'] / 1e3:.0f}k sim-steps/s over {r['seconds']:.1f} s"
+            + (f" (resumed {r['resumed_chunks']} chunks)" if r["resumed_chunks"] else ""),
+        ),
+        ("file", f"{r['bytes'] / 1e6:.1f} MB at {r['out']}"),
+    ):
+        table.add_row(key, value)
+    console.print(table)
+
+
+def _configurations(r: dict) -> str:
+    """The summary's configurations row: their number, and any that got no episode."""
+    empty = r["configurations_without_episodes"]
     if not empty:
-        return str(summary.configurations)
+        return str(r["configurations"])
     why = (
-        f"episodes go to the configurations in turn: give --episodes ≥ {summary.configurations}"
-        if summary.episodes + summary.diverged < summary.configurations
+        f"episodes go to the configurations in turn: give --episodes ≥ {r['configurations']}"
+        if r["episodes"] + r["diverged"] < r["configurations"]
         else "its episodes diverged"
     )
-    return f"{summary.configurations}; configuration {', '.join(map(str, empty))} got no episode ({why})"
+    return f"{r['configurations']}; configuration {', '.join(map(str, empty))} got no episode ({why})"
 
 
-def info(data: Data):
+def info(data: Data, as_json: JsonFlag = False):
     """Schema, composition and statistics of a dataset (the paper's Tables 1 and 3)."""
     from hybridmech.data import open_dataset
+    from hybridmech.data.summary import describe
 
     with open_dataset(data) as ds:
-        a = ds.attrs
-        console.print(Text.assemble((str(data), "bold"), f": {a['mechanism']} — {a['title']}"))
-        console.print(
-            f"format {a['format']} v{a['format_version']}.{int(a.get('format_minor', 0))}, hybridmech {a['hybridmech_version']}, MuJoCo {a['mujoco_version']}, numpy {a['numpy_version']}"
-        )
-        console.print(
-            f"joints (J={ds.joints}): " + ", ".join(f"{n}{'' if act else ' (passive)'}" for n, act in zip(ds.joint_names, ds.actuated, strict=True))
-        )
-        _composition(ds)
-        _modal_stats(ds)
-        schema = Table("channel", "shape", "unit", "meaning", title="schema (per frame)")
-        for c in ds.schema:
-            schema.add_row(c["name"], "×".join(map(str, c["shape"])) or "scalar", c["unit"], c["description"])
-        console.print(schema)
+        d = describe(ds)
+    if as_json:
+        print_json(d)
+        return
+    v = d["versions"]
+    console.print(Text.assemble((str(data), "bold"), f": {d['mechanism']} — {d['title']}"))
+    console.print(f"format {d['format']} v{d['format_version']}, hybridmech {v['hybridmech']}, MuJoCo {v['mujoco']}, numpy {v['numpy']}")
+    console.print(f"joints (J={len(d['joints'])}): " + ", ".join(f"{j['name']}{'' if j['actuated'] else ' (passive)'}" for j in d["joints"]))
+    _composition(d)
+    _modal_stats(d)
+    schema = Table("channel", "shape", "unit", "meaning", title="schema (per frame)")
+    for c in d["schema"]:
+        schema.add_row(c["name"], "×".join(map(str, c["shape"])) or "scalar", c["unit"], c["description"])
+    console.print(schema)
 
 
-def _composition(ds) -> None:
-    e = ds.episodes
-    K = ds.frames_per_episode
-    t = Table("split", "episodes", "frames", "windows (T_in=40, H=10 at 100 Hz)", "configurations", "joints", title="composition (Table 3)")
-    decim = max(1, int(round(0.01 / float(ds.attrs["cycle_s"]))))
-    per_episode = max(0, K // decim - 50 + 1)
+def _composition(d: dict) -> None:
+    c = d["composition"]
+    w = c["window"]
+    t = Table(
+        "split", "episodes", "frames", f"windows (T_in={w['input_frames']}, H={w['horizon']} at {w['rate_hz']:g} Hz)", "configurations", "joints",
+        title="composition (Table 3)",
+    )  # fmt: skip
     for name in ("train", "val", "test"):
-        mask = ds.split(name)
-        t.add_row(
-            name,
-            str(int(mask.sum())),
-            f"{int(mask.sum()) * K:,}",
-            f"{int(mask.sum()) * per_episode:,}",
-            str(len(set(e.config[mask].tolist()))),
-            str(ds.joints),
-        )
+        s = c[name]
+        t.add_row(name, str(s["episodes"]), f"{s['frames']:,}", f"{s['windows']:,}", str(s["configurations"]), str(len(d["joints"])))
     console.print(t)
-    diverged = int(ds.attrs.get("diverged", 0))
     configs = Table(
-        "config", "id", "perturbation", "episodes", title=f"structural configurations ({diverged} episodes diverged and were not written)"
+        "config", "id", "perturbation", "episodes", title=f"structural configurations ({d['diverged']} episodes diverged and were not written)"
     )
-    for k in range(ds.configs):
-        g = ds.file["configs"][str(k)]
-        perts = ", ".join(p["text"] for p in json.loads(g.attrs["perturbations"])) or "nominal"
-        configs.add_row(str(k), g.attrs["config_id"], perts, str(int((e.config == k).sum())))
+    for k in d["configurations"]:
+        configs.add_row(str(k["index"]), k["id"], ", ".join(k["perturbations"]) or "nominal", str(k["episodes"]))
     console.print(configs)
 
 
-def _modal_stats(ds) -> None:
+def _modal_stats(d: dict) -> None:
     t = Table("modality", "unit", "mean", "std", "max", "min", "mean |x|", title="measured signals of the actuated joints (Table 1)")
-    act = ds.actuated
-    for name, label, unit, scale in (
-        ("q", "joint angle", "deg", np.rad2deg(1)),
-        ("qd", "joint velocity", "deg/s", np.rad2deg(1)),
-        ("tau", "driving torque", "N·m", 1.0),
-    ):
-        s = ds.stats(name)
-        mean, std = s["mean"][act] * scale, s["std"][act] * scale
-        pooled_mean = mean.mean()
-        pooled_std = np.sqrt(np.mean(std**2 + (mean - pooled_mean) ** 2))
-        abs_mean = _mean_abs(ds, name, act) * scale
-        t.add_row(
-            label,
-            unit,
-            f"{pooled_mean:.2f}",
-            f"{pooled_std:.2f}",
-            f"{(s['max'][act] * scale).max():.2f}",
-            f"{(s['min'][act] * scale).min():.2f}",
-            f"{abs_mean:.2f}",
-        )
+    for s in d["signals"]:
+        t.add_row(s["label"], s["unit"], *(f"{s[k]:.2f}" for k in ("mean", "std", "max", "min", "mean_abs")))
     console.print(t)
     per_joint = Table(
         "joint", "angle mean ± std [deg]", "velocity std [deg/s]", "torque mean ± std [N·m]", title="per joint (exact statistics over all frames)"
     )
-    q, qd, tau = ds.stats("q"), ds.stats("qd"), ds.stats("tau")
-    for j, name in enumerate(ds.joint_names):
+    for j in d["per_joint"]:
         per_joint.add_row(
-            name,
-            f"{np.rad2deg(q['mean'][j]):+.2f} ± {np.rad2deg(q['std'][j]):.2f}",
-            f"{np.rad2deg(qd['std'][j]):.2f}",
-            f"{tau['mean'][j]:+.3f} ± {tau['std'][j]:.3f}",
+            j["joint"],
+            f"{j['angle_mean_deg']:+.2f} ± {j['angle_std_deg']:.2f}",
+            f"{j['velocity_std_deg_s']:.2f}",
+            f"{j['torque_mean_nm']:+.3f} ± {j['torque_std_nm']:.3f}",
         )
     console.print(per_joint)
-
-
-def _mean_abs(ds, name, act) -> float:
-    channel = ds.channel(name)
-    total, count = 0.0, 0
-    for start in range(0, channel.shape[0], 1 << 17):
-        block = channel[start : start + (1 << 17)][:, act]
-        total += np.abs(block).sum()
-        count += block.size
-    return total / max(count, 1)
 
 
 def verify(
     data: Data,
     episodes: Annotated[int, typer.Option("--episodes", help="Episodes to replay.")] = 8,
     frames: Annotated[int, typer.Option("--frames", help="Frames replayed per episode.")] = 40,
+    as_json: JsonFlag = False,
 ):
     """Rebuild the models from the file, replay sampled frames and check kinematics, loop gap and
     the equation of motion of the logged data."""
@@ -270,7 +259,21 @@ def verify(
     with open_dataset(data) as ds:
         with progress_bar("checksums", "channels") as on_progress:
             checked = ds.check_data(on_progress)  # every byte of /data against its CRC-32 (a one-line error if damaged)
-        checks = run_checks(ds, episodes=episodes, frames=frames)
+        with progress_bar("verify", "episodes") as on_progress:
+            checks = run_checks(ds, episodes=episodes, frames=frames, on_progress=on_progress)
+    failed = [c.name for c in checks if not c.passed]
+    if as_json:  # printed before a failure's one-line error: a script gets the worst values either way
+        rows = [{**dataclasses.asdict(c), "passed": c.passed} for c in checks]
+        print_json({"file": str(data), "checksums": checked, "checks": rows, "passed": not failed})
+    else:
+        _print_checks(data, checked, checks)
+    if failed:
+        raise UserError(f"{data}: verification failed: {', '.join(failed)}")
+    if not as_json:
+        console.print("all checks passed")
+
+
+def _print_checks(data: Path, checked: int | None, checks) -> None:
     if checked is not None:
         console.print(f"checksums: all {checked} (episode, channel) blocks of /data and the metadata match")
     t = Table("check", "worst", "limit", "unit", "", "note", title=f"verify {data}")
@@ -278,7 +281,3 @@ def verify(
         mark = Text("pass", "green") if c.passed and not c.informational else ("info" if c.informational else Text("FAIL", "red"))
         t.add_row(c.name, f"{c.value:.3g}", "–" if c.informational else f"{c.limit:g}", c.unit, mark, c.note)
     console.print(t)
-    failed = [c.name for c in checks if not c.passed]
-    if failed:
-        raise UserError(f"{data}: verification failed: {', '.join(failed)}")
-    console.print("all checks passed")

@@ -30,24 +30,34 @@ def pack(
     level: Annotated[int | None, typer.Option("--level", help="gzip level 0–9 (default 4).")] = None,
 ):
     """Rewrite a finished dataset with chunked, compressed /data (same values, same checksums)."""
+    _pack(data, out, compression, level, echo=True)
+
+
+def _pack(data: Path, out: Path | None, compression: str, level: int | None, echo: bool) -> dict:
+    """Pack with progress on stderr; the result's line on stdout where ``echo``; returns the result."""
     from hybridmech.data.pack import pack as run_pack
 
     with progress_bar("pack", "channels") as on_progress:
         result = run_pack(data, out, compression=compression, level=level, on_progress=on_progress)
-    console.print(
-        f"packed {data} → {result.path}: {result.bytes_before / 1e6:.1f} MB → {result.bytes_after / 1e6:.1f} MB ({result.ratio:.2f}× smaller, {result.compression})",
-        soft_wrap=True,
-    )
+    if echo:
+        console.print(
+            f"packed {data} → {result.path}: {result.bytes_before / 1e6:.1f} MB → {result.bytes_after / 1e6:.1f} MB ({result.ratio:.2f}× smaller, {result.compression})",
+            soft_wrap=True,
+        )
+    keys = ("bytes_before", "bytes_after", "ratio", "compression")
+    return {"path": str(result.path), "already_packed": False, **{k: getattr(result, k) for k in keys}}
 
 
-def pack_after_gen(out: Path) -> None:
-    """``gen --pack``: pack the finished file in place, unless it is packed already."""
+def pack_after_gen(out: Path, echo: bool = True) -> dict:
+    """``gen --pack``: pack the finished file in place, unless it is packed already; returns what
+    ``gen --json`` reports of it (its line on stdout where ``echo``)."""
     from hybridmech.data.pack import is_packed
 
     if is_packed(out):
-        console.print(f"{out} is packed already")
-        return
-    pack(out, None, "gzip", None)
+        if echo:
+            console.print(f"{out} is packed already")
+        return {"path": str(out), "already_packed": True}
+    return _pack(out, None, "gzip", None, echo)
 
 
 def export(

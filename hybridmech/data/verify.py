@@ -36,17 +36,19 @@ def _sample(rows: np.ndarray, count: int, rng) -> np.ndarray:
     return rows if len(rows) <= count else np.sort(rng.choice(rows, count, replace=False))
 
 
-def verify(ds: Dataset, *, episodes: int = 8, frames: int = 40, seed: int = 0) -> list[Check]:
+def verify(ds: Dataset, *, episodes: int = 8, frames: int = 40, seed: int = 0, on_progress=None) -> list[Check]:
+    """The checks of ``episodes`` sampled episodes, ``frames`` frames each; ``on_progress(done,
+    total)`` counts the replayed episodes."""
     # checking nothing must not read as "all checks passed"
     if episodes < 1:
         raise UserError(f"`episodes` must be ≥ 1 to verify anything (got {episodes})")
     if frames < 1:
         raise UserError(f"`frames` must be ≥ 1 to verify anything (got {frames})")
     with quiet_mujoco():  # the replay's warnings (a contact-rich model warns) must not land in the user's folder
-        return _verify(ds, episodes, frames, seed)
+        return _verify(ds, episodes, frames, seed, on_progress)
 
 
-def _verify(ds: Dataset, episodes: int, frames: int, seed: int) -> list[Check]:
+def _verify(ds: Dataset, episodes: int, frames: int, seed: int, on_progress) -> list[Check]:
     rng = np.random.default_rng(seed)
     rows = _sample(np.flatnonzero(ds.episodes.valid), episodes, rng)
     models = {}
@@ -57,7 +59,7 @@ def _verify(ds: Dataset, episodes: int, frames: int, seed: int) -> list[Check]:
     resolution = np.deg2rad(_scenario_value(ds, "fieldbus", "encoder_resolution_deg"))
     substeps = int(_scenario_value(ds, "fieldbus", "substeps"))
     hinge = np.array([k == "hinge" for k in _json(ds, "joint_kinds")])
-    for row in rows:
+    for done, row in enumerate(rows, 1):
         config = int(ds.episodes.config[row])
         if config not in models:
             models[config] = ds.config_model(config)
@@ -102,6 +104,8 @@ def _verify(ds: Dataset, episodes: int, frames: int, seed: int) -> list[Check]:
         if hinge.any() and resolution > 0:
             steps = ep["q"][:, hinge] / resolution
             grid_err = max(grid_err, np.abs(steps - np.rint(steps)).max())
+        if on_progress is not None:
+            on_progress(done, len(rows))
     gap = ds.channel("loop_gap")
     if gap.shape[1]:
         for start in range(0, gap.shape[0], 1 << 18):
