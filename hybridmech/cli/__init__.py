@@ -1,8 +1,9 @@
 """The ``hybridmech`` command line: a thin typer layer over the package.
 
 Every user mistake is a ``UserError``, caught once in ``main`` and turned into one line on
-stderr and exit code 2; ``--debug`` shows the traceback instead. Each command group lives in
-its own module of this package; only this package imports typer.
+stderr and exit code 2 (an interrupt: 130 for SIGINT, 143 for SIGTERM); ``--debug`` prints the
+traceback above that line and keeps the exit code, so a script sees the same code either way.
+Each command group lives in its own module of this package; only this package imports typer.
 """
 
 from __future__ import annotations
@@ -24,6 +25,8 @@ app = typer.Typer(
     help="hybridmech: data of hybrid mechanisms, and a bench for their trajectory predictors.",
 )
 
+_state = {"debug": False}  # the root's --debug, for main's error handling
+
 
 def _version(value: bool):
     if value:
@@ -36,9 +39,10 @@ def _version(value: bool):
 @app.callback()
 def _root(
     version: Annotated[bool, typer.Option("--version", callback=_version, is_eager=True, help="Print the version and exit.")] = False,
-    debug: Annotated[bool, typer.Option("--debug", help="Show tracebacks instead of one-line errors.")] = False,
+    debug: Annotated[bool, typer.Option("--debug", help="Print the traceback above an error's one-line message (same exit code).")] = False,
 ):
     """hybridmech: data of hybrid mechanisms, and a bench for their trajectory predictors."""
+    _state["debug"] = debug  # as parsed: "--debug" given as a value (a path, a name) is no flag
 
 
 from hybridmech.cli import bench as _bench  # noqa: E402  (command modules register on app)
@@ -70,14 +74,12 @@ def _main(interrupt) -> None:
         from click.exceptions import ClickException, NoArgsIsHelpError
     from typer import Abort
 
-    debug = "--debug" in sys.argv[1:]
+    _state["debug"] = False  # set by _root once the root options are parsed (main can run twice in one process)
     try:
         # standalone_mode=False: usage errors come here as exceptions, so they get the same
         # one-line form as every other error instead of typer's boxed panel
         code = app(standalone_mode=False)
     except UserError as exc:
-        if debug:
-            raise
         if interrupt.received():  # an error on the way out of an interrupted command: the interrupt is the news
             _fail(_interrupted(), interrupt.exit_code(exc))
         _fail(exc.for_cli(FLAGS), 2)
@@ -85,6 +87,7 @@ def _main(interrupt) -> None:
         sys.exit(2)  # the help has been printed
     except ClickException as exc:  # unknown command or option, a value of the wrong type, …
         ctx = getattr(exc, "ctx", None)
+        _state["debug"] = False  # a typing mistake: typer's own frames tell nothing
         _fail(_usage_message(exc) + (f" (see {ctx.command_path} --help)" if ctx is not None else ""), exc.exit_code)
     except (KeyboardInterrupt, Abort) as exc:  # Ctrl-C, SIGTERM (interrupt.Terminated)
         _fail(_interrupted(), interrupt.exit_code(exc))
@@ -95,7 +98,7 @@ def _main(interrupt) -> None:
     except Exception as exc:
         if _caused_by_interrupt(exc) or interrupt.received():  # a library that turned Ctrl-C into an error of its own
             _fail(_interrupted(), interrupt.exit_code(exc))
-        if debug or not isinstance(exc, OSError):
+        if not isinstance(exc, OSError):  # a bug: its traceback, exit 1 (with or without --debug)
             raise
         if _no_space(exc):
             _fail(f"no space left on device{f' writing {exc.filename}' if exc.filename else ''}; free some space and rerun the same command", 2)
@@ -120,7 +123,11 @@ def _usage_message(exc) -> str:
     if bad is None or desc is None or not desc.is_choice:
         return text
     flag = max(param.opts, key=len) if param.opts else param.name
-    return f"unknown {param.name.replace('_', ' ')} {bad.group(1)!r} ({flag}); choose one of: {', '.join(map(str, desc.choices))}"
+    noun = _CHOICE_NOUNS.get(param.name, param.name.replace("_", " "))
+    return f"unknown {noun} {bad.group(1)!r} ({flag}); choose one of: {', '.join(map(str, desc.choices))}"
+
+
+_CHOICE_NOUNS = {"to": "export format"}  # flags whose name is no noun ("unknown to 'parquet'" says nothing)
 
 
 def _caused_by_interrupt(exc: BaseException) -> bool:
@@ -143,7 +150,12 @@ def _interrupted() -> str:
 
 
 def _fail(message: str, code: int) -> None:
-    """One line on stderr (whatever the message holds), then exit ``code``."""
+    """One line on stderr (whatever the message holds), then exit ``code``; with ``--debug`` the
+    traceback of the exception being handled comes first."""
+    if _state["debug"] and sys.exc_info()[1] is not None:
+        import traceback
+
+        traceback.print_exc()
     print("hybridmech: error: " + "; ".join(line.strip() for line in str(message).splitlines() if line.strip()), file=sys.stderr)
     sys.exit(code)
 

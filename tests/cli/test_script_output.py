@@ -84,8 +84,6 @@ def test_pack_and_export_print_progress_under_a_pipe(made, tmp_path):
 
 
 def test_render_prints_progress_under_a_pipe(made, tmp_path):
-    import hybridmech  # noqa: F401  (headless GL: EGL when there is no display)
-
     proc = run_cli("render", made[0], "--out", tmp_path / "r.gif", "--seconds", 0.3, "--fps", 10, "--width", 64, "--height", 48, env=PIPE)
     assert proc.returncode == 0, proc.stderr
     assert progress_lines(proc, "render: frames 4/4"), proc.stderr
