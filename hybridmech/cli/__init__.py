@@ -57,6 +57,7 @@ _model.register(app)
 _learn.register(app)
 _view.register(app)
 __import__("hybridmech.cli.export", fromlist=["register"]).register(app)  # pack, export
+__import__("hybridmech.cli.help", fromlist=["use_for"]).use_for(app)  # DATA..., PATH: no {DATA} or <list[Path]> in any help
 
 
 def main() -> None:

@@ -96,3 +96,38 @@ def test_errors_start_with_the_error_line(tmp_path):
         proc = run_cli(*args)
         assert proc.returncode != 0
         assert proc.stderr.startswith("hybridmech: error: "), repr(proc.stderr)
+
+
+def every_command(group=None, path=()):
+    """Every command path of the CLI (``("model", "show")``, …), groups included, read from the app."""
+    import typer
+
+    from hybridmech.cli import app
+
+    group = group if group is not None else typer.main.get_command(app)
+    yield list(path)
+    for name, command in getattr(group, "commands", {}).items():
+        yield from every_command(command, (*path, name))
+
+
+# what typer prints of a value's Python type: <int>, <path>, <list[Path]>, <class 'int'>, typing.X, NoneType
+PYTHON_TYPES = re.compile(r"<(int|float|str|bool|path|file|dir|list\[|tuple\[|dict\[|class )|typing\.|NoneType|Optional\[|Literal\[|\[Path\]")
+
+
+def test_every_help_names_values_not_python_types():
+    """Usage lines show DATA / DATA... (no {DATA}); options show INTEGER, PATH, … or their choices."""
+    from tests.helpers.faults import cli
+
+    commands = list(every_command())
+    assert ["export"] in commands and ["model", "show"] in commands and len(commands) >= 13
+    for command in commands:
+        proc = cli(*command, "--help")
+        assert proc.returncode == 0, (command, proc.stderr)
+        text = proc.stdout
+        assert "{" not in text and "}" not in text, (command, text)
+        assert not PYTHON_TYPES.search(text), (command, PYTHON_TYPES.search(text), text)
+    train, data = cli("train", "--help").stdout, cli("info", "--help").stdout
+    assert "train [OPTIONS] DATA...\n" in train and re.search(r"^  DATA\.\.\.\s+Dataset", train, re.M)
+    assert "--holdout-config INTEGER" in train and "--out PATH" in train
+    assert "info [OPTIONS] DATA\n" in data and re.search(r"^  DATA\s+A dataset", data, re.M)
+    assert "-p, --perturb TEXT" in cli("model", "show", "--help").stdout
