@@ -1,10 +1,16 @@
 """Fixtures shared across the suite. Plain helpers live in the tests/helpers package."""
 
+import os
 import signal
 from importlib import resources
 from pathlib import Path
 
 import pytest
+
+# under a pipe every long command prints a progress line every 5 s; on a loaded machine a short
+# run can pass 5 s, and a test reading "one line on stderr" would get two: tests that want the
+# lines set the interval themselves (tests/cli/test_script_output.py)
+os.environ.setdefault("HYBRIDMECH_PROGRESS_EVERY_S", "3600")
 
 from hybridmech.gen import generate
 from tests.helpers.gen import small
