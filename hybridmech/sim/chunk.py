@@ -107,8 +107,8 @@ def simulate_chunk(
     inp = ChunkInput.build(configs, tasks, scenario)
     draws = draw_inputs(scenario, tasks, list(inp.mechs))  # everything random, up front
     kin = LoopKinematics(inp.mechs[0])
-    state = _loop_arrays(inp, kin, draws)
-    log = _block_logs(inp)
+    state = loop_arrays(inp, kin, draws)
+    log = block_logs(inp)
     # whole episodes in C where the loop closes between sites and a CRC-32 is at hand; else block by block
     in_c = compiled and kin.site_form and bool(fieldbus.crc32_functions())
     post = (CompiledBlockPost if in_c else BlockPost)(inp, kin, draws, log)
@@ -180,7 +180,7 @@ def simulate_chunk(
     ]
 
 
-def _loop_arrays(inp: ChunkInput, kin: LoopKinematics, draws: Draws) -> dict[str, np.ndarray]:
+def loop_arrays(inp: ChunkInput, kin: LoopKinematics, draws: Draws) -> dict[str, np.ndarray]:
     """The cycle's inputs and state, by fieldbus.c's names (float64 unless said, C-contiguous)."""
     n, na, act = inp.n, inp.na, inp.act
     W, L = inp.window, inp.latency
@@ -216,10 +216,11 @@ def _loop_arrays(inp: ChunkInput, kin: LoopKinematics, draws: Draws) -> dict[str
     }
 
 
-def _block_logs(inp: ChunkInput) -> dict[str, np.ndarray]:
-    """One block of raw logs, episode-major (each episode's frames contiguous), reused."""
+def block_logs(inp: ChunkInput, *, frames: int | None = None) -> dict[str, np.ndarray]:
+    """One block of raw logs (``frames`` per episode, BLOCK_CYCLES by default), episode-major
+    (each episode's frames contiguous), reused."""
     model, n, na = inp.model, inp.n, inp.na
-    nv, B = model.nv, min(inp.cycles, BLOCK_CYCLES)
+    nv, B = model.nv, min(inp.cycles, frames or BLOCK_CYCLES)
     shapes = {"time": (), "q_exact": (nv,), "qd_exact": (nv,), "ctrl_cmd": (na,), "ctrl_applied": (na,), "qacc": (nv,)}
     shapes |= {name: (na,) for name in ("q_ref", "qd_ref", "qdd_ref")}  # the reference each cycle's controller read
     shapes |= {name: (nv,) for name in ("qfrc_bias", "qfrc_passive", "qfrc_constraint", "qfrc_actuator")}
