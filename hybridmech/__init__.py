@@ -4,7 +4,8 @@ the trajectory predictors trained on it.
 The public face, each loaded on first use (generating data needs no torch, reading it no
 MuJoCo): ``build`` a mechanism, ``load_scenario``, ``generate`` a dataset, ``open_dataset``,
 ``load_predictor`` of a trained run, ``WindowDataset`` (a map-style torch Dataset of
-training windows) and its ``collate_windows``. The layers behind them are the subpackages ``core``,
+training windows) and its ``collate_windows``, ``FieldbusEnv`` (a gymnasium environment over
+gen's fieldbus cycle; importing it registers ``hybridmech/Fieldbus-v0``). The layers behind them are the subpackages ``core``,
 ``sim``, ``data``, ``gen``, ``learn``, ``bench``, ``view`` and ``cli`` (README, "The code").
 """
 
@@ -26,6 +27,7 @@ _PUBLIC = {
     "load_predictor": ("hybridmech.learn.predictor", "load_predictor"),
     "WindowDataset": ("hybridmech.learn.dataset", "WindowDataset"),
     "collate_windows": ("hybridmech.learn.dataset", "collate_windows"),
+    "FieldbusEnv": ("hybridmech.gen.env", "FieldbusEnv"),
 }
 __all__ = ["__version__", *_PUBLIC]
 

@@ -36,3 +36,21 @@ def window_velocity(q_meas: np.ndarray, time: np.ndarray, window: int) -> np.nda
     dt = time - time[past]
     dt = dt.reshape(dt.shape + (1,) * (q_meas.ndim - 1))
     return np.where(dt > 0, (q_meas - q_meas[past]) / np.where(dt > 0, dt, 1.0), 0.0)
+
+
+class LiveWindowVelocity:
+    """``window_velocity`` one sample at a time, as a drive derives it live: a ring of the last
+    W + 1 readings and their timestamps; the same operations, so the same bits."""
+
+    def __init__(self, window: int, shape: tuple[int, ...]):
+        self.window = window
+        self.q, self.t = np.zeros((window + 1, *shape)), np.zeros(window + 1)
+
+    def __call__(self, k: int, q: np.ndarray, t: float) -> np.ndarray:
+        """The velocity at sample k of readings ``q`` taken at time ``t`` (0 at k = 0)."""
+        W = self.window
+        self.q[k % (W + 1)], self.t[k % (W + 1)] = q, t
+        if not k:
+            return np.zeros_like(q)
+        past = max(k - W, 0) % (W + 1)
+        return (q - self.q[past]) / (t - self.t[past])
