@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import re
 from pathlib import Path
 
 import gymnasium as gym
@@ -148,9 +149,10 @@ class FieldbusEnv(gym.Env):
         return loop.command(k, loop.feedforward_span(k, k + 1)[0], *self._meas)[0].copy()
 
     def step(self, action):
-        k, loop = self._k, self._loop
+        k = self._k
         if k is None or k >= self._inp.cycles:
             raise UserError("FieldbusEnv.step: the episode has ended (or not begun); call reset()")
+        loop = self._loop
         cmd = self._action(action)
         with np.errstate(all="ignore"):  # a diverging episode ends with its reason, not with warnings
             errors = loop.deliver(k, 0, cmd[None], None)
@@ -176,7 +178,9 @@ class FieldbusEnv(gym.Env):
         except (TypeError, ValueError):
             raise UserError(f"FieldbusEnv.step: the action must be {self.action_space.shape[0]} numbers (torque commands), not {action!r}") from None
         if cmd.shape != self.action_space.shape:
-            raise UserError(f"FieldbusEnv.step: the action has shape {cmd.shape}; give one torque command per actuator, shape {self.action_space.shape}")
+            raise UserError(
+                f"FieldbusEnv.step: the action has shape {cmd.shape}; give one torque command per actuator, shape {self.action_space.shape}"
+            )
         if not np.isfinite(cmd).all():
             raise UserError(f"FieldbusEnv.step: the action holds non-finite commands {cmd.tolist()}; give finite torques")
         return np.minimum(np.maximum(cmd, self._low), self._high)  # a drive saturates; an in-range command passes bit for bit
@@ -238,9 +242,18 @@ def _bounds(limit: np.ndarray, inv_gear: np.ndarray) -> tuple[np.ndarray, np.nda
     return np.minimum(a, b), np.maximum(a, b)
 
 
-def env_spec(**kwargs) -> EnvSpec:
-    """The registered spec with the constructor's ``kwargs`` (JSON values), as a Minari export records it."""
-    return dataclasses.replace(gym.spec(ENV_ID), kwargs=kwargs)
+def spec_for(*, mechanism: str, scenario: str) -> EnvSpec | None:
+    """The spec of the FieldbusEnv that reruns gen's episodes of ``mechanism`` (a dataset's
+    ``mechanism`` attribute: "dofN" or an MJCF path) under ``scenario`` (its stored JSON), as a
+    Minari export records it; None where no such environment builds (the MJCF has moved)."""
+    builtin = re.fullmatch(r"dof(\d+)", mechanism)
+    where = {"dof": int(builtin[1]), "model": None} if builtin else {"dof": None, "model": str(Path(mechanism).resolve())}
+    spec = dataclasses.replace(gym.spec(ENV_ID), kwargs={**where, "scenario": json.loads(scenario)})
+    try:
+        spec.make()
+    except UserError:
+        return None
+    return spec
 
 
 if ENV_ID not in gym.registry:
