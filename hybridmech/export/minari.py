@@ -5,7 +5,9 @@ One Minari episode per hybridmech episode, in split order (train, val, test): ``
 interval between them, zero rewards, no termination, truncated at the end (an episode ends on
 time), and ``infos`` the extra channels at every frame (n, …) plus ``time``. Each episode's
 ``options`` hold its configuration, split and source row; the dataset metadata key
-``hybridmech`` holds the joint names, units, splits and every configuration's MJCF.
+``hybridmech`` holds the joint names, units, splits and every configuration's MJCF. Its
+``env_spec`` is ``hybridmech/Fieldbus-v0`` over the same mechanism and scenario, so
+``recover_environment()`` gives the environment that reruns its episodes (``gen.env``).
 """
 
 from __future__ import annotations
@@ -89,6 +91,8 @@ def write(ds, plan: Plan, *, name: str | None, root: Path | None, on_progress=No
     from minari.data_collector import EpisodeBuffer
     from minari.storage import get_dataset_path
 
+    from hybridmech.gen.env import spec_for
+
     name = name or default_name(ds)
     check_name(name)
     with _root(root):
@@ -104,13 +108,15 @@ def write(ds, plan: Plan, *, name: str | None, root: Path | None, on_progress=No
         try:
             buffers, frames = _buffers(ds, plan, EpisodeBuffer, on_progress)
             with _root(staging), warnings.catch_warnings():
-                warnings.filterwarnings("ignore", message="env_spec is None")  # offline data: there is no gymnasium environment
+                env = spec_for(mechanism=str(ds.attrs["mechanism"]), scenario=str(ds.attrs["scenario"]))
+                warnings.filterwarnings("ignore", message="env_spec is None")  # no environment where a user's MJCF has moved
                 # nor an eval environment, a code permalink or an author e-mail to recommend: one line on stderr is for errors
                 warnings.filterwarnings("ignore", message=r"`(code_permalink|author_email|eval_env)` is set to None")
                 J, A = len(plan.joint_names), len(plan.actuator_joints)
                 dataset = minari.create_dataset_from_buffers(
                     name,
                     buffers,
+                    env=env,  # FieldbusEnv: recover_environment() reruns the episodes through gen's cycle
                     observation_space=spaces.Box(-np.inf, np.inf, (3 * J,), np.float64),
                     action_space=spaces.Box(-np.inf, np.inf, (A,), np.float64),
                     algorithm_name="hybridmech gen: a simulated controller tracking reference motions over a 1 kHz fieldbus",
