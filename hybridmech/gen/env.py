@@ -21,12 +21,16 @@ import json
 import re
 from pathlib import Path
 
-import gymnasium as gym
 import numpy as np
-from gymnasium import spaces
-from gymnasium.envs.registration import EnvSpec
 
 from hybridmech.core.errors import UserError
+
+try:
+    import gymnasium as gym
+    from gymnasium import spaces
+    from gymnasium.envs.registration import EnvSpec
+except ImportError:  # an optional dependency: say which extra brings it, in one line
+    raise UserError("hybridmech.FieldbusEnv needs gymnasium: pip install 'hybridmech[export]'") from None
 from hybridmech.gen.plan import configurations
 from hybridmech.sim.chunk import block_logs, loop_arrays
 from hybridmech.sim.episodes import Draws, EpisodeTask, draw_inputs

@@ -4,6 +4,8 @@ it is a gymnasium environment (registered, ``check_env``, 1000 random steps); ba
 
 import dataclasses
 import json
+import subprocess
+import sys
 import warnings
 
 import gymnasium as gym
@@ -147,3 +149,9 @@ def test_bad_construction_is_one_line():
     ):
         with pytest.raises(UserError, match=message):
             FieldbusEnv(**kwargs)
+
+
+def test_import_hybridmech_loads_no_gymnasium():
+    probe = "import sys, hybridmech; assert 'gymnasium' not in sys.modules; env = hybridmech.FieldbusEnv; print(env.__module__, 'hybridmech/Fieldbus-v0' in sys.modules['gymnasium'].registry)"
+    done = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, check=True)
+    assert done.stdout.split() == ["hybridmech.gen.env", "True"]
