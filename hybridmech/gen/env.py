@@ -24,13 +24,6 @@ from pathlib import Path
 import numpy as np
 
 from hybridmech.core.errors import UserError
-
-try:
-    import gymnasium as gym
-    from gymnasium import spaces
-    from gymnasium.envs.registration import EnvSpec
-except ImportError:  # an optional dependency: say which extra brings it, in one line
-    raise UserError("hybridmech.FieldbusEnv needs gymnasium: pip install 'hybridmech[export]'") from None
 from hybridmech.gen.plan import configurations
 from hybridmech.sim.chunk import block_logs, loop_arrays
 from hybridmech.sim.episodes import Draws, EpisodeTask, draw_inputs
@@ -41,6 +34,13 @@ from hybridmech.sim.numpy_loop import NumpyCycles
 from hybridmech.sim.post import BlockPost
 from hybridmech.sim.scenario import Scenario, from_json
 from hybridmech.sim.scenario import load as load_scenario
+
+try:
+    import gymnasium as gym
+    from gymnasium import spaces
+    from gymnasium.envs.registration import EnvSpec
+except ImportError:  # an optional dependency: say which extra brings it, in one line
+    raise UserError("hybridmech.FieldbusEnv needs gymnasium: pip install 'hybridmech[export]'") from None
 
 ENV_ID = "hybridmech/Fieldbus-v0"
 ENTRY_POINT = "hybridmech.gen.env:FieldbusEnv"
