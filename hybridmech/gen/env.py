@@ -62,7 +62,7 @@ class FieldbusEnv(gym.Env):
     −‖θ_exact − θ_ref‖₂ (rad) of the actuated joints at cycle k's sample; ``None`` gives 0.
     ``info["frame"]`` holds every channel gen logs for cycle k (``docs/format.md``).
 
-    ``scenario`` (a name, a path, a ``Scenario`` or its stored JSON table), ``dof`` / ``model``
+    ``scenario`` (a name, a path, a ``Scenario``, or its stored JSON, text or table), ``dof`` / ``model``
     pick what gen would run; ``seed`` (default the scenario's), ``episode`` (its index in gen's
     run) and ``config`` (default gen's: episode mod configurations) pick the episode, and are
     also ``reset(seed=..., options={"episode": e, "config": c})``. A reset without a seed runs
@@ -86,7 +86,9 @@ class FieldbusEnv(gym.Env):
         if reward not in REWARDS:
             raise UserError(f"FieldbusEnv: reward {reward!r} is unknown; choose 'tracking' or None")
         if render_mode is not None:
-            raise UserError(f"FieldbusEnv: render_mode {render_mode!r} is not offered; render gen's data with `hybridmech view` instead")
+            raise UserError(
+                f"FieldbusEnv: render_mode {render_mode!r} is not offered; render gen's data with `hybridmech render DATA --episode K` instead"
+            )
         self.scenario = _scenario(scenario)
         self.configs = configurations(dof if model is None else None, model, self.scenario)
         lead = self.configs[0]
@@ -221,6 +223,8 @@ def _scenario(value) -> Scenario:
         return value
     if isinstance(value, dict):  # the stored form (EnvSpec kwargs must be JSON)
         return from_json(json.dumps(value))
+    if isinstance(value, str) and value.lstrip().startswith("{"):  # a dataset's `scenario` attribute
+        return from_json(value)
     if isinstance(value, str | Path):
         return load_scenario(value)
     raise UserError(f"FieldbusEnv: scenario must be a name, a path, a Scenario or its JSON table, not {type(value).__name__}")

@@ -4,6 +4,7 @@ it is a gymnasium environment (registered, ``check_env``, 1000 random steps); ba
 
 import dataclasses
 import json
+import re
 import subprocess
 import sys
 import warnings
@@ -18,6 +19,7 @@ from hybridmech.core.errors import UserError
 from hybridmech.data import open_dataset
 from hybridmech.gen import generate
 from hybridmech.gen.env import ENV_ID, FieldbusEnv
+from tests.helpers.cli import ROOT
 from tests.helpers.gen import small
 
 
@@ -155,3 +157,14 @@ def test_import_hybridmech_loads_no_gymnasium():
     probe = "import sys, hybridmech; assert 'gymnasium' not in sys.modules; env = hybridmech.FieldbusEnv; print(env.__module__, 'hybridmech/Fieldbus-v0' in sys.modules['gymnasium'].registry)"
     done = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, check=True)
     assert done.stdout.split() == ["hybridmech.gen.env", "True"]
+
+
+def test_the_worked_examples_in_the_docs_run(dof6, capsys):
+    text = (ROOT / "docs" / "env.md").read_text()
+    code = re.search(r"<!-- example: FieldbusEnv -->\n```python\n(.*?)```", text, re.S)[1]
+    exec(compile(code.replace('"data/dof6.h5"', repr(str(dof6))), "env.md", "exec"), {})
+    assert capsys.readouterr().out.strip() == "23 of 23 channels bit for bit over 2000 cycles; truncated: True"
+    registry = re.search(r"registers the id\):\n\n```python\n(.*?)```", text, re.S)[1]
+    exec(compile(registry, "env.md", "exec"), {})
+    readme = re.search(r"## A gymnasium environment with the fieldbus.*?```python\n(.*?)```", (ROOT / "README.md").read_text(), re.S)[1]
+    exec(compile(readme, "README.md", "exec"), {})
