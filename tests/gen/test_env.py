@@ -168,3 +168,16 @@ def test_the_worked_examples_in_the_docs_run(dof6, capsys):
     exec(compile(registry, "env.md", "exec"), {})
     readme = re.search(r"## A gymnasium environment with the fieldbus.*?```python\n(.*?)```", (ROOT / "README.md").read_text(), re.S)[1]
     exec(compile(readme, "README.md", "exec"), {})
+
+
+def test_environments_side_by_side_keep_their_own_memory():
+    # gen's chunks share scratch memory per process; two environments stepped in turn must not
+    env_a, env_b, alone = (FieldbusEnv(dof=6, scenario=small()) for _ in range(3))
+    env_a.reset(options={"episode": 0})
+    env_b.reset(options={"episode": 4})
+    alone.reset(options={"episode": 0})
+    for _ in range(300):
+        a = env_a.step(env_a.scenario_action())[4]["frame"]
+        env_b.step(env_b.scenario_action())
+        b = alone.step(alone.scenario_action())[4]["frame"]
+        assert all(np.array_equal(a[name], b[name]) for name in a)
