@@ -94,7 +94,8 @@ class FieldbusEnv(gym.Env):
         lead = self.configs[0]
         J, A = lead.model.njnt, len(lead.actuated_dofs)
         self.act = lead.actuated_dofs
-        self._config, self._episode, self._seed = _config(config, len(self.configs)), _index(episode, "episode"), seed
+        self._config, self._episode = _config(config, len(self.configs)), _index(episode, "episode")
+        self._seed = None if seed is None else _index(seed, "seed")
         self._reward = reward
         self._next: int | None = None  # the episode index a reset without one runs; None before the first
         self._k: int | None = None  # the cycle the next step runs; None: reset() first
@@ -130,7 +131,7 @@ class FieldbusEnv(gym.Env):
         kin = LoopKinematics(inp.mechs[0])
         arrays = {name: np.array(value) for name, value in loop_arrays(inp, kin, draws).items()}
         logs = {name: np.array(value) for name, value in block_logs(inp, frames=1).items()}
-        self._inp, self._draws, self._a, self._logs = inp, draws, arrays, logs
+        self._inp, self._draws = inp, draws
         self._loop = NumpyCycles(inp, kin, arrays=arrays, logs=logs)
         self._post = BlockPost(inp, kin, draws, logs)
         self._velocity = LiveWindowVelocity(inp.window, (inp.model.nv,))
@@ -192,12 +193,13 @@ class FieldbusEnv(gym.Env):
         return np.minimum(np.maximum(cmd, self._low), self._high)  # a drive saturates; an in-range command passes bit for bit
 
     def _failure(self, errors: dict, channels: dict) -> str:
-        """Why the episode cannot go on (gen would drop it), or ''."""
+        """Why the episode cannot go on (gen would drop it), or '': called before ``_k`` advances."""
         t = float(channels["time"][0, 0])
         if errors:
             return f"MuJoCo error at t={t:.3f} s: {errors[0]}"
         qpos, qvel, limit = self._loop.qpos, self._loop.qvel, self._inp.max_speed
-        if not (np.isfinite(qpos).all() and np.isfinite(qvel).all() and np.abs(qvel).max() < limit):
+        checked = (self._k + 1) % self._inp.check_cycles == 0  # the speed where gen checks it: the episodes gen drops end here
+        if not (np.isfinite(qpos).all() and np.isfinite(qvel).all()) or (checked and not np.abs(qvel).max() < limit):
             return f"state diverged at t={t:.3f} s (non-finite or faster than {limit:g})"
         return next(iter(self._post.rejections(channels).values()), "")
 

@@ -19,6 +19,9 @@ from hybridmech.core.errors import UserError
 from hybridmech.data import open_dataset
 from hybridmech.gen import generate
 from hybridmech.gen.env import ENV_ID, FieldbusEnv
+from hybridmech.gen.plan import configurations
+from hybridmech.sim.chunk import simulate_chunk
+from hybridmech.sim.episodes import tasks_for
 from tests.helpers.cli import ROOT
 from tests.helpers.gen import small
 
@@ -181,3 +184,26 @@ def test_environments_side_by_side_keep_their_own_memory():
         env_b.step(env_b.scenario_action())
         b = alone.step(alone.scenario_action())[4]["frame"]
         assert all(np.array_equal(a[name], b[name]) for name in a)
+
+
+def test_it_ends_the_episodes_gen_drops():
+    # stiff undamped gains behind two cycles of latency: some episodes go unstable (tests/sim/test_fieldbus.py)
+    sc = small(episodes=4)
+    sc = sc.replace(
+        fieldbus=dataclasses.replace(sc.fieldbus, latency_cycles=2),
+        controller=dataclasses.replace(sc.controller, bandwidth_hz=30.0, damping_ratio=0.0),
+    )
+    gens = [r["status"] == "diverged" for r in simulate_chunk(configurations(6, None, sc), tasks_for(sc), sc)]
+    assert 0 < sum(gens) < len(gens)
+    env, ended = FieldbusEnv(dof=6, scenario=sc), []
+    for episode in range(sc.episodes):
+        env.reset(options={"episode": episode})
+        terminated = truncated = False
+        while not (terminated or truncated):
+            _, reward, terminated, truncated, info = env.step(env.scenario_action())
+        ended.append(terminated)
+        if terminated:
+            assert info["reason"].startswith("state diverged at t=") and "\n" not in info["reason"]
+            with pytest.raises(UserError, match="the episode has ended"):
+                env.step(np.zeros(4))
+    assert ended == gens
