@@ -60,7 +60,8 @@ class FieldbusEnv(gym.Env):
     actuator (gen's ``ctrl_cmd``), clipped to the motors' limits; it reaches the drive
     ``latency_cycles`` later unless its frame drops. The reward (``reward="tracking"``) is
     −‖θ_exact − θ_ref‖₂ (rad) of the actuated joints at cycle k's sample; ``None`` gives 0.
-    ``info["frame"]`` holds every channel gen logs for cycle k (``docs/format.md``).
+    ``info["frame"]`` holds every channel gen logs for cycle k (``docs/format.md``), and
+    ``info["scenario_action"]`` the command the scenario's controller sends next (``scenario_action``).
 
     ``scenario`` (a name, a path, a ``Scenario``, or its stored JSON, text or table), ``dof`` / ``model``
     pick what gen would run; ``seed`` (default the scenario's), ``episode`` (its index in gen's
@@ -121,7 +122,8 @@ class FieldbusEnv(gym.Env):
         task = EpisodeTask(index, index % C if config is None else config, families[(index // C) % len(families)])
         self._start(scenario, task)
         self._next = index + 1
-        return self._observation(), {"episode": index, "config": task.config, "family": task.family, "seed": scenario.seed}
+        info = {"episode": index, "config": task.config, "family": task.family, "seed": scenario.seed}
+        return self._observation(), info | {"scenario_action": self.scenario_action()}
 
     def _start(self, scenario: Scenario, task: EpisodeTask) -> None:
         """Episode ``task`` set up as gen's chunk of one, in memory of its own (gen's is shared scratch)."""
@@ -176,6 +178,8 @@ class FieldbusEnv(gym.Env):
             return self._observation(), reward, True, False, info
         truncated = self._k == self._inp.cycles
         self._sample()
+        if not truncated:  # the scripted policy through any wrapper: step(info["scenario_action"])
+            info["scenario_action"] = self.scenario_action()
         return self._observation(), reward, False, truncated, info
 
     def _action(self, action) -> np.ndarray:

@@ -24,9 +24,8 @@ def test_recover_environment_reruns_the_exported_episodes(dof6, tmp_path, monkey
     assert (info["episode"], info["config"]) == (source, config)
     seen, logged = [], []
     for k in range(1000):
-        action = env.unwrapped.scenario_action()
         before = obs
-        obs, reward, terminated, truncated, info = env.step(action)
+        obs, reward, terminated, truncated, info = env.step(info["scenario_action"])  # through gym.make's wrappers
         assert not (terminated or truncated) and np.isfinite(reward)
         if k % 10 == 0:  # the export's frames at 100 fps: every 10th cycle of the 1 kHz log
             seen.append(np.concatenate([before["q"], before["qd"], obs["tau"]]))  # the sample's readings, then the cycle's torque

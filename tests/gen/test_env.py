@@ -26,18 +26,20 @@ from tests.helpers.cli import ROOT
 from tests.helpers.gen import small
 
 
-def rollout(env: FieldbusEnv, cycles: int, **reset):
-    """The scenario's own controller through ``env`` for ``cycles`` steps: the frames of
-    ``info["frame"]`` stacked per channel, and the observations before and after each step."""
-    obs, _ = env.reset(**reset)
+def rollout(env: FieldbusEnv, cycles: int, *, via_info: bool, **reset):
+    """The scenario's own controller through ``env`` for ``cycles`` steps (its commands from
+    ``info["scenario_action"]`` or ``scenario_action()``): the frames of ``info["frame"]``
+    stacked per channel, and the observations before and after each step."""
+    obs, info = env.reset(**reset)
     frames, before, after = [], [obs], []
     for _ in range(cycles):
-        obs, reward, terminated, truncated, info = env.step(env.scenario_action())
+        action = info["scenario_action"] if via_info else env.scenario_action()
+        obs, reward, terminated, truncated, info = env.step(action)
         assert not terminated and np.isfinite(reward)
         frames.append(info["frame"])
         after.append(obs)
         before.append(obs)
-    assert truncated  # gen's episode ends where the env's does
+    assert truncated and "scenario_action" not in info  # gen's episode ends where the env's does
     stack = {name: np.stack([f[name] for f in frames]) for name in frames[0]}
     return stack, before[:-1], after
 
@@ -49,12 +51,12 @@ def assert_bits(name, ours, gens):
     )
 
 
-def assert_reproduces(path, env: FieldbusEnv, rows, **reset):
+def assert_reproduces(path, env: FieldbusEnv, rows, *, via_info=False, **reset):
     with open_dataset(path) as ds:
         for row in rows:
             ep = ds.episode(row)
             K = len(ep["time"])
-            frames, before, after = rollout(env, K, options={"episode": int(ds.episodes.index[row])}, **reset)
+            frames, before, after = rollout(env, K, via_info=via_info, options={"episode": int(ds.episodes.index[row])}, **reset)
             assert set(frames) == set(ep)
             for name, gens in ep.items():  # every channel, measured and exact
                 assert_bits(f"row {row} {name}", frames[name], gens)
@@ -89,7 +91,7 @@ def test_bit_for_bit_under_a_harsher_bus_and_a_nominal_model_controller(tmp_path
     env = FieldbusEnv(dof=7, scenario=sc.replace(seed=0))
     with open_dataset(out) as ds:
         assert ds.episodes.valid.all() and ds.read("dropped", 0).any()
-    assert_reproduces(out, env, [0, 2], seed=11)  # reset(seed=) is the scenario's seed
+    assert_reproduces(out, env, [0, 2], via_info=True, seed=11)  # reset(seed=) is the scenario's seed
 
 
 def test_registered_and_checked_by_gymnasium():
@@ -105,7 +107,7 @@ def test_a_thousand_random_steps_stay_in_the_spaces():
     env = gym.make(ENV_ID, reward="tracking")
     env.action_space.seed(0)
     obs, info = env.reset(seed=0)
-    assert info == {"episode": 0, "config": 0, "family": "smooth", "seed": 0}
+    assert info.pop("scenario_action").shape == (4,) and info == {"episode": 0, "config": 0, "family": "smooth", "seed": 0}
     for _ in range(1000):
         obs, reward, terminated, truncated, info = env.step(env.action_space.sample())
         assert not (terminated or truncated)
@@ -119,7 +121,12 @@ def test_a_thousand_random_steps_stay_in_the_spaces():
 def test_options_pick_the_episode_and_configuration():
     env = FieldbusEnv(dof=6, scenario=small(), reward=None)
     _, info = env.reset(seed=4, options={"episode": 7, "config": 2})
-    assert info == {"episode": 7, "config": 2, "family": "point_to_point", "seed": 4}  # gen's family of episode 7
+    assert {k: v for k, v in info.items() if k != "scenario_action"} == {
+        "episode": 7,
+        "config": 2,
+        "family": "point_to_point",
+        "seed": 4,
+    }  # gen's family of episode 7
     a = [env.step(env.scenario_action())[0]["q"] for _ in range(50)]
     env.reset(seed=4, options={"episode": 7, "config": 2})
     b = [env.step(env.scenario_action())[0]["q"] for _ in range(50)]
