@@ -207,9 +207,7 @@ def test_an_unknown_suite_is_refused_with_the_choices():
 def test_tiny_loader_suite_measures_both_paths_and_memory_per_size(tmp_path):
     from hybridmech.bench import loader
 
-    settings = LoaderSettings(
-        episodes=6, duration_s=1.5, sizes=(1, 2), models=("linear",), steps=4, rounds=2, memory_model="linear", memory_steps=5, min_round_s=0
-    )
+    settings = LoaderSettings(episodes=6, duration_s=1.5, sizes=(1, 2), models=("linear",), steps=4, rounds=2, memory_model="linear", memory_steps=5, min_round_s=0)
     result = loader.run(settings, out=tmp_path, quick=True)
     r = result.data["overhead"]["linear"]
     assert r["step_s_loader"] > 0 and r["step_s_in_memory"] > 0 and r["steps"] == 4
@@ -237,9 +235,7 @@ def test_tiny_train_suite_times_every_path_in_fresh_processes(tmp_path):
     from hybridmech.bench import train_speed
     from hybridmech.bench.settings import TrainSpeedSettings
 
-    settings = TrainSpeedSettings(
-        episodes=6, duration_s=3.0, models=("linear", "st"), paper_models=(), steps=2, rounds=1, batch_size=32, min_round_s=0
-    )
+    settings = TrainSpeedSettings(episodes=6, duration_s=3.0, models=("linear", "st"), paper_models=(), steps=2, rounds=1, batch_size=32, min_round_s=0)
     result = train_speed.run(settings, out=tmp_path, quick=True)
     for name in ("linear", "st"):
         cell = result.data[f"{name}@cpu-small"]
