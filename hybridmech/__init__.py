@@ -6,9 +6,10 @@ MuJoCo): ``build`` a mechanism, ``load_scenario``, ``generate`` a dataset, ``ope
 ``verify`` it against its embedded physics, ``pack`` it; ``load_recipe`` and ``train`` a
 predictor, ``evaluate`` a run, ``load_predictor`` of a trained run; ``WindowDataset`` (a
 map-style torch Dataset of training windows) and its ``collate_windows``; ``export`` to Minari
-or LeRobot. ``docs/library.md`` walks them end to end. The layers behind them are the
-subpackages ``core``, ``sim``, ``data``, ``gen``, ``learn``, ``bench``, ``view`` and ``cli``
-(README, "The code").
+or LeRobot; ``FieldbusEnv``, a gymnasium environment over gen's fieldbus cycle (importing it
+registers ``hybridmech/Fieldbus-v0``). ``docs/library.md`` walks them end to end. The layers
+behind them are the subpackages ``core``, ``sim``, ``data``, ``gen``, ``learn``, ``bench``,
+``view``, ``export`` and ``cli`` (README, "The code").
 """
 
 import importlib as _importlib
@@ -36,10 +37,12 @@ _PUBLIC = {
     "WindowDataset": ("hybridmech.learn.dataset", "WindowDataset"),
     "collate_windows": ("hybridmech.learn.dataset", "collate_windows"),
     "export": ("hybridmech.export", "export"),
+    "FieldbusEnv": ("hybridmech.gen.env", "FieldbusEnv"),
 }
 __all__ = [  # spelled out for the tools that read it statically; the same names as _PUBLIC
     "__version__", "build", "load_scenario", "generate", "open_dataset", "verify", "pack", "load_recipe", "train",
     "evaluate", "load_predictor", "WindowDataset", "collate_windows", "export",
+    "FieldbusEnv",
 ]  # fmt: skip
 assert __all__[1:] == list(_PUBLIC)
 
@@ -48,6 +51,7 @@ if TYPE_CHECKING:  # what IDEs and type checkers see; at run time each loads on 
     from hybridmech.data.reader import open_dataset
     from hybridmech.data.verify import verify
     from hybridmech.export import export
+    from hybridmech.gen.env import FieldbusEnv
     from hybridmech.gen.run import generate
     from hybridmech.learn.dataset import WindowDataset, collate_windows
     from hybridmech.learn.evaluate import evaluate_run as evaluate
