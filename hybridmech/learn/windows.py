@@ -38,6 +38,7 @@ import torch
 
 from hybridmech.core.errors import UserError
 from hybridmech.data.reader import bulk_reader, file_identity
+from hybridmech.data.splits import split_rows
 from hybridmech.learn.checks import check_data, check_distinct_episodes, check_holdout
 
 MODALITIES = ("q", "qd", "tau")  # the paper's three input modes: angle, velocity, torque
@@ -143,25 +144,16 @@ class Source:
 
     def episodes_of(self, split: str, holdout: list[int]) -> np.ndarray:
         """Episode rows of a split: train/val/test (minus held-out configurations), ood (the held-out
-        configurations), config:K (every episode of configuration K), all."""
-        held = np.isin(self.episode_config, holdout)
-        valid = self.episode_length > 0
-        if split in ("train", "val", "test"):
-            mask = self.splits[split] & ~held
-        elif split == "ood":
-            mask = held & valid
-        elif split == "all":
-            mask = valid
-        elif split.startswith("config:") and split[7:].isdigit():
-            k, configs = int(split[7:]), len(self.config_mjcf)
-            if k >= configs:
-                raise UserError(
-                    f"{self.path}: split {split!r} names configuration {k}, but the file has {configs} (0…{configs - 1}); choose one of those"
-                )
-            mask = (self.episode_config == k) & valid
-        else:
-            raise UserError(f"unknown split {split!r}; choose one of: train, val, test, ood (held-out configurations), config:K, all")
-        return np.flatnonzero(mask)
+        configurations), config:K (every episode of configuration K), all (``data.splits``)."""
+        return split_rows(
+            split,
+            masks=self.splits,
+            config=self.episode_config,
+            valid=self.episode_length > 0,
+            holdout=holdout,
+            configs=len(self.config_mjcf),
+            where=self.path,
+        )
 
 
 def _config_id(ds, k: int) -> str:
