@@ -27,6 +27,7 @@ FLAGS = {
     "episode": "--episode", "fps": "--fps", "seconds": "--seconds", "track": "--track", "device": "--device",
     "max_minutes": "--max-minutes", "recipe": "--recipe", "resume": "--resume", "epochs": "--epochs", "horizon": "--horizon",
     "logger": "--logger", "holdout_configs": "--holdout-config", "allow_changed_data": "--allow-changed-data",
+    "split": "--split", "license": "--license",
 }  # fmt: skip
 
 # The choices of the enumerated flags. They are spelled out here so that the CLI starts without

@@ -57,20 +57,53 @@ def export(
         Path | None,
         typer.Option(
             "--out",
-            help="lerobot: the dataset folder (default: DATA's name without .h5); minari: the datasets root (default: MINARI_DATASETS_PATH or ~/.minari/datasets).",
+            help="lerobot: the dataset folder (default: DATA's name without .h5, -SPLIT appended unless --split all); minari: the datasets root (default: MINARI_DATASETS_PATH or ~/.minari/datasets).",
         ),
     ] = None,
     name: Annotated[
-        str | None, typer.Option("--name", help="Dataset id (minari: namespace/name-vN, default hybridmech/STEM-v0; lerobot: repo id).")
+        str | None,
+        typer.Option("--name", help="Dataset id (minari: namespace/name-vN, default hybridmech/STEM-v0 or STEM-SPLIT-v0; lerobot: repo id)."),
     ] = None,
     fps: Annotated[float, typer.Option("--fps", help="Frame rate of the export: the 1 kHz log is decimated to it (a divisor of 1000).")] = 100.0,
+    split: Annotated[
+        str,
+        typer.Option(
+            "--split",
+            help="Episodes to export: train, val, test, ood (the --holdout-config configurations), config:K or all. "
+            "Train on a --split train export: LeRobot and Minari read every episode of a dataset.",
+        ),
+    ] = "all",
+    holdout_config: Annotated[
+        list[int] | None,
+        typer.Option("--holdout-config", metavar="K", help="Configuration K is held out: out of train/val/test, the ood split. Repeatable."),
+    ] = None,
+    license: Annotated[str, typer.Option("--license", help="lerobot: the dataset card's license (a Hub identifier).")] = "apache-2.0",
+    author: Annotated[str, typer.Option("--author", help="minari: the dataset's author.")] = "hybridmech",
+    author_email: Annotated[str | None, typer.Option("--author-email", help="minari: the author's e-mail or other contact.")] = None,
+    code_permalink: Annotated[
+        str | None,
+        typer.Option("--code-permalink", help="minari: a link to the code that made the data (default: the hybridmech release and gen command)."),
+    ] = None,
 ):
-    """Export every episode (measured state, commands, exact channels, configuration, split) to Minari or LeRobot."""
+    """Export the episodes of a split (measured state, commands, environment state, exact channels, configuration, split) to Minari or LeRobot."""
     from hybridmech.export import export as run_export
 
     with progress_bar("export", "episodes") as on_progress:
-        result = run_export(data, to, out=out, name=name, fps=fps, on_progress=on_progress)
+        result = run_export(
+            data,
+            to,
+            out=out,
+            name=name,
+            fps=fps,
+            split=split,
+            holdout_configs=holdout_config or [],
+            license=license,
+            author=author,
+            author_email=author_email,
+            code_permalink=code_permalink,
+            on_progress=on_progress,
+        )
     console.print(
-        f"exported {result.episodes} episodes ({result.frames:,} frames at {result.fps:g} fps) of {data} to {result.format} {result.name} at {result.path}",
+        f"exported {result.episodes} episodes ({result.frames:,} frames at {result.fps:g} fps, split {split}) of {data} to {result.format} {result.name} at {result.path}",
         soft_wrap=True,
     )

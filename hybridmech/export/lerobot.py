@@ -9,10 +9,15 @@ or an older torch than this project pins).
       meta/episodes/chunk-000/file-000.parquet   per episode: length, tasks, data file and row range,
                                                  its stats, and hybridmech's config / split / source row
       meta/hybridmech.json                       joint names, units, splits, every configuration's MJCF
+      README.md                                  the dataset card the Hub shows (``card``)
 
-Episodes are ordered train, then val, then test, so ``info.json``'s ``splits`` keep hybridmech's
-as LeRobot's "start:end" episode ranges. Data files are split at ``data_files_size_in_mb`` (100 MB)
-and chunk directories at ``chunks_size`` (1000 files), as LeRobot writes them.
+Only the episodes of the split asked for are written (``--split``: LeRobot's loaders and training
+factories read every episode of a root); they are ordered train, val, test, ood, so ``info.json``'s
+``splits`` keep hybridmech's as LeRobot's "start:end" episode ranges. Data files are split at
+``data_files_size_in_mb`` (100 MB) and chunk directories at ``chunks_size`` (1000 files), as LeRobot
+writes them. Feature names follow what LeRobot's policies type by prefix: ``observation.*`` are
+inputs (``observation.environment_state`` the one ACT and Diffusion require without images),
+``action`` the only output; the applied command is ``observation.applied_command``.
 """
 
 from __future__ import annotations
@@ -28,7 +33,8 @@ import numpy as np
 from hybridmech.core import interrupt
 from hybridmech.core.errors import UserError
 from hybridmech.core.lock import exclusive
-from hybridmech.export.episodes import Exported, Plan, _installed
+from hybridmech.export.card import card
+from hybridmech.export.episodes import SPLIT_INDEX, SPLITS, Exported, Plan, _installed
 
 CODEBASE_VERSION = "v3.0"
 CHUNKS_SIZE = 1000
@@ -39,6 +45,23 @@ QUANTILES = {"q01": 0.01, "q10": 0.10, "q50": 0.50, "q90": 0.90, "q99": 0.99}
 INDEX_FEATURES = ("timestamp", "frame_index", "episode_index", "index", "task_index")
 
 
+def feature_of(name: str) -> str:
+    """The LeRobot feature of an extra channel: the applied command an input beside the state (a
+    name starting with "action" would make LeRobot's policies predict it), the rest exact channels."""
+    return "observation.applied_command" if name == "ctrl_applied" else f"observation.exact.{name}"
+
+
+def _names(plan: Plan, name: str, width: int) -> list[str] | None:
+    """Per-component names of channel ``name`` (``width`` components), where they are known."""
+    if name == "ee_pos":
+        return ["x", "y", "z"]
+    if name == "ee_quat":
+        return ["w", "x", "y", "z"]
+    A, J = plan.actuator_joints, plan.joint_names
+    joints = A if name == "ctrl_applied" or name.startswith(("q_ref", "qd_ref", "qdd_ref")) else J
+    return [f"{name}.{j}" for j in joints] if width == len(joints) else None
+
+
 def _features(plan: Plan, ds) -> dict[str, dict]:
     """``info.json`` features: name -> dtype, shape, names."""
     J = plan.joint_names
@@ -47,24 +70,23 @@ def _features(plan: Plan, ds) -> dict[str, dict]:
         "action": {"dtype": "float32", "shape": [len(plan.actuator_joints)], "names": [f"ctrl_cmd.{j}" for j in plan.actuator_joints]},
     }
     shapes = {c["name"]: c["shape"] for c in ds.schema}
+    width = {name: int(np.prod(shapes[name], dtype=np.int64)) if shapes[name] else 1 for name in dict.fromkeys([*plan.extra, *plan.environment])}
+    if plan.environment:
+        names = []
+        for c in plan.environment:
+            parts = _names(plan, c, width[c]) or [f"{c}.{i}" for i in range(width[c])]
+            names += [f"{c}.{p}" for p in parts] if c in ("ee_pos", "ee_quat") else parts
+        feats["observation.environment_state"] = {"dtype": "float32", "shape": [len(names)], "names": names}
     for name in plan.extra:
-        width = int(np.prod(shapes[name], dtype=np.int64)) if shapes[name] else 1
-        names = (
-            [f"{name}.{j}" for j in (plan.actuator_joints if name == "ctrl_applied" else J)]
-            if width in (len(J), len(plan.actuator_joints)) and name not in ("ee_pos", "ee_quat")
-            else None
-        )
-        if name == "ee_pos":
-            names = ["x", "y", "z"]
-        elif name == "ee_quat":
-            names = ["w", "x", "y", "z"]
-        feats[f"observation.exact.{name}" if name != "ctrl_applied" else "action.applied"] = {
+        feats[feature_of(name)] = {
             "dtype": "uint8" if name == "dropped" else "float32",
-            "shape": [width],
-            "names": names,
+            "shape": [width[name]],
+            "names": _names(plan, name, width[name]),
         }
-    feats["config_index"] = {"dtype": "int64", "shape": [1], "names": None}
     feats |= {
+        "config_index": {"dtype": "int64", "shape": [1], "names": None},
+        "split_index": {"dtype": "int64", "shape": [1], "names": None},
+        "bus_time": {"dtype": "float32", "shape": [1], "names": None},
         "timestamp": {"dtype": "float32", "shape": [1], "names": None},
         "frame_index": {"dtype": "int64", "shape": [1], "names": None},
         "episode_index": {"dtype": "int64", "shape": [1], "names": None},
@@ -85,12 +107,15 @@ def _columns(plan: Plan, ds, feats, row: int, episode: int, start: int) -> dict[
     ep = plan.episode(ds, row)
     n = len(ep["time"])
     cols = {"observation.state": ep["state"].astype(np.float32), "action": ep["action"].astype(np.float32)}
+    if plan.environment:
+        cols["observation.environment_state"] = ep["environment_state"].astype(np.float32)
     for name in plan.extra:
-        key = f"observation.exact.{name}" if name != "ctrl_applied" else "action.applied"
-        cols[key] = ep[name].reshape(n, -1).astype(feats[key]["dtype"])
+        cols[feature_of(name)] = ep[name].reshape(n, -1).astype(feats[feature_of(name)]["dtype"])
     cols |= {
         "config_index": np.full(n, plan.config_of(ds, row), np.int64),
-        "timestamp": ep["time"].astype(np.float32),
+        "split_index": np.full(n, SPLIT_INDEX[plan.splits[episode]], np.int64),
+        "bus_time": ep["time"].astype(np.float32),  # the drives' sample times (cycle jitter accumulated)
+        "timestamp": (np.arange(n) / plan.fps).astype(np.float32),  # the nominal grid LeRobot indexes frames (and video) by
         "frame_index": np.arange(n, dtype=np.int64),
         "episode_index": np.full(n, episode, np.int64),
         "index": np.arange(start, start + n, dtype=np.int64),
@@ -116,7 +141,7 @@ def staging_path(folder: Path) -> Path:
     return folder.with_name(f".{folder.name}.partial")
 
 
-def write(ds, plan: Plan, *, folder: Path, name: str | None, on_progress=None) -> Exported:
+def write(ds, plan: Plan, *, folder: Path, name: str | None, card_info: dict | None = None, on_progress=None) -> Exported:
     """Write the LeRobot folder ``folder``: into its hidden sibling (``staging_path``) first,
     renamed into place once complete, so an interrupted export leaves no half dataset under the
     name (and the next one, which removes what the interrupted one left, starts afresh)."""
@@ -133,7 +158,7 @@ def write(ds, plan: Plan, *, folder: Path, name: str | None, on_progress=None) -
             raise UserError(f"{folder} already exists and is not an empty folder; choose another --out or delete it")
         shutil.rmtree(staging, ignore_errors=True)  # an interrupted export's
         try:
-            exported = _write(ds, plan, staging, name or folder.name, on_progress)
+            exported = _write(ds, plan, staging, name or folder.name, card_info or {}, on_progress)
             interrupt.check()  # an interrupt that a library callback swallowed: never publish after it
             with interrupt.held():
                 os.replace(staging, folder)  # onto nothing, or onto an empty folder
@@ -144,7 +169,7 @@ def write(ds, plan: Plan, *, folder: Path, name: str | None, on_progress=None) -
     return exported
 
 
-def _write(ds, plan: Plan, folder: Path, name: str, on_progress) -> Exported:
+def _write(ds, plan: Plan, folder: Path, name: str, card_info: dict, on_progress) -> Exported:
     pa = _installed("pyarrow", "LeRobot")
     pq = _installed("pyarrow.parquet", "LeRobot")
     pd = _installed("pandas", "LeRobot")
@@ -205,7 +230,7 @@ def _write(ds, plan: Plan, folder: Path, name: str, on_progress) -> Exported:
     stats = {key: _stats(np.concatenate(parts)) for key, parts in totals.items()}
     (meta / "stats.json").write_text(json.dumps(stats, indent=2))
     ranges, start = {}, 0
-    for split in ("train", "val", "test"):
+    for split in SPLITS:
         count = plan.splits.count(split)
         if count:
             ranges[split] = f"{start}:{start + count}"
@@ -227,4 +252,5 @@ def _write(ds, plan: Plan, folder: Path, name: str, on_progress) -> Exported:
     }
     (meta / "info.json").write_text(json.dumps(info, indent=4))
     (meta / "hybridmech.json").write_text(json.dumps({"repo_id": name, **plan.metadata}, indent=2))
+    (folder / "README.md").write_text(card(plan, info, name=name, **card_info))
     return Exported("lerobot", name, folder, len(episodes), frames, plan.fps)

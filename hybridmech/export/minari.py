@@ -1,10 +1,11 @@
 """A Minari dataset written with Minari's own API (``minari.create_dataset_from_buffers``).
 
-One Minari episode per hybridmech episode, in split order (train, val, test): ``observations``
-(n, 3J) the measured state at each of the n frames, ``actions`` (n − 1, A) the command over each
-interval between them, zero rewards, no termination, truncated at the end (an episode ends on
-time), and ``infos`` the extra channels at every frame (n, …) plus ``time``. Each episode's
-``options`` hold its configuration, split and source row; the dataset metadata key
+One Minari episode per hybridmech episode of the split asked for, in split order (train, val,
+test, ood): ``observations`` (n, 3J) the measured state at each of the n frames, ``actions``
+(n − 1, A) the command over each interval between them, zero rewards, no termination, truncated at
+the end (an episode ends on time), and ``infos`` the extra channels at every frame (n, …) plus
+``time``, ``config_index`` and ``split_index`` (per step, so ``minari combine`` keeps them). Each
+episode's ``options`` hold its configuration, split and source row; the dataset metadata key
 ``hybridmech`` holds the joint names, units, splits and every configuration's MJCF.
 """
 
@@ -22,7 +23,7 @@ import numpy as np
 from hybridmech.core import interrupt
 from hybridmech.core.errors import UserError
 from hybridmech.core.lock import exclusive
-from hybridmech.export.episodes import Exported, Plan, _installed
+from hybridmech.export.episodes import SPLIT_INDEX, Exported, Plan, _installed
 
 # (namespace/…/)name-vN, each part letters, digits, _ and - (not first): what Minari's own
 # parse_dataset_id accepts, and nothing that leaves the datasets root as a path ("..", "/x", "a.b")
@@ -52,9 +53,22 @@ def check_name(name: str) -> None:
         )
 
 
-def default_name(ds) -> str:
+def default_name(ds, suffix: str = "") -> str:
     stem = re.sub(r"[^A-Za-z0-9_]+", "_", Path(ds.path).name.removesuffix(".h5")).strip("_") or "dataset"
-    return f"hybridmech/{stem}-v0"
+    return f"hybridmech/{stem}{suffix}-v0"
+
+
+def _about(about: dict, ds) -> dict:
+    """Minari's author, contact and code link (it warns of each one missing): the given ones, or
+    the hybridmech release and generating command that made the data."""
+    from hybridmech import __version__
+
+    made = str(ds.attrs.get("command", "")) or "hybridmech gen"
+    return {
+        "author": about.get("author") or "hybridmech",
+        "author_email": about.get("author_email") or "not given: set with hybridmech export --author-email",
+        "code_permalink": about.get("code_permalink") or f"hybridmech=={ds.attrs.get('hybridmech_version', __version__)} ({made})",
+    }
 
 
 @contextlib.contextmanager
@@ -80,7 +94,7 @@ def staging_path(where: Path) -> Path:
     return where.with_name(f".{where.name}.partial")
 
 
-def write(ds, plan: Plan, *, name: str | None, root: Path | None, on_progress=None) -> Exported:
+def write(ds, plan: Plan, *, name: str | None, root: Path | None, suffix: str = "", about: dict | None = None, on_progress=None) -> Exported:
     """Create Minari dataset ``name`` under ``root``: written whole, with hybridmech's metadata,
     under a hidden staging root beside it (``staging_path``) and renamed into place once complete,
     so an interrupted export leaves nothing that ``minari.load_dataset`` would take as a dataset."""
@@ -89,7 +103,7 @@ def write(ds, plan: Plan, *, name: str | None, root: Path | None, on_progress=No
     from minari.data_collector import EpisodeBuffer
     from minari.storage import get_dataset_path
 
-    name = name or default_name(ds)
+    name = name or default_name(ds, suffix)
     check_name(name)
     with _root(root):
         base = Path(get_dataset_path()).resolve()  # the datasets root (made if missing, as Minari does)
@@ -104,9 +118,9 @@ def write(ds, plan: Plan, *, name: str | None, root: Path | None, on_progress=No
         try:
             buffers, frames = _buffers(ds, plan, EpisodeBuffer, on_progress)
             with _root(staging), warnings.catch_warnings():
-                warnings.filterwarnings("ignore", message="env_spec is None")  # offline data: there is no gymnasium environment
-                # nor an eval environment, a code permalink or an author e-mail to recommend: one line on stderr is for errors
-                warnings.filterwarnings("ignore", message=r"`(code_permalink|author_email|eval_env)` is set to None")
+                # no gymnasium environment records this data yet (FieldbusEnv, #33 item 4, brings one): one line on stderr is for errors
+                warnings.filterwarnings("ignore", message="env_spec is None")
+                warnings.filterwarnings("ignore", message=r"`eval_env` is set to None")
                 J, A = len(plan.joint_names), len(plan.actuator_joints)
                 dataset = minari.create_dataset_from_buffers(
                     name,
@@ -114,11 +128,12 @@ def write(ds, plan: Plan, *, name: str | None, root: Path | None, on_progress=No
                     observation_space=spaces.Box(-np.inf, np.inf, (3 * J,), np.float64),
                     action_space=spaces.Box(-np.inf, np.inf, (A,), np.float64),
                     algorithm_name="hybridmech gen: a simulated controller tracking reference motions over a 1 kHz fieldbus",
-                    author="hybridmech",
+                    **_about(about or {}, ds),
                     description=(
-                        f"{plan.metadata['title']}: {len(buffers)} episodes at {plan.fps:g} fps exported from {Path(ds.path).name}. "
+                        f"{plan.metadata['title']}: {len(buffers)} episodes ({plan.split} split) at {plan.fps:g} fps exported from {Path(ds.path).name}. "
                         "Observations: measured q, qd, tau of every joint; actions: the controller's torque command (mean over each step). "
-                        "infos: the exact channels. Episode options: configuration, split, source row. Metadata key 'hybridmech': joint names, units, splits, MJCF."
+                        "infos: the exact channels, config_index and split_index (0 train, 1 val, 2 test, 3 ood) per step. "
+                        "Episode options: configuration, split, source row. Metadata key 'hybridmech': joint names, units, splits, MJCF."
                     ),
                 )
                 dataset.storage.update_metadata({"hybridmech": plan.metadata})
@@ -149,6 +164,7 @@ def _buffers(ds, plan: Plan, EpisodeBuffer, on_progress):
         ep = plan.episode(ds, row)
         n = len(ep["time"])
         infos = {"time": ep["time"], **{c: ep[c] for c in plan.extra}}
+        infos |= {"config_index": np.full(n, plan.config_of(ds, row), np.int64), "split_index": np.full(n, SPLIT_INDEX[split], np.int64)}
         truncations = np.zeros(n - 1, bool)
         truncations[-1] = True
         options = {

@@ -1,7 +1,9 @@
 """``hybridmech export``: a 6-episode dof7 dataset as Minari (read back by ``minari.load_dataset``)
-and as the LeRobot v3.0 layout (read back with pyarrow and ``datasets``)."""
+and as the LeRobot v3.0 layout (read back with pyarrow and ``datasets``; with ``LeRobotDataset``
+and LeRobot's policy configurations in test_lerobot.py), whole or one split at a time."""
 
 import json
+import warnings
 
 import numpy as np
 import pytest
@@ -11,14 +13,6 @@ from tests.helpers.cli import assert_one_line_error, run_cli
 
 minari = pytest.importorskip("minari", reason="the export extra is not installed: pip install -c constraints.txt -e '.[export]'")
 pq = pytest.importorskip("pyarrow.parquet")
-
-
-@pytest.fixture(scope="module")
-def dof7(tmp_path_factory):
-    out = tmp_path_factory.mktemp("export") / "dof7.h5"
-    proc = run_cli("gen", "--dof", "7", "--episodes", "6", "--duration", "1.5", "--workers", "1", "--out", out)
-    assert proc.returncode == 0, proc.stderr
-    return out
 
 
 @pytest.fixture(scope="module")
@@ -83,16 +77,12 @@ def test_lerobot_v3_layout(dof7, lerobot_dir):
     assert list(tasks["task_index"]) == [0] and tasks.index.name == "task"
 
 
-def test_lerobot_layout_loads_with_datasets_and_lerobot(lerobot_dir):
+def test_lerobot_layout_loads_with_datasets(lerobot_dir):
     datasets = pytest.importorskip("datasets")
     loaded = datasets.load_dataset("parquet", data_files=str(lerobot_dir / "data" / "*" / "*.parquet"), split="train")
     assert loaded.num_rows == 900 and len(loaded[0]["observation.state"]) == 21 and len(loaded[0]["action"]) == 5
-    try:
-        from lerobot.datasets.lerobot_dataset import LeRobotDataset
-    except ImportError:
-        pytest.skip("lerobot is not importable here (it needs Python ≥ 3.12 or torch < 2.11)")
-    frame = LeRobotDataset("hybridmech/dof7", root=lerobot_dir)[0]
-    assert frame["observation.state"].shape == (21,)
+    assert not [k for k in loaded.column_names if k.startswith("action") and k != "action"]  # the applied command is no second action
+    assert len(loaded[0]["observation.environment_state"]) == 3 + 4 + 5 + 5  # ee_pos, ee_quat, q_ref, qd_ref
 
 
 def test_fps_decimates_and_bad_requests_are_one_line(dof7, tmp_path):
@@ -103,3 +93,50 @@ def test_fps_decimates_and_bad_requests_are_one_line(dof7, tmp_path):
     assert_one_line_error(run_cli("export", dof7, "--to", "lerobot", "--out", out), "already exists")
     assert_one_line_error(run_cli("export", dof7, "--to", "lerobot", "--out", tmp_path / "x", "--fps", "300"), "divide")
     assert_one_line_error(run_cli("export", dof7, "--to", "minari", "--name", "no spaces allowed"), "minari dataset id")
+
+
+def test_split_exports_only_its_episodes_with_config_and_split_per_step(dof7, tmp_path):
+    with open_dataset(dof7) as ds:
+        config = np.asarray(ds.episodes.config)
+        train = [r for r in np.flatnonzero(ds.split("train")) if config[r] != 0]
+        ood = list(np.flatnonzero(config == 0))
+    proc = run_cli("export", dof7, "--to", "lerobot", "--split", "train", "--holdout-config", "0", cwd=tmp_path)
+    assert proc.returncode == 0, proc.stderr
+    folder = tmp_path / "dof7-train"  # the split named in the default folder: one export per split side by side
+    episodes = pq.read_table(folder / "meta" / "episodes" / "chunk-000" / "file-000.parquet").to_pylist()
+    assert [e["source_row"] for e in episodes] == train and {e["split"] for e in episodes} == {"train"}
+    info = json.loads((folder / "meta" / "info.json").read_text())
+    assert info["splits"] == {"train": f"0:{len(train)}"} and info["total_episodes"] == len(train)
+    frames = pq.read_table(folder / info["data_path"].format(chunk_index=0, file_index=0)).to_pydict()
+    assert set(frames["split_index"]) == {0} and set(frames["config_index"]) == {int(config[r]) for r in train}
+    proc = run_cli("export", dof7, "--to", "lerobot", "--split", "ood", "--holdout-config", "0", cwd=tmp_path)
+    assert proc.returncode == 0, proc.stderr
+    episodes = pq.read_table(tmp_path / "dof7-ood" / "meta" / "episodes" / "chunk-000" / "file-000.parquet").to_pylist()
+    assert [e["source_row"] for e in episodes] == ood and {e["split"] for e in episodes} == {"ood"}
+    assert_one_line_error(run_cli("export", dof7, "--to", "lerobot", "--split", "ood", cwd=tmp_path), "--holdout-config")
+    assert_one_line_error(run_cli("export", dof7, "--to", "lerobot", "--split", "training", cwd=tmp_path), "unknown split", "train, val, test, ood")
+    assert_one_line_error(run_cli("export", dof7, "--to", "minari", "--split", "all", "--holdout-config", "9", cwd=tmp_path), "out of range")
+    assert_one_line_error(run_cli("export", dof7, "--to", "lerobot", "--license", "Apache 2", cwd=tmp_path), "--license")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["dof7-ood", "dof7-train"]  # nothing written by the refused ones
+
+
+def test_minari_split_export_warns_nothing_and_combines_with_config_per_step(dof7, tmp_path, monkeypatch):
+    from hybridmech.export import export
+
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # Minari's UserWarnings (code_permalink, author_email, …) fail the test
+        for split in ("train", "val"):
+            export(dof7, "minari", split=split, author_email="lab@example.org")
+    train, val = minari.load_dataset("hybridmech/dof7-train-v0"), minari.load_dataset("hybridmech/dof7-val-v0")
+    assert train.storage.metadata["author_email"] == {"lab@example.org"} and train.storage.metadata["code_permalink"].startswith("hybridmech==")
+    with open_dataset(dof7) as ds:
+        assert len(train) == int(ds.split("train").sum()) and len(val) == int(ds.split("val").sum())
+        rows = [int(o["options"]["source_row"]) for o in train.storage.get_episode_metadata(range(len(train)))]
+        assert all(ds.split("train")[r] for r in rows)
+        combined = minari.combine_datasets([train, val], "hybridmech/dof7-trainval-v0")
+        for episode in combined.iterate_episodes():
+            n = len(episode.observations)
+            assert episode.infos["config_index"].shape == (n,) and len(set(episode.infos["split_index"])) == 1
+        configs = [int(e.infos["config_index"][0]) for e in combined.iterate_episodes()]
+        assert sorted(configs) == sorted(int(ds.episodes.config[r]) for r in np.flatnonzero(ds.split("train") | ds.split("val")))
