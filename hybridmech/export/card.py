@@ -45,6 +45,7 @@ def card(plan, info: dict, *, name: str, license: str = "apache-2.0", command: s
         f"codebase_version: {info['codebase_version']}",
         "---",
     ]
+    repo = name if "/" in name else f"USER/{name}"  # a Hub repo id has an owner
     made = [f"{source_command or '(the command is not recorded in the source file)'}   # the HDF5 source", command]
     body = [
         f"# {name}",
@@ -85,8 +86,8 @@ def card(plan, info: dict, *, name: str, license: str = "apache-2.0", command: s
         "```",
         "",
         "```bash",
-        f"hf upload {name} path/to/this/folder --repo-type dataset   # huggingface-cli upload on huggingface_hub < 1.0",
-        f"hf repos tag create {name} {info['codebase_version']} --repo-type dataset   # LeRobot loads a Hub dataset by its codebase-version tag",
+        f"hf upload {repo} path/to/this/folder --repo-type dataset   # huggingface-cli upload on huggingface_hub < 1.0",
+        f"hf repos tag create {repo} {info['codebase_version']} --repo-type dataset   # LeRobot loads a Hub dataset by its codebase-version tag",
         "```",
         "",
         "## meta/info.json",
