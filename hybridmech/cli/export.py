@@ -69,6 +69,7 @@ def export(
         str,
         typer.Option(
             "--split",
+            metavar="SPLIT",
             help="Episodes to export: train, val, test, ood (the --holdout-config configurations), config:K or all. "
             "Train on a --split train export: LeRobot and Minari read every episode of a dataset.",
         ),
@@ -77,12 +78,18 @@ def export(
         list[int] | None,
         typer.Option("--holdout-config", metavar="K", help="Configuration K is held out: out of train/val/test, the ood split. Repeatable."),
     ] = None,
-    license: Annotated[str, typer.Option("--license", help="lerobot: the dataset card's license (a Hub identifier).")] = "apache-2.0",
-    author: Annotated[str, typer.Option("--author", help="minari: the dataset's author.")] = "hybridmech",
-    author_email: Annotated[str | None, typer.Option("--author-email", help="minari: the author's e-mail or other contact.")] = None,
+    license: Annotated[
+        str, typer.Option("--license", metavar="LICENSE", help="lerobot: the dataset card's license (a Hub identifier).")
+    ] = "apache-2.0",
+    author: Annotated[str, typer.Option("--author", metavar="NAME", help="minari: the dataset's author.")] = "hybridmech",
+    author_email: Annotated[
+        str | None, typer.Option("--author-email", metavar="CONTACT", help="minari: the author's e-mail or other contact.")
+    ] = None,
     code_permalink: Annotated[
         str | None,
-        typer.Option("--code-permalink", help="minari: a link to the code that made the data (default: the hybridmech release and gen command)."),
+        typer.Option(
+            "--code-permalink", metavar="URL", help="minari: a link to the code that made the data (default: the hybridmech release and gen command)."
+        ),
     ] = None,
 ):
     """Export the episodes of a split (measured state, commands, environment state, exact channels, configuration, split) to Minari or LeRobot."""
