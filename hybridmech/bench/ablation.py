@@ -104,30 +104,7 @@ def run(settings: AblationSettings, *, out: Path, quick: bool, only: str | None 
                         "resolved": "yes" if p["resolved"] else "no",
                     }
                 )
-    scarce_rows, scarce_summary = [], []
-    for (n, _), group in _groups(sections["scarce"]).items():
-        for m, cells in group.items():
-            s = view.stats(cells)
-            scarce_summary.append(
-                {
-                    "model": m,
-                    "episodes": n,
-                    "horizon": settings.scarce_horizon,
-                    "seeds": len(cells),
-                    "ee_rmse_mm": s["rmse"],
-                    "ee_rmse_ci": s["rmse_ci"],
-                }
-            )
-            scarce_rows.append(
-                {
-                    "model": m,
-                    "training episodes": n,
-                    "H": settings.scarce_horizon,
-                    "seeds": len(cells),
-                    "RMSE [mm]": f"{s['rmse']:.3f} ± {s['rmse_std']:.3f}",
-                    "95% CI": fmt_ci(s["rmse_ci"]),
-                }
-            )
+    scarce_rows, scarce_summary = _scarce(sections, view, settings)
 
     caption, paired_caption, scarce_caption = _captions(settings, int(next(iter(evals.values()))["windows"]))
     resolved = [p for p in paired_summary if p["resolved"]]
@@ -160,6 +137,35 @@ def run(settings: AblationSettings, *, out: Path, quick: bool, only: str | None 
     }
     tables = {caption: table, paired_caption: paired_rows, scarce_caption: scarce_rows}
     return Result("ablation", summary, tables, data_out, plots)
+
+
+def _scarce(sections, view, settings: AblationSettings) -> tuple[list[dict], list[dict]]:
+    """The data-scarce rows: (table rows, summary rows), per model and number of training episodes."""
+    scarce_rows, scarce_summary = [], []
+    for (n, _), group in _groups(sections["scarce"]).items():
+        for m, cells in group.items():
+            s = view.stats(cells)
+            scarce_summary.append(
+                {
+                    "model": m,
+                    "episodes": n,
+                    "horizon": settings.scarce_horizon,
+                    "seeds": len(cells),
+                    "ee_rmse_mm": s["rmse"],
+                    "ee_rmse_ci": s["rmse_ci"],
+                }
+            )
+            scarce_rows.append(
+                {
+                    "model": m,
+                    "training episodes": n,
+                    "H": settings.scarce_horizon,
+                    "seeds": len(cells),
+                    "RMSE [mm]": f"{s['rmse']:.3f} ± {s['rmse_std']:.3f}",
+                    "95% CI": fmt_ci(s["rmse_ci"]),
+                }
+            )
+    return scarce_rows, scarce_summary
 
 
 def _captions(settings: AblationSettings, windows: int) -> tuple[str, str, str]:

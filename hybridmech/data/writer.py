@@ -53,46 +53,13 @@ def _allocated(group: h5py.Group, name: str, shape: tuple[int, ...], dtype) -> h
 
 def create(path: Path, *, mechanism, configs, scenario, episodes: int, command: str, attrs: dict | None = None) -> Layout:
     """Lay out the whole file at ``path`` (normally ``OUT.partial``) and close it."""
-    import mujoco
 
     K = scenario.cycles
     joints, actuators, loops = mechanism.model.njnt, len(mechanism.actuated_dofs), len(mechanism.loops)
     sizes = {"joints": joints, "actuators": actuators, "loops": loops}
     offsets, frame_bytes, dtypes = {}, {}, {}
     with h5py.File(path, "w", libver=("earliest", "v110"), track_order=True) as f:
-        f.attrs.update(
-            {
-                "format": FORMAT,
-                "format_version": FORMAT_VERSION,
-                "format_minor": FORMAT_MINOR,
-                "hybridmech_version": __version__,
-                "mujoco_version": mujoco.__version__,
-                "numpy_version": np.__version__,
-                "h5py_version": h5py.__version__,
-                "command": command,
-                "mechanism": mechanism.source,
-                "title": mechanism.info.title,
-                "mobility": mechanism.mobility,
-                "joint_names": json.dumps(mechanism.joint_names),
-                "joint_kinds": json.dumps([j.kind for j in mechanism.joints]),
-                "actuated": json.dumps([j.actuated for j in mechanism.joints]),
-                "joint_loops": json.dumps([j.loop for j in mechanism.joints]),
-                "actuator_joints": json.dumps([mechanism.joint_names[d] for d in mechanism.actuated_dofs]),
-                # the actuator of the stored model behind each ctrl column, and its moment arm on that
-                # joint (a tendon motor drives one joint of its tendon: docs/format.md)
-                "actuator_ids": json.dumps([int(a) for a in mechanism.actuator_of_dof]),
-                "actuator_gears": json.dumps([float(g) for g in mechanism.gear]),
-                "physics_timestep_s": scenario.fieldbus.cycle_s / scenario.fieldbus.substeps,
-                "loops": json.dumps(list(mechanism.loops)),
-                "frames_per_episode": K,
-                "cycle_s": scenario.fieldbus.cycle_s,
-                "scenario": scenario.to_json(),
-                "units": "SI: s, m, rad, kg, N, N·m; per-channel units in /schema",
-                "diverged": 0,
-                "diverged_episodes": "[]",
-                **(attrs or {}),
-            }
-        )
+        f.attrs.update(_file_attrs(mechanism, scenario, command, attrs or {}))
         schema = [
             {"name": c.name, "shape": list(frame_shape(c, **sizes)), "symbols": list(c.shape), "unit": c.unit, "description": c.description}
             for c in CHANNELS
@@ -153,6 +120,43 @@ def create(path: Path, *, mechanism, configs, scenario, episodes: int, command: 
         offsets["complete"] = f["complete"].id.get_offset()
         dtypes["complete"] = "|u1"
     return Layout(K, episodes, offsets, frame_bytes, dtypes)
+
+
+def _file_attrs(mechanism, scenario, command: str, attrs: dict) -> dict:
+    """The root attributes of a new file: versions, the command, the mechanism and the scenario."""
+    import mujoco
+
+    return {
+        "format": FORMAT,
+        "format_version": FORMAT_VERSION,
+        "format_minor": FORMAT_MINOR,
+        "hybridmech_version": __version__,
+        "mujoco_version": mujoco.__version__,
+        "numpy_version": np.__version__,
+        "h5py_version": h5py.__version__,
+        "command": command,
+        "mechanism": mechanism.source,
+        "title": mechanism.info.title,
+        "mobility": mechanism.mobility,
+        "joint_names": json.dumps(mechanism.joint_names),
+        "joint_kinds": json.dumps([j.kind for j in mechanism.joints]),
+        "actuated": json.dumps([j.actuated for j in mechanism.joints]),
+        "joint_loops": json.dumps([j.loop for j in mechanism.joints]),
+        "actuator_joints": json.dumps([mechanism.joint_names[d] for d in mechanism.actuated_dofs]),
+        # the actuator of the stored model behind each ctrl column, and its moment arm on that
+        # joint (a tendon motor drives one joint of its tendon: docs/format.md)
+        "actuator_ids": json.dumps([int(a) for a in mechanism.actuator_of_dof]),
+        "actuator_gears": json.dumps([float(g) for g in mechanism.gear]),
+        "physics_timestep_s": scenario.fieldbus.cycle_s / scenario.fieldbus.substeps,
+        "loops": json.dumps(list(mechanism.loops)),
+        "frames_per_episode": scenario.cycles,
+        "cycle_s": scenario.fieldbus.cycle_s,
+        "scenario": scenario.to_json(),
+        "units": "SI: s, m, rad, kg, N, N·m; per-channel units in /schema",
+        "diverged": 0,
+        "diverged_episodes": "[]",
+        **attrs,
+    }
 
 
 def _mjb(model) -> bytes:

@@ -33,8 +33,7 @@ import numpy as np
 import torch
 
 from hybridmech.core.errors import UserError
-from hybridmech.core.lifetime import exit_with_parent
-from hybridmech.learn import checkpoint, evaluate, logging_choice
+from hybridmech.learn import checkpoint, distributed, evaluate, logging_choice
 from hybridmech.learn.batches import Windows, loader, storage_for
 from hybridmech.learn.models import build_model, count_parameters
 from hybridmech.learn.physics_loss import PhysicsPrior
@@ -199,7 +198,7 @@ def setup(config: TrainConfig, data: list[str | Path], out: Path, resume: bool) 
     if device.type == "cuda":  # before the process group: NCCL binds each rank to the current device
         device = torch.device("cuda", int(os.environ.get("LOCAL_RANK", 0)))
         torch.cuda.set_device(device)
-    rank, world = _distributed()
+    rank, world = distributed.start()
     torch.set_num_threads(config.threads or len(os.sched_getaffinity(0)))
     if device.type == "cpu":
         torch.use_deterministic_algorithms(True, warn_only=True)
@@ -346,7 +345,7 @@ def train_epoch(run: Run) -> EpochStats:
         stats.loss_sum += loss * n
         stats.phy_sum += loss_phy * n
         run.callbacks.on_step(stats.loss_sum / stats.seen, stats.seen / max(time.perf_counter() - stats.started, 1e-9))
-        if _agree(config.max_minutes and run.elapsed() > 60 * config.max_minutes, run.world, run.device):
+        if distributed.agree(config.max_minutes and run.elapsed() > 60 * config.max_minutes, run.world, run.device):
             break  # the time budget ends the run mid-epoch: validate what we have and stop
         if run.lead and time.perf_counter() - run.last_save > config.checkpoint_every_s:
             progress["elapsed_s"] = run.elapsed()
@@ -398,7 +397,7 @@ def end_epoch(run: Run, stats: EpochStats, val: dict) -> tuple[dict, bool, bool]
     over_budget = bool(config.max_minutes) and progress["elapsed_s"] > 60 * config.max_minutes
     if stop or over_budget:
         progress["stopped"] = "early stopping on validation" if stop else f"time budget of {config.max_minutes:g} min"
-    over_budget = _agree(over_budget, run.world, run.device)
+    over_budget = distributed.agree(over_budget, run.world, run.device)
     return record, improved, stop or over_budget
 
 
@@ -462,27 +461,6 @@ def _seed_for(seed: int, bits: int) -> int:
     if seed < 1 << bits:
         return seed
     return int(np.random.SeedSequence(seed).generate_state(1, np.uint32 if bits == 32 else np.uint64)[0])
-
-
-def _distributed() -> tuple[int, int]:
-    """(rank, world size) under torchrun; starts the process group (gloo on CPU, NCCL on CUDA)."""
-    world = int(os.environ.get("WORLD_SIZE", "1"))
-    if world <= 1:
-        return 0, 1
-    if not torch.distributed.is_initialized():
-        exit_with_parent()  # a SIGKILLed torchrun does not take its ranks along: they would train on and write checkpoints
-        torch.distributed.init_process_group("nccl" if torch.cuda.is_available() else "gloo")
-    return torch.distributed.get_rank(), world
-
-
-def _agree(flag: bool, world: int, device: torch.device | str = "cpu") -> bool:
-    """Rank 0's decision on every rank (time budgets differ by a few ms between processes). The
-    tensor lives on the training device: NCCL broadcasts CUDA tensors only."""
-    if world <= 1:
-        return bool(flag)
-    value = torch.tensor([1.0 if flag else 0.0], device=device)
-    torch.distributed.broadcast(value, 0)
-    return bool(value.item())
 
 
 def _autocast(run: Run):

@@ -44,7 +44,7 @@ from hybridmech.sim.inputs import ChunkInput
 from hybridmech.sim.loop_kinematics import LoopKinematics
 from hybridmech.sim.mechanism import Mechanism
 from hybridmech.sim.native import fieldbus
-from hybridmech.sim.native.fieldbus import EpisodeOutcome
+from hybridmech.sim.native.mirrors import EpisodeOutcome
 from hybridmech.sim.numpy_loop import NumpyCycles
 from hybridmech.sim.post import BlockPost, CompiledBlockPost
 from hybridmech.sim.scenario import Scenario
@@ -116,7 +116,7 @@ def simulate_chunk(
     else:
         loop = NumpyCycles(inp, kin, arrays=state, logs=log)
 
-    n, K, B = inp.n, inp.cycles, log["time"].shape[1]
+    n, B = inp.n, log["time"].shape[1]
     alive = np.ones(n, bool)
     reasons = [""] * n
     slots = np.arange(n) if slots is None else np.asarray(slots)
@@ -132,38 +132,9 @@ def simulate_chunk(
 
     with np.errstate(all="ignore"):  # a diverging episode must not spam warnings: it is caught
         if in_c:  # the C loop, post and writer: one episode after the other, block by block
-            fd, offsets = writer.target()
-            sink = fieldbus.sink(fd, list(zip(post.sources.values(), offsets, strict=True)), K)
-            for i in range(n):
-                outcome = loop.episode(i, post.post, sink, int(slots[i]), crcs[i])
-                status = EpisodeOutcome(outcome.status)
-                if status is EpisodeOutcome.WRITE_FAILED:
-                    raise OSError(outcome.errnum, os.strerror(outcome.errnum))
-                if status in (EpisodeOutcome.DIVERGED, EpisodeOutcome.MUJOCO_ERROR):
-                    diverged(i, outcome.cycle, outcome.error.decode(errors="replace") if status is EpisodeOutcome.MUJOCO_ERROR else None)
-                elif status is EpisodeOutcome.FAILED_CHECK:
-                    reasons[i], alive[i] = post.reason(outcome.verdict, outcome.gap, outcome.when), False
-                if progress:
-                    progress((outcome.cycle + 1) * inp.substeps)
-            for st in post.stats.values():
-                st["count"] = K
+            _episodes_in_c(inp, loop, post, writer, slots, crcs, alive, reasons, diverged, progress)
         else:  # block by block, all episodes together
-            for b0 in range(0, K, B):
-                k1 = min(K, b0 + B)
-                for i, (k, error) in loop.run(b0, k1, b0, alive).items():
-                    diverged(i, k, error)
-                if progress:
-                    progress((k1 - b0) * int(alive.sum()) * inp.substeps)
-                rows = np.flatnonzero(alive)
-                if len(rows):
-                    channels, rejected = post.process(b0, k1 - b0, rows)
-                    for e, reason in rejected.items():
-                        alive[rows[e]], reasons[rows[e]] = False, reason
-                    keep = np.array([e for e in range(len(rows)) if e not in rejected], int)
-                    if len(keep):
-                        writer.block(rows[keep], slots[rows[keep]], b0, {name: value[keep] for name, value in channels.items()}, crcs)
-                if not alive.any():
-                    break
+            _blocks(inp, loop, post, writer, slots, crcs, alive, reasons, diverged, progress, B)
 
     stats = post.stats
     return [
@@ -177,6 +148,49 @@ def simulate_chunk(
         else {"status": "diverged", "reason": reasons[i]}
         for i in range(n)
     ]
+
+
+def _episodes_in_c(inp, loop, post, writer, slots, crcs, alive, reasons, diverged, progress) -> None:
+    """``simulate_chunk``'s compiled path: each episode's whole run of cycles, post-processing and
+    writes in C, one episode after the other."""
+    K = inp.cycles
+    fd, offsets = writer.target()
+    sink = fieldbus.sink(fd, list(zip(post.sources.values(), offsets, strict=True)), K)
+    for i in range(inp.n):
+        outcome = loop.episode(i, post.post, sink, int(slots[i]), crcs[i])
+        status = EpisodeOutcome(outcome.status)
+        if status is EpisodeOutcome.WRITE_FAILED:
+            raise OSError(outcome.errnum, os.strerror(outcome.errnum))
+        if status in (EpisodeOutcome.DIVERGED, EpisodeOutcome.MUJOCO_ERROR):
+            diverged(i, outcome.cycle, outcome.error.decode(errors="replace") if status is EpisodeOutcome.MUJOCO_ERROR else None)
+        elif status is EpisodeOutcome.FAILED_CHECK:
+            reasons[i], alive[i] = post.reason(outcome.verdict, outcome.gap, outcome.when), False
+        if progress:
+            progress((outcome.cycle + 1) * inp.substeps)
+    for st in post.stats.values():
+        st["count"] = K
+
+
+def _blocks(inp, loop, post, writer, slots, crcs, alive, reasons, diverged, progress, B: int) -> None:
+    """``simulate_chunk``'s block path: ``B`` cycles of every live episode at a time, then their
+    post-processing and writes."""
+    K = inp.cycles
+    for b0 in range(0, K, B):
+        k1 = min(K, b0 + B)
+        for i, (k, error) in loop.run(b0, k1, b0, alive).items():
+            diverged(i, k, error)
+        if progress:
+            progress((k1 - b0) * int(alive.sum()) * inp.substeps)
+        rows = np.flatnonzero(alive)
+        if len(rows):
+            channels, rejected = post.process(b0, k1 - b0, rows)
+            for e, reason in rejected.items():
+                alive[rows[e]], reasons[rows[e]] = False, reason
+            keep = np.array([e for e in range(len(rows)) if e not in rejected], int)
+            if len(keep):
+                writer.block(rows[keep], slots[rows[keep]], b0, {name: value[keep] for name, value in channels.items()}, crcs)
+        if not alive.any():
+            break
 
 
 def loop_arrays(inp: ChunkInput, kin: LoopKinematics, draws: Draws) -> dict[str, np.ndarray]:

@@ -188,7 +188,7 @@ def test_holdout_and_config_indices_out_of_range_are_refused(six, run_on_six, tm
 
 def _first_target(ds, path: Path) -> np.ndarray:
     """The exact future angles of window 0 of ``ds``, read from ``path`` with h5py alone."""
-    _, row, end, _ = (int(v) for v in ds.index[0])
+    _, _, row, end = (int(v) for v in ds[0]["meta"])  # (file, configuration, episode row, end frame)
     with h5py.File(path) as f:
         start, step = int(f["episodes/start"][row]), 10  # 1 kHz log, 100 Hz windows
         frames = start + step * (end + 1 + np.arange(ds.spec.horizon))

@@ -137,7 +137,7 @@ def test_commanded_track_needs_a_file_that_logs_the_reference(data6, tmp_path):
 def _commanded_checkpoint(data6, spec):
     opened = open_files([data6], spec)
     src = opened.sources[0]
-    args = {"joints": src.joints, "t_in": spec.t_in, "horizon": spec.horizon, "rate_hz": spec.rate_hz, "commanded": True}
+    args = {"joints": src.joints, "t_in": spec.t_in, "horizon": spec.horizon, "rate_hz": spec.rate_hz, "commanded": spec.track == "commanded"}
     model = build_model("linear", **args)
     torch.manual_seed(0)
     with torch.no_grad():
@@ -196,5 +196,7 @@ def test_a_run_of_the_earlier_commanded_track_is_refused(data6):
         del n["cmd_channel"]  # as checkpoints of the earlier version stored it
     with pytest.raises(UserError, match="earlier commanded track.*retrain"):
         Predictor(ckpt)
-    ckpt["config"]["spec"]["track"] = "forecast"  # the forecast track never read it
-    Predictor(ckpt)
+    _, ckpt = _commanded_checkpoint(data6, WindowSpec(t_in=20, horizon=10))
+    for n in ckpt["data"]["normalizers"]:
+        del n["cmd_channel"]
+    Predictor(ckpt)  # the forecast track never read it

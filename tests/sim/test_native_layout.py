@@ -23,7 +23,7 @@ pytestmark = pytest.mark.skipif(shutil.which(COMPILER[0]) is None, reason=f"no C
 
 DRIFT = "-DHM_LAYOUT_DRIFT_TEST"
 REFUSAL = (
-    "fieldbus.h's Chunk.drift_test (4 bytes at byte 52) is not in the binding's Chunk: hybridmech/sim/native/fieldbus.py's mirror is out of date"
+    "fieldbus.h's Chunk.drift_test (4 bytes at byte 52) is not in the binding's Chunk: hybridmech/sim/native/mirrors.py's mirror is out of date"
 )
 
 
@@ -101,7 +101,7 @@ def test_a_drifted_mirror_is_refused_in_one_line_naming_the_field(normal_build, 
     lib, why = normal_build
     assert lib is not None, why
     monkeypatch.setitem(fieldbus.MIRRORS, struct, mirror)
-    assert fieldbus.layout_mismatch(lib) == f"{line}: hybridmech/sim/native/fieldbus.py's mirror is out of date"
+    assert fieldbus.layout_mismatch(lib) == f"{line}: hybridmech/sim/native/mirrors.py's mirror is out of date"
 
 
 PROBE = """
