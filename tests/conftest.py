@@ -14,6 +14,7 @@ os.environ.setdefault("HYBRIDMECH_PROGRESS_EVERY_S", "3600")
 
 from hybridmech.gen import generate
 from tests.helpers.gen import small
+from tests.helpers.learn_data import TINY_RECIPE, make_dataset
 
 
 def pytest_configure(config):
@@ -38,3 +39,21 @@ def dof6(tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("gen") / "dof6.h5"
     generate(dof=6, model=None, scenario=small(), out=out, workers=1)
     return out
+
+
+@pytest.fixture(scope="session")
+def data6(tmp_path_factory) -> Path:
+    """10 episodes × 3 s of the 6-joint mechanism (``tests.helpers.learn_data``), for training."""
+    return make_dataset(tmp_path_factory.mktemp("data") / "dof6.h5", 6)
+
+
+@pytest.fixture(scope="session")
+def data10(tmp_path_factory) -> Path:
+    return make_dataset(tmp_path_factory.mktemp("data") / "dof10.h5", 10)
+
+
+@pytest.fixture(scope="session")
+def tiny_recipe(tmp_path_factory) -> Path:
+    path = tmp_path_factory.mktemp("recipes") / "tiny.toml"
+    path.write_text(TINY_RECIPE)
+    return path

@@ -1,9 +1,10 @@
 """The package's structure, read from its source with ``ast`` (nothing is imported):
 
 - no import cycle between files of hybridmech/, function-local imports included;
-- imports run one way through the layers: core → sim → data → gen → learn → bench / view → cli;
+- imports run one way through the layers: core → sim → data → gen → learn / export → bench / view → cli
+  (the two of a pair never import each other);
 - h5py is named (outside comments) only in the dataset layer, hybridmech/data/;
-- no file over 600 lines, no function over 120.
+- no file over 500 lines, no function over 100.
 
 A package's ``__init__.py`` is its public face: its re-exports are not edges of their own, but a
 name imported through one counts as an import of the file that defines it."""
@@ -16,9 +17,9 @@ from pathlib import Path
 from tests.helpers.cli import ROOT
 
 PACKAGE = ROOT / "hybridmech"
-LAYERS = ["core", "sim", "data", "gen", "learn", ("bench", "view"), "cli"]  # each may import only the ones before it (and itself)
-MAX_FILE_LINES = 600
-MAX_FUNCTION_LINES = 120
+LAYERS = ["core", "sim", "data", "gen", ("learn", "export"), ("bench", "view"), "cli"]  # each may import only the ones before it (and itself)
+MAX_FILE_LINES = 500
+MAX_FUNCTION_LINES = 100
 
 
 def _modules() -> dict[str, Path]:
@@ -146,6 +147,11 @@ def _rank(name: str) -> int | None:
     return None
 
 
+def _sideways(a: str, b: str) -> bool:
+    """Two different layers of one rank (learn and export, bench and view)."""
+    return a != b and any(isinstance(layer, tuple) and {a, b} <= set(layer) for layer in LAYERS)
+
+
 def test_the_checks_read_the_package():
     """The checks above see what they should: every layer's files, and the edges of known imports."""
     assert {_rank(name) for name in EDGES} >= set(range(len(LAYERS)))
@@ -169,9 +175,9 @@ def test_imports_run_one_way_through_the_layers():
         f"{name} imports {target}"
         for name, targets in EDGES.items()
         for target in targets
-        if {name.split(".")[1], target.split(".")[1]} == {"bench", "view"}
+        if len(name.split(".")) > 1 < len(target.split(".")) and _sideways(name.split(".")[1], target.split(".")[1])
     )
-    assert not upward + sideways, "imports against the layers (core → sim → data → gen → learn → bench / view → cli):\n" + "\n".join(
+    assert not upward + sideways, "imports against the layers (core → sim → data → gen → learn / export → bench / view → cli):\n" + "\n".join(
         upward + sideways
     )
 

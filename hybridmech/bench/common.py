@@ -169,7 +169,7 @@ def config_ids(path: Path) -> list[str]:
     from hybridmech.data import open_dataset
 
     with open_dataset(path) as ds:
-        return [str(ds.file["configs"][str(k)].attrs["config_id"]) for k in range(ds.configs)]
+        return [ds.config_attrs(k)["config_id"] for k in range(ds.configs)]
 
 
 # ---------------------------------------------------------------------------------------------

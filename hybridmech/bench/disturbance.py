@@ -71,7 +71,7 @@ def training_config_ids(run: Path) -> set[str]:
         rows = np.concatenate([src.episodes_of("train", holdout), src.episodes_of("val", holdout)])
         with open_dataset(f["path"]) as ds:
             for k in np.unique(src.episode_config[rows]):
-                seen.add(str(ds.file["configs"][str(int(k))].attrs["config_id"]))
+                seen.add(ds.config_attrs(int(k))["config_id"])
     return seen
 
 

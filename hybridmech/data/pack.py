@@ -102,7 +102,7 @@ def pack(
 
 
 def _copy(ds, tmp: Path, filters: dict, on_progress) -> None:
-    source = ds.file
+    source = ds._file  # the raw file: pack copies its objects as they are
     with h5py.File(tmp, "w", libver=("earliest", "v110"), track_order=True) as f:
         _copy_attrs(source, f)
         for name in source:
@@ -137,7 +137,7 @@ def _copy_attrs(src, dst) -> None:
 def _copy_channel(ds, name: str, group, filters: dict) -> None:
     """Copy ``/data/name`` into chunks of whole frames, every episode block checked as every reader
     checks it (``reader.read_block``)."""
-    channel = ds.file["data"][name]
+    channel = ds._file["data"][name]
     frame_bytes = max(channel.dtype.itemsize * int(np.prod(channel.shape[1:], dtype=np.int64)), 1)
     rows = max(1, min(channel.shape[0], CHUNK_BYTES // frame_bytes))
     chunks = (rows, *channel.shape[1:]) if channel.shape[0] else None

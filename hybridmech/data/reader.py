@@ -1,7 +1,7 @@
 """Reading a dataset: ``open_dataset`` validates a finished file and returns a ``Dataset``, whose
 typed accessors (episode table, channels, configuration models, actuators, splits, statistics)
-are what the rest of hybridmech reads; ``bulk`` is the per-process lazy reader of the training
-loaders.
+are what the rest of hybridmech reads; ``bulk_reader`` is the per-process lazy reader of the
+training loaders. Both hand out numpy arrays and plain values, never an h5py object.
 
 Every read of ``/data`` goes through ``read_block``: it reads whole episode rows of a channel and
 compares each with its CRC-32 in ``/checksums/data`` (a zlib CRC runs at GB/s, so the check costs
@@ -49,7 +49,7 @@ class Dataset:
     """A complete, validated hybridmech file (``open_dataset``). Reads lazily through h5py."""
 
     def __init__(self, path: Path, handle: h5py.File):
-        self.path, self.file = path, handle
+        self.path, self._file = path, handle  # h5py stays behind this door: every accessor returns numpy arrays and plain values
         a = handle.attrs
         self.attrs = dict(a)
         self.joint_names = json.loads(a["joint_names"])
@@ -81,7 +81,7 @@ class Dataset:
     @property
     def has_reference(self) -> bool:
         """Whether the file logs the reference motion (``q_ref``, ``qd_ref``, ``qdd_ref``: format minor 1)."""
-        return all(name in self.file["data"] for name in REFERENCE_CHANNELS)
+        return all(name in self._file["data"] for name in REFERENCE_CHANNELS)
 
     def channel(self, name: str) -> CheckedChannel:
         """``/data/name`` as an h5py-like dataset whose reads are checked against the stored
@@ -92,13 +92,13 @@ class Dataset:
     def checksums(self) -> Checksums:
         """The file's ``/checksums/data`` table (read once)."""
         if "_checksums" not in self.__dict__:
-            self.__dict__["_checksums"] = Checksums.of(self.file)
+            self.__dict__["_checksums"] = Checksums.of(self._file)
         return self.__dict__["_checksums"]
 
     def read(self, name: str, row: int) -> np.ndarray:
         """Channel ``name`` of episode table row ``row``, (K, ...), checked (``read_block``)."""
         e = self.episodes
-        return read_block(self.path, self.file["data"][name], name, row, int(e.start[row]), int(e.length[row]), int(e.index[row]), self.checksums)
+        return read_block(self.path, self._file["data"][name], name, row, int(e.start[row]), int(e.length[row]), int(e.index[row]), self.checksums)
 
     def episode(self, row: int, names=None) -> dict[str, np.ndarray]:
         """Every (or the named) channel of episode table row ``row``, (K, ...) arrays, each
@@ -107,11 +107,22 @@ class Dataset:
         return {name: self.read(name, row) for name in names}
 
     def split(self, name: str) -> np.ndarray:
-        return self.file["splits"][name][:].astype(bool)
+        return self._file["splits"][name][:].astype(bool)
 
     def config_mjcf(self, k: int) -> str:
-        value = self.file["configs"][str(k)]["mjcf"][()]
+        value = self._file["configs"][str(k)]["mjcf"][()]
         return value.decode() if isinstance(value, bytes) else value
+
+    def config_attrs(self, k: int) -> dict:
+        """Configuration ``k``'s attributes as plain values: ``config_id``, and ``perturbations``
+        and ``link_lengths`` parsed from their JSON (absent keys are left out)."""
+        attrs = self._file["configs"][str(k)].attrs
+        out = {key: str(attrs[key]) for key in ("config_id",) if key in attrs}
+        return out | {key: json.loads(attrs[key]) for key in ("perturbations", "link_lengths") if key in attrs}
+
+    def config_home(self, k: int) -> np.ndarray:
+        """(nq,) configuration ``k``'s assembled home pose."""
+        return self._file["configs"][str(k)]["home"][:]
 
     def config_model(self, k: int, *, source: str = "mjcf"):
         """The compiled model of configuration ``k``, rebuilt from the file alone.
@@ -130,7 +141,7 @@ class Dataset:
             except ValueError:
                 pass
         with tempfile.NamedTemporaryFile(suffix=".mjb") as tmp:
-            tmp.write(self.file["configs"][str(k)]["mjb"][:].tobytes())
+            tmp.write(self._file["configs"][str(k)]["mjb"][:].tobytes())
             tmp.flush()
             return mujoco.MjModel.from_binary_path(tmp.name)
 
@@ -144,7 +155,7 @@ class Dataset:
 
     @property
     def configs(self) -> int:
-        return len(self.file["configs"])
+        return len(self._file["configs"])
 
     def episodes_per_config(self) -> np.ndarray:
         """(configs,) the number of written (valid) episodes of each structural configuration."""
@@ -156,7 +167,7 @@ class Dataset:
         file, one episode of one channel at a time). Returns the number of checked
         (episode, channel) pairs, None for a file written before checksums; raises a one-line
         UserError naming the first damaged channel and episode."""
-        if "checksums" not in self.file:
+        if "checksums" not in self._file:
             return None
         names = list(self.checksums.columns)
         e = self.episodes
@@ -168,11 +179,11 @@ class Dataset:
         return len(names) * len(e.index)
 
     def stats(self, channel: str) -> dict[str, np.ndarray]:
-        g = self.file["stats"][channel]
+        g = self._file["stats"][channel]
         return {k: g[k][()] for k in ("mean", "std", "min", "max")}
 
     def close(self) -> None:
-        self.file.close()
+        self._file.close()
 
     def __enter__(self):
         return self
@@ -280,10 +291,19 @@ class CheckedChannel:
     the whole episode rows it touches and checked (``read_block``)."""
 
     def __init__(self, ds: Dataset, name: str):
-        self._ds, self._name, self._h5 = ds, name, ds.file["data"][name]
+        self._ds, self._name, self._h5 = ds, name, ds._file["data"][name]
 
-    def __getattr__(self, attr):
-        return getattr(self._h5, attr)
+    @property
+    def shape(self) -> tuple[int, ...]:
+        return self._h5.shape
+
+    @property
+    def dtype(self) -> np.dtype:
+        return self._h5.dtype
+
+    @property
+    def ndim(self) -> int:
+        return self._h5.ndim
 
     def __len__(self) -> int:
         return len(self._h5)
@@ -344,14 +364,14 @@ class Bulk:
     """A finished file's read handle in this process, with its episode table and checksums."""
 
     def __init__(self, path: str, handle: h5py.File):
-        self.path, self.file, self.data = path, handle, handle["data"]
+        self.path, self._file, self._data = path, handle, handle["data"]
         t = handle["episodes"]
         self.start, self.length, self.index = t["start"][:], t["length"][:], t["index"][:]
         self.checksums = Checksums.of(handle)
         self.verified: set[tuple[str, int]] = set()  # (channel, row) blocks this process has checked
 
     def __contains__(self, name: str) -> bool:
-        return name in self.data
+        return name in self._data
 
     def check(self, name: str, row: int) -> None:
         """Check channel ``name`` of episode table row ``row`` against its CRC-32 unless this process
@@ -367,10 +387,10 @@ class Bulk:
         start, length = int(self.start[row]), int(self.length[row])
         if (name, row) in self.verified:
             try:
-                return self.data[name][start : start + length]
+                return self._data[name][start : start + length]
             except (OSError, RuntimeError, ValueError, KeyError):
                 self.verified.discard((name, row))  # the damage is named by the checked read below
-        block = read_block(self.path, self.data[name], name, row, start, length, int(self.index[row]), self.checksums)
+        block = read_block(self.path, self._data[name], name, row, start, length, int(self.index[row]), self.checksums)
         self.verified.add((name, row))
         return block
 
@@ -417,14 +437,8 @@ def forget_stale(now: tuple) -> None:
         if key[1][:2] == now[:2] and key[1] != now:
             if pid == os.getpid():
                 with contextlib.suppress(Exception):
-                    reader.file.close()
+                    reader._file.close()
             del _BULK[key]
-
-
-def bulk(path: str | os.PathLike) -> h5py.Group:
-    """The ``/data`` group of the file now at ``path`` (``bulk_reader``), unchecked: readers of
-    values use ``bulk_reader(path).episode``."""
-    return bulk_reader(path).data
 
 
 _BULK: dict[tuple[str, tuple], tuple[int, Bulk]] = {}

@@ -4,8 +4,6 @@ structural configurations, signal statistics and schema. The CLI prints it as ta
 
 from __future__ import annotations
 
-import json
-
 import numpy as np
 
 from hybridmech.data.reader import Dataset
@@ -54,9 +52,9 @@ def _configurations(ds: Dataset) -> list[dict]:
     e = ds.episodes
     out = []
     for k in range(ds.configs):
-        g = ds.file["configs"][str(k)]
-        perts = [p["text"] for p in json.loads(g.attrs["perturbations"])]
-        out.append({"index": k, "id": str(g.attrs["config_id"]), "perturbations": perts, "episodes": int((e.config == k).sum())})
+        attrs = ds.config_attrs(k)
+        perts = [p["text"] for p in attrs["perturbations"]]
+        out.append({"index": k, "id": attrs["config_id"], "perturbations": perts, "episodes": int((e.config == k).sum())})
     return out
 
 

@@ -87,12 +87,12 @@ class Plan:
         extra = [c for c in EXTRA if c in channels] + [c for c in channels if c.startswith(REFERENCE_PREFIXES)]
         configs = []
         for k in range(ds.configs):
-            group = ds.file["configs"][str(k)]
+            attrs = ds.config_attrs(k)
             configs.append(
                 {
                     "config": k,
-                    "config_id": str(group.attrs.get("config_id", "")),
-                    "perturbations": json.loads(group.attrs.get("perturbations", "[]")),
+                    "config_id": attrs.get("config_id", ""),
+                    "perturbations": attrs.get("perturbations", []),
                     "mjcf": ds.config_mjcf(k),
                 }
             )

@@ -150,7 +150,7 @@ class Source:
 def _config_id(ds, k: int) -> str:
     """Configuration ``k``'s ``config_id`` (the hash of its compiled MJCF), computed from the stored
     MJCF where a file lacks the attribute."""
-    stored = ds.file["configs"][str(k)].attrs.get("config_id")
+    stored = ds.config_attrs(k).get("config_id")
     if stored:
         return str(stored)
     import hashlib

@@ -219,7 +219,7 @@ class _View:
 
 
 def _perturbation_text(ds, config: int) -> str:
-    records = json.loads(ds.file["configs"][str(config)].attrs["perturbations"])
+    records = ds.config_attrs(config)["perturbations"]
     return ", ".join(p["text"] for p in records) or "nominal"
 
 

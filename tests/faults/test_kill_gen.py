@@ -119,19 +119,24 @@ def test_kill_the_real_cli_at_seeded_random_moments(tmp_path, reference_kill, se
     journal = tmp_path / "data.h5.partial.journal"
     proc = start(gen_args(workers=2), tmp_path)
     try:
-        if rng.random() < 0.7:
-            lines = rng.randint(1, 9)  # 1: the header only … 9: every chunk (the final write)
-            delay = rng.uniform(0, 0.05)
-            moment = f"{lines - 1} chunks journaled + {delay * 1e3:.0f} ms"
-            deadline = time.time() + 60
+        def journaled(lines: int) -> float:  # seconds until the journal holds ``lines`` lines
+            t0, deadline = time.time(), time.time() + 60
             while time.time() < deadline and proc.poll() is None and (not journal.exists() or len(journal.read_text().splitlines()) < lines):
                 time.sleep(0.002)
+            return time.time() - t0
+
+        if rng.random() < 0.7:
+            lines = rng.randint(1, 7)  # 1: the header only … 7: six of the eight chunks
+            delay = rng.uniform(0, 0.05)
+            moment = f"{lines - 1} chunks journaled + {delay * 1e3:.0f} ms"
+            journaled(lines)
             time.sleep(delay)
-        else:
-            delay = rng.uniform(0.3, 1.6)
-            moment = f"{delay:.2f} s after start"
+        else:  # within the time the first chunks took: seven more are still to run
+            delay = rng.uniform(0, journaled(2))
+            moment = f"{delay:.2f} s after the first chunk"
             time.sleep(delay)
-        if proc.poll() is None:
+        landed = proc.poll() is None
+        if landed:
             sig = signal.SIGINT if how.startswith("INT") else signal.SIGKILL
             if how.endswith("group"):
                 os.killpg(proc.pid, sig)
@@ -147,9 +152,7 @@ def test_kill_the_real_cli_at_seeded_random_moments(tmp_path, reference_kill, se
     proc.stderr.close()
     assert reap_group(proc.pid) == [], "worker processes outlived the killed gen"
     print(f"{how} at {moment}: exit {proc.returncode}, {journal_entries(journal)} chunks journaled, out exists: {(tmp_path / 'data.h5').exists()}")
-    if proc.returncode == 0:  # it finished before the signal
-        assert_same_file(tmp_path / "data.h5", reference_kill)
-        return
+    assert landed and proc.returncode != 0, f"the run ended before the signal ({moment}): no kill was tested"
     assert "Traceback" not in stderr, stderr
     if how.startswith("INT"):
         assert proc.returncode == 130, stderr

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from hybridmech.data.reader import bulk
+from hybridmech.data import open_dataset
 from hybridmech.learn import stencil as physics
 from hybridmech.learn.batches import Windows
 from hybridmech.learn.kinematics import compile_mjcf
@@ -15,6 +15,12 @@ from hybridmech.learn.windows import WindowSpec, open_files
 
 SPEC = WindowSpec(t_in=20, horizon=10)
 
+
+
+def _channels(path) -> dict:
+    """Every channel of the file at ``path``, read (and checked) through the dataset layer."""
+    ds = open_dataset(path)
+    return {c["name"]: ds.channel(c["name"]) for c in ds.schema}
 
 def _setup(path):
     files = open_files([path], SPEC)
@@ -82,7 +88,7 @@ def test_the_100hz_stencil_needs_the_constraint_and_bias_forces(data6):
     are really in it, and the instantaneous accelerations are not what a 100 Hz difference sees."""
     files = open_files([data6], SPEC)
     src = files.sources[0]
-    f = bulk(src.path)
+    f = _channels(src.path)
     n = int(src.episode_length[0])
     raw = {k: f[k][:n] for k in ("time", "M", "tau_exact", "qfrc_passive", "qfrc_constraint", "qfrc_bias")}
     model = compile_mjcf(src.config_mjcf[int(src.episode_config[0])])
@@ -145,7 +151,7 @@ def test_the_stencil_average_is_its_per_frame_definition_bit_for_bit(data6, data
     jittered 1 kHz clocks, at the training rate and at 1 kHz (a stencil of one cycle), and on an
     episode cut short of its last stencil."""
     src = open_files([data6 if dof == 6 else data10], SPEC).sources[0]
-    f = bulk(src.path)
+    f = _channels(src.path)
     for row in src.rows("train", SPEC)[:3]:
         s, length = int(src.episode_start[row]), int(src.episode_length[row])
         t, tau = f["time"][s : s + length].astype(np.float64), f["tau_exact"][s : s + length].astype(np.float64)

@@ -20,7 +20,7 @@ import torch
 
 from hybridmech.core.errors import UserError
 from tests.helpers.faults import assert_clean_failure, cli
-from tests.learn.conftest import TINY_RECIPE, make_dataset
+from tests.helpers.learn_data import TINY_RECIPE, make_dataset
 
 
 def recipe_with(folder: Path, table: str, key: str, value: str) -> Path:

@@ -73,7 +73,7 @@ def test_the_logged_reference_is_the_motion_familys_at_the_logged_cycle_times(do
             config, family = int(ds.episodes.config[row]), ds.episodes.family[row]
             families.add(family)
             model = ds.config_model(config, source="mjb")
-            home = ds.file["configs"][str(config)]["home"][:]
+            home = ds.config_home(config)
             lo, hi = model.jnt_range[act].T
             limited = model.jnt_limited[act].astype(bool)
             rng = episode_rng(sc, int(ds.episodes.index[row]))

@@ -1,7 +1,6 @@
 """True errors everywhere: ``report``, ``render --run`` and ``load_predictor`` measure a perturbed
 configuration's episode with that configuration's own kinematics, and agree with ``eval``."""
 
-import json
 import re
 
 import numpy as np
@@ -27,7 +26,7 @@ def perturbed_run(tmp_path_factory):
     with open_dataset(data) as ds:
         row = int(np.flatnonzero(ds.split("test"))[0])
         config = int(ds.episodes.config[row])
-        perturbations = json.loads(ds.file["configs"][str(config)].attrs["perturbations"])
+        perturbations = ds.config_attrs(config)["perturbations"]
         alone = int((ds.episodes.config == config).sum()) == 1
     assert config != 0 and perturbations and alone, "the seed's test episode should run a perturbed configuration of its own"
     return data, run, row, config
