@@ -109,6 +109,10 @@ def _main(interrupt) -> None:
         _fail(f"{where}{exc.strerror or exc}; check the path (it must be writable where output goes) and rerun", 2)
     if code == 130 or interrupt.received():  # typer turns Ctrl-C (KeyboardInterrupt) into exit code 130
         _fail(_interrupted(), interrupt.exit_code())
+    from hybridmech.cli.common import NOTICES, err_console
+
+    for notice in dict.fromkeys(NOTICES) if code in (0, None) else ():
+        err_console.print(notice, soft_wrap=True, highlight=False, markup=False)
     sys.exit(code if isinstance(code, int) else 0)
 
 

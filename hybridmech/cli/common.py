@@ -26,7 +26,7 @@ err_console = Console(stderr=True, markup=False)
 
 # the library's names of settings (in its messages, as `name`) → the flags that set them
 FLAGS = {
-    "dof": "--dof", "model": "--model", "out": "--out", "episodes": "--episodes", "duration_s": "--duration",
+    "dof": "--dof", "model": "--mjcf", "out": "--out", "episodes": "--episodes", "duration_s": "--duration",
     "seed": "--seed", "workers": "--workers", "backend": "--backend", "address": "--address", "data": "--data",
     "episode": "--episode", "fps": "--fps", "seconds": "--seconds", "track": "--track", "device": "--device",
     "max_minutes": "--max-minutes", "recipe": "--recipe", "resume": "--resume", "epochs": "--epochs", "horizon": "--horizon",
@@ -46,7 +46,9 @@ Logger = Literal["auto", "tensorboard", "none"]
 Precision = Literal["fp32", "bf16"]
 
 Dof = Annotated[int | None, typer.Option("--dof", help="Built-in mechanism with N joints (6–10).")]
-ModelPath = Annotated[Path | None, typer.Option("--model", help="Your own MJCF (hinge/slide joints) instead of --dof.")]
+Mjcf = Annotated[Path | None, typer.Option("--mjcf", help="Your own MJCF (hinge/slide joints) instead of --dof.")]
+MjcfAlias = Annotated[Path | None, typer.Option("--model", hidden=True, help="The former name of --mjcf.")]  # --model names a predictor now
+NOTICES: list[str] = []  # one-line notices, printed once the command has succeeded (an error stays one line)
 Perturb = Annotated[
     list[str] | None,
     typer.Option("--perturb", "-p", help="Structural edit, e.g. link:coupler=1.05, range:elbow_p=0.5, payload=0.5, or a TOML file. Repeatable."),
@@ -74,12 +76,18 @@ def complete_shipped(folder: str, *extra: str):
     return complete
 
 
-def pick_mechanism(dof, model):
-    """--dof and --model are exclusive; neither means the built-in 6-joint mechanism."""
+def pick_mechanism(dof, model, alias=None):
+    """--dof and --mjcf (or its former name --model, with a notice) are exclusive; neither means
+    the built-in 6-joint mechanism."""
     from hybridmech.core.errors import UserError
 
+    if alias is not None:
+        if model is not None:
+            raise UserError("give the MJCF once, as --mjcf PATH.xml (--model is its former name)")
+        model = alias
+        NOTICES.append("hybridmech: note: --model PATH.xml is now --mjcf PATH.xml (--model names a predictor)")
     if dof is not None and model is not None:
-        raise UserError("give either --dof N or --model PATH.xml, not both")
+        raise UserError("give either --dof N or --mjcf PATH.xml, not both")
     if dof is None and model is None:
         dof = 6
     return dof, model

@@ -16,7 +16,8 @@ from hybridmech.cli.common import (
     Backend,
     Dof,
     JsonFlag,
-    ModelPath,
+    Mjcf,
+    MjcfAlias,
     ProgressLines,
     complete_shipped,
     console,
@@ -39,7 +40,8 @@ def register(app: typer.Typer) -> None:
 
 def gen(
     dof: Dof = None,
-    model: ModelPath = None,
+    model: Mjcf = None,
+    model_alias: MjcfAlias = None,
     scenario: Annotated[
         str,
         typer.Option(
@@ -72,7 +74,7 @@ def gen(
     from hybridmech.sim import scenario as scenarios
     from hybridmech.sim.native import fieldbus
 
-    dof, model = pick_mechanism(dof, model)
+    dof, model = pick_mechanism(dof, model, model_alias)
     if workers is not None and workers < 1:
         raise UserError("--workers must be ≥ 1")
     if episodes is not None and episodes < 1:

@@ -13,7 +13,7 @@ import typer
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, SpinnerColumn, TextColumn, TimeElapsedColumn
 from rich.table import Table
 
-from hybridmech.cli.common import Device, Logger, ModelName, Precision, Track, complete_shipped, console, err_console, shipped
+from hybridmech.cli.common import Device, Logger, ModelName, Precision, ProgressLines, Track, complete_shipped, console, err_console, shipped
 from hybridmech.core import interrupt
 from hybridmech.core.errors import UserError
 from hybridmech.core.lock import exclusive
@@ -115,7 +115,8 @@ def _progress_callbacks(bar: Progress):
     """The training callbacks that render a run: a bar per epoch on stderr, a line per epoch on stdout."""
     from hybridmech.learn.train import Callbacks
 
-    task, total = None, 0
+    task, total, done_steps, batches_now, label = None, 0, 0, 0, ""
+    lines = None if err_console.is_terminal else ProgressLines("train: batches")  # a log gets a line every few seconds
 
     def on_start(info) -> None:
         console.print(
@@ -123,12 +124,16 @@ def _progress_callbacks(bar: Progress):
         )
 
     def on_epoch_start(epoch: int, epochs: int, batches: int, done: int) -> None:
-        nonlocal task, total
-        total = epochs
-        task = bar.add_task(f"epoch {epoch}/{epochs}", total=batches, completed=done, loss="", rate="")
+        nonlocal task, total, done_steps, batches_now, label
+        total, done_steps, batches_now, label = epochs, done, batches, f"epoch {epoch}/{epochs}"
+        task = bar.add_task(label, total=batches, completed=done, loss="", rate="")
 
     def on_step(loss: float, rate: float) -> None:
+        nonlocal done_steps
+        done_steps += 1
         bar.update(task, advance=1, loss=f"loss {loss:.4g}", rate=f"{rate:,.0f} windows/s")
+        if lines is not None:
+            lines(done_steps, batches_now, f"{label}, loss {loss:.4g}, {rate:,.0f} windows/s")
 
     def on_epoch(record: dict, improved: bool) -> None:
         nonlocal task

@@ -9,7 +9,7 @@ import typer
 from rich.table import Table
 from rich.text import Text
 
-from hybridmech.cli.common import Dof, ModelPath, Perturb, console, pick_mechanism
+from hybridmech.cli.common import Dof, Mjcf, MjcfAlias, Perturb, console, pick_mechanism
 from hybridmech.core.errors import UserError
 
 model_app = typer.Typer(no_args_is_help=True, rich_markup_mode=None, help="Inspect the mechanisms.")
@@ -22,7 +22,8 @@ def register(app: typer.Typer) -> None:
 @model_app.command("show")
 def model_show(
     dof: Dof = None,
-    model: ModelPath = None,
+    model: Mjcf = None,
+    model_alias: MjcfAlias = None,
     perturb: Perturb = None,
     xml: Annotated[Path | None, typer.Option("--xml", help="Write the compiled, perturbed MJCF here.")] = None,
     png: Annotated[Path | None, typer.Option("--png", help="Render the assembled mechanism to this PNG (headless).")] = None,
@@ -31,7 +32,7 @@ def model_show(
     from hybridmech.sim.control import hold_and_excite
     from hybridmech.sim.mechanism import build, loop_gaps
 
-    dof, model = pick_mechanism(dof, model)
+    dof, model = pick_mechanism(dof, model, model_alias)
     for flag, out in (("--xml", xml), ("--png", png)):  # before any work: a bad path is a message, not a lost table
         if out is not None and (out.is_dir() or not out.parent.is_dir()):
             raise UserError(

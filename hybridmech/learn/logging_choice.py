@@ -40,3 +40,22 @@ def writer(out: Path, logger: str):
     if check(logger) == "none":
         return None
     return _summary_writer()(str(Path(out) / "tensorboard"))
+
+
+def write_hparams(writer, config: dict, metrics: tuple[str, ...]) -> None:
+    """The run's configuration as TensorBoard hparams (nested keys joined with "."; lists as
+    text), in the run's own event file, linked to the ``metrics`` it logs as scalars."""
+    from torch.utils.tensorboard.summary import hparams
+
+    def flat(table: dict, head: str = "") -> dict:
+        out = {}
+        for key, value in table.items():
+            name = f"{head}{key}"
+            if isinstance(value, dict):
+                out |= flat(value, f"{name}.")
+            else:
+                out[name] = value if isinstance(value, bool | int | float | str) else str(value)
+        return out
+
+    for summary in hparams(flat(config), dict.fromkeys(metrics, 0.0)):
+        writer.file_writer.add_summary(summary)

@@ -265,6 +265,8 @@ def _open_run_folder(run: Run) -> None:
     config = {"data": [str(d) for d in run.data], **asdict(run.config)}
     (run.out / "config.json").write_text(json.dumps(config, indent=2))
     run.writer = logging_choice.writer(run.out, run.config.logger)
+    if run.writer is not None and run.progress["step"] == 0:  # a resume keeps the hparams its start wrote
+        logging_choice.write_hparams(run.writer, asdict(run.config), ("val_ee_rmse_mm", "val_ee_mae_mm", "train_loss"))
     run.steps_log = open(run.out / "steps.jsonl", "a")  # noqa: SIM115  per-step loss (DDP equivalence), closed by train()
 
 
@@ -327,6 +329,8 @@ def train_step(run: Run, batch: dict) -> tuple[float, float, int]:
     if run.steps_log is not None:  # flushed per step: a kill loses at most the step in flight
         run.steps_log.write(json.dumps({"step": progress["step"], "loss": step_loss.item()}) + "\n")
         run.steps_log.flush()
+    if run.writer is not None:
+        run.writer.add_scalar("train/step_loss", step_loss.item(), progress["step"])
     return loss.item(), loss_phy.item() if loss_phy is not None else 0.0, len(q_pred)
 
 

@@ -32,7 +32,7 @@ def test_model_show_prints_tables_and_writes_outputs(tmp_path):
         (["--perturb", "range:nope=0.5"], ["unknown joint"]),
         (["--perturb", "range:elbow_p=0.4:-0.2"], ["low", "high"]),
         (["--perturb", "link:coupler=3"], ["coupler", "cannot close"]),
-        (["--model", "does/not/exist.xml"], ["no such"]),
+        (["--mjcf", "does/not/exist.xml"], ["no such"]),
         (["--png", "/nonexistent/x.png"], ["--png", "does not exist"]),
         (["--xml", "/"], ["--xml", "is a folder"]),
         (["--png", "x.jpg"], ["*.png"]),
@@ -46,7 +46,7 @@ def test_bad_input_is_one_line(args, words):
 def test_malformed_mjcf(tmp_path):
     bad = tmp_path / "bad.xml"
     bad.write_text("<mujoco><worldbody><body><joint type='hinge'/>")
-    assert_one_line_error(run_cli("model", "show", "--model", bad), "bad.xml", "not a valid MJCF")
+    assert_one_line_error(run_cli("model", "show", "--mjcf", bad), "bad.xml", "not a valid MJCF")
 
 
 def test_debug_shows_the_traceback():
@@ -55,9 +55,20 @@ def test_debug_shows_the_traceback():
 
 
 def test_jaco_from_dm_control(jaco_xml):
-    proc = run_cli("model", "show", "--model", jaco_xml)
+    proc = run_cli("model", "show", "--mjcf", jaco_xml)
     assert proc.returncode == 0, proc.stderr
     assert "joint_6" in proc.stdout and "mobility: 6" in proc.stdout
+
+
+def test_model_is_the_former_name_of_mjcf(jaco_xml):
+    """``--model PATH`` still works, with a one-line notice once the command has succeeded; a
+    failing command keeps its one-line error, and the MJCF given twice is refused."""
+    proc = run_cli("model", "show", "--model", jaco_xml)
+    assert proc.returncode == 0 and "mobility: 6" in proc.stdout, proc.stderr
+    assert proc.stderr.strip() == "hybridmech: note: --model PATH.xml is now --mjcf PATH.xml (--model names a predictor)"
+    assert_one_line_error(run_cli("model", "show", "--model", "does/not/exist.xml"), "no such")
+    assert_one_line_error(run_cli("model", "show", "--model", jaco_xml, "--mjcf", jaco_xml), "--mjcf PATH.xml", "former name")
+    assert "--mjcf" in run_cli("gen", "--help").stdout and "--model" not in run_cli("gen", "--help").stdout
 
 
 def test_model_show_keeps_the_units_in_its_headers(tmp_path):

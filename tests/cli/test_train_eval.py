@@ -210,3 +210,27 @@ def test_resume_checks_what_it_resumes(data6, data10, tiny_recipe, tmp_path):
 
 def test_a_dataset_given_twice_is_refused(data6, tmp_path):
     assert_one_line_error(run_cli("train", data6, data6, "--model", "linear", "--out", tmp_path / "r"), "given twice")
+
+
+def test_a_piped_train_prints_progress_and_tensorboard_gets_every_step_and_the_recipe(data6, tiny_recipe, tmp_path):
+    """Under a pipe (a log, a CI job) train prints progress lines on stderr as it goes; TensorBoard
+    gets the loss of every step and the run's configuration as hparams, beside the epoch scalars."""
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+    from tensorboard.plugins.hparams import plugin_data_pb2
+
+    out = tmp_path / "run"
+    env = {**os.environ, "HYBRIDMECH_PROGRESS_EVERY_S": "0"}
+    proc = run_cli("train", data6, "--model", "linear", "--recipe", tiny_recipe, "--logger", "tensorboard", "--out", out, env=env)
+    assert proc.returncode == 0, proc.stderr
+    lines = [line for line in proc.stderr.splitlines() if line.startswith("train: batches ")]
+    assert lines and all("epoch " in line and "loss " in line and "elapsed" in line for line in lines), proc.stderr
+    steps = [json.loads(line) for line in (out / "steps.jsonl").read_text().splitlines()]
+    events = EventAccumulator(str(out / "tensorboard"), size_guidance={"scalars": 0}).Reload()
+    logged = events.Scalars("train/step_loss")
+    assert [e.step for e in logged] == [s["step"] for s in steps]
+    assert np.allclose([e.value for e in logged], [s["loss"] for s in steps], rtol=1e-6)
+    assert len(events.Scalars("val_ee_rmse_mm")) == 2  # and one point per epoch, as before
+    content = events.PluginTagToContent("hparams")
+    start = plugin_data_pb2.HParamsPluginData.FromString(content["_hparams_/session_start_info"]).session_start_info
+    assert start.hparams["model"].string_value == "linear" and start.hparams["spec.horizon"].number_value == 10
+    assert start.hparams["lr"].number_value == pytest.approx(2e-3)

@@ -270,7 +270,7 @@ GEN_OPTIONS = st.lists(
         option("--scenario", ["S", "nope", "missing.toml", "OUT", "."]),  # not "default": 64 episodes of 8 s
         option("--backend", ["local", "foo", ""]),
         option("--address", ["", "localhost:1", "nohost", "a:b"]),
-        option("--model", ["missing.xml", "BAD_XML", "."]),
+        option("--mjcf", ["missing.xml", "BAD_XML", "."]),
         option("--out", ["OUT", "sub/x.h5", "missing/x.h5", ".", "x.txt"]),
         st.tuples(st.sampled_from(["--bogus", "-x", "--", "--debug"]), st.just("")),
     ),

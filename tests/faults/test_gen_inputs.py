@@ -28,7 +28,7 @@ def _leftovers(folder):
 def test_a_degenerate_model_is_one_line_and_leaves_nothing(tmp_path, case):
     text, words = DEGENERATE[case]
     (tmp_path / "m.xml").write_text(text)
-    for args in (("gen", "--model", "m.xml", "--out", "m.h5", *SHORT), ("model", "show", "--model", "m.xml")):
+    for args in (("gen", "--mjcf", "m.xml", "--out", "m.h5", *SHORT), ("model", "show", "--mjcf", "m.xml")):
         assert_one_line_error(run_cli(*args, cwd=tmp_path), words)
         assert _leftovers(tmp_path) == []  # no .partial, journal, lock or MUJOCO_LOG.TXT
 

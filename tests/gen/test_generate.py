@@ -154,7 +154,7 @@ def test_every_dof_generates_and_verifies(tmp_path, dof):
 
 def test_jaco_from_dm_control(tmp_path, jaco_xml):
     out = tmp_path / "jaco.h5"
-    proc = run_cli("gen", "--model", jaco_xml, "--episodes", 4, "--duration", 2, "--out", out)
+    proc = run_cli("gen", "--mjcf", jaco_xml, "--episodes", 4, "--duration", 2, "--out", out)
     assert proc.returncode == 0, proc.stderr
     proc = run_cli("verify", out)
     assert proc.returncode == 0, proc.stdout + proc.stderr

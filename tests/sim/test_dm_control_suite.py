@@ -1,4 +1,4 @@
-"""Every model of dm_control's suite through ``hybridmech gen --model``: the hinge/slide ones
+"""Every model of dm_control's suite through ``hybridmech gen --mjcf``: the hinge/slide ones
 give a dataset that ``verify`` passes (labels at the sample, one mj_step cycle from each sampled
 frame lands on the next), the others are refused in one line naming what is unsupported. The
 list is dm_control's suite folder itself, as dm_control's own tests build theirs."""
@@ -25,7 +25,7 @@ def test_the_suite_list_is_read_from_dm_control():
 @pytest.mark.parametrize("name", MODELS)
 def test_suite_model_generates_and_verifies_or_is_refused(tmp_path, name):
     out = tmp_path / f"{name}.h5"
-    proc = run_cli("gen", "--model", SUITE / f"{name}.xml", "--episodes", 2, "--duration", 1.2, "--workers", 1, "--out", out, cwd=tmp_path)
+    proc = run_cli("gen", "--mjcf", SUITE / f"{name}.xml", "--episodes", 2, "--duration", 1.2, "--workers", 1, "--out", out, cwd=tmp_path)
     assert "Traceback" not in proc.stderr, proc.stderr
     if proc.returncode:
         assert name not in HINGE_SLIDE, proc.stderr
