@@ -64,7 +64,7 @@ import torch
 from torch import nn
 
 from hybridmech.core.errors import UserError
-from hybridmech.learn.kinematics import _quat_to_mat, compile_mjcf, matrix_to_quat
+from hybridmech.learn.kinematics import _quat_to_mat, compile_mjcf, matrix_to_quat, walk
 
 RANK_TOL = 1e-8  # relative singular-value tolerance of the loop Jacobian's rank (as sim.mechanism)
 _HINGE, _SLIDE = int(mujoco.mjtJoint.mjJNT_HINGE), int(mujoco.mjtJoint.mjJNT_SLIDE)
@@ -221,31 +221,13 @@ class Dynamics(nn.Module):
         """q (..., nq) -> {"body_pos" (..., nbody, 3), "body_rot" (..., nbody, 3, 3), "motion"
         (..., nv, 6) the joints' motion subspaces S_j about the world origin, "sites" (..., nsite, 3)}."""
         lead = q.shape[:-1]
-        eye = torch.eye(3, dtype=q.dtype, device=q.device)
-        pos = [q.new_zeros(*lead, 3)]
-        rot = [eye.expand(*lead, 3, 3)]
-        motion: list[torch.Tensor | None] = [None] * self.nv
-        angle = q - self.qpos0
-        for b in range(1, self.nbody):
-            p = self.body_parent[b]
-            x = pos[p] + torch.einsum("...ij,j->...i", rot[p], self.body_pos[b])
-            r = rot[p] @ self.body_rot[b]
-            for j in self.body_joints[b]:
-                theta = angle[..., self.jnt_dof[j]]
-                anchor = x + torch.einsum("...ij,j->...i", r, self.jnt_pos[j])
-                axis = torch.einsum("...ij,j->...i", r, self.jnt_axis[j])  # unchanged by its own rotation
-                if self.jnt_is_hinge[j]:
-                    motion[self.jnt_dof[j]] = torch.cat([axis, torch.linalg.cross(anchor, axis, dim=-1)], -1)
-                    k = self.jnt_skew[j]
-                    s, c = torch.sin(theta)[..., None, None], torch.cos(theta)[..., None, None]
-                    r = r @ (eye + s * k + (1 - c) * (k @ k))  # Rodrigues' formula in the body frame
-                    x = anchor - torch.einsum("...ij,j->...i", r, self.jnt_pos[j])
-                else:
-                    motion[self.jnt_dof[j]] = torch.cat([torch.zeros_like(axis), axis], -1)
-                    x = x + axis * theta[..., None]
-            pos.append(x)
-            rot.append(r)
-        body_pos, body_rot = torch.stack(pos, -2), torch.stack(rot, -3)
+        body_pos, body_rot, anchors, axes = walk(self, q, self.jnt_dof)
+        motion = [None] * self.nv
+        for j, (anchor, axis) in enumerate(zip(anchors, axes, strict=True)):
+            if self.jnt_is_hinge[j]:
+                motion[self.jnt_dof[j]] = torch.cat([axis, torch.linalg.cross(anchor, axis, dim=-1)], -1)
+            else:
+                motion[self.jnt_dof[j]] = torch.cat([torch.zeros_like(axis), axis], -1)
         sites = body_pos[..., self.site_body, :] + torch.einsum("...sij,sj->...si", body_rot[..., self.site_body, :, :], self.site_pos)
         return {
             "body_pos": body_pos,

@@ -98,6 +98,39 @@ def matrix_to_quat(mat: torch.Tensor) -> torch.Tensor:
     return torch.where(quat[..., :1] < 0, -quat, quat)
 
 
+def walk(tree, q: torch.Tensor, joint_q: list[int]) -> tuple[torch.Tensor, torch.Tensor, list, list]:
+    """The kinematic tree at q (..., nq), body by body from the world: every body's position
+    (..., nbody, 3) and rotation (..., nbody, 3, 3), and each joint's world anchor and axis before
+    its own motion (lists over joints). ``tree`` holds the buffers (``ForwardKinematics`` or
+    ``dynamics.Dynamics``), ``joint_q`` each joint's coordinate: the one walk both serve."""
+    lead = q.shape[:-1]
+    eye = torch.eye(3, dtype=q.dtype, device=q.device)
+    pos = [q.new_zeros(*lead, 3)]  # world body
+    rot = [eye.expand(*lead, 3, 3)]
+    anchors: list[torch.Tensor | None] = [None] * len(joint_q)
+    axes: list[torch.Tensor | None] = [None] * len(joint_q)
+    angle = q - tree.qpos0
+    for b in range(1, tree.nbody):
+        p = tree.body_parent[b]
+        x = pos[p] + torch.einsum("...ij,j->...i", rot[p], tree.body_pos[b])
+        r = rot[p] @ tree.body_rot[b]
+        for j in tree.body_joints[b]:
+            theta = angle[..., joint_q[j]]
+            anchor = x + torch.einsum("...ij,j->...i", r, tree.jnt_pos[j])
+            axis = torch.einsum("...ij,j->...i", r, tree.jnt_axis[j])  # unchanged by its own rotation
+            anchors[j], axes[j] = anchor, axis
+            if tree.jnt_is_hinge[j]:
+                k = tree.jnt_skew[j]
+                s, c = torch.sin(theta)[..., None, None], torch.cos(theta)[..., None, None]
+                r = r @ (eye + s * k + (1 - c) * (k @ k))  # Rodrigues' formula in the body frame
+                x = anchor - torch.einsum("...ij,j->...i", r, tree.jnt_pos[j])
+            else:
+                x = x + axis * theta[..., None]
+        pos.append(x)
+        rot.append(r)
+    return torch.stack(pos, -2), torch.stack(rot, -3), anchors, axes
+
+
 class ForwardKinematics(nn.Module):
     """Forward kinematics of one compiled model; every output is differentiable in ``q``."""
 
@@ -141,29 +174,7 @@ class ForwardKinematics(nn.Module):
         """q (..., nq) -> {"body_pos" (..., nbody, 3), "body_rot" (..., nbody, 3, 3),
         "anchors" (..., njnt, 3), "sites" (..., nsite, 3), "site_rot" (..., nsite, 3, 3)}."""
         lead = q.shape[:-1]
-        eye = torch.eye(3, dtype=q.dtype, device=q.device)
-        pos = [q.new_zeros(*lead, 3)]  # world body
-        rot = [eye.expand(*lead, 3, 3)]
-        anchors: list[torch.Tensor | None] = [None] * self.njnt
-        angle = q - self.qpos0
-        for b in range(1, self.nbody):
-            p = self.body_parent[b]
-            x = pos[p] + torch.einsum("...ij,j->...i", rot[p], self.body_pos[b])
-            r = rot[p] @ self.body_rot[b]
-            for j in self.body_joints[b]:
-                theta = angle[..., self.jnt_qposadr[j]]
-                anchor = x + torch.einsum("...ij,j->...i", r, self.jnt_pos[j])
-                anchors[j] = anchor
-                if self.jnt_is_hinge[j]:
-                    k = self.jnt_skew[j]
-                    s, c = torch.sin(theta)[..., None, None], torch.cos(theta)[..., None, None]
-                    r = r @ (eye + s * k + (1 - c) * (k @ k))  # Rodrigues' formula in the body frame
-                    x = anchor - torch.einsum("...ij,j->...i", r, self.jnt_pos[j])
-                else:
-                    x = x + torch.einsum("...ij,j->...i", r, self.jnt_axis[j]) * theta[..., None]
-            pos.append(x)
-            rot.append(r)
-        body_pos, body_rot = torch.stack(pos, -2), torch.stack(rot, -3)
+        body_pos, body_rot, anchors, _ = walk(self, q, self.jnt_qposadr)
         site_body_rot = body_rot[..., self.site_body, :, :]
         sites = body_pos[..., self.site_body, :] + torch.einsum("...sij,sj->...si", site_body_rot, self.site_pos)
         return {
