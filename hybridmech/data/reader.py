@@ -369,6 +369,7 @@ class Bulk:
         self.start, self.length, self.index = t["start"][:], t["length"][:], t["index"][:]
         self.checksums = Checksums.of(handle)
         self.verified: set[tuple[str, int]] = set()  # (channel, row) blocks this process has checked
+        self._channels: dict[str, h5py.Dataset] = {}
 
     def __contains__(self, name: str) -> bool:
         return name in self._data
@@ -379,20 +380,27 @@ class Bulk:
         if (name, row) not in self.verified:
             self.episode(name, row)
 
-    def episode(self, name: str, row: int) -> np.ndarray:
-        """Channel ``name`` of episode table row ``row``, whole, checked (``read_block``) the first
-        time this process reads it: the handle is of this very file (``file_identity``), which a
-        finished dataset never changes, so a block that matched once (the normalizer's read of a
-        training episode, then the cache's; the lazy loader's epochs) is read again unchecked."""
+    def episode(self, name: str, row: int, step: int = 1) -> np.ndarray:
+        """Every ``step``-th frame of channel ``name`` of episode table row ``row``, from its first.
+        The whole block is read and checked (``read_block``) the first time this process reads
+        it: the handle is of this very file (``file_identity``), which a finished dataset never
+        changes, so a block that matched once (the normalizer's read of a training episode; the
+        lazy loader's epochs) is read again unchecked, and only the frames asked for."""
         start, length = int(self.start[row]), int(self.length[row])
         if (name, row) in self.verified:
             try:
-                return self._data[name][start : start + length]
+                return self._channel(name)[start : start + length : step]
             except (OSError, RuntimeError, ValueError, KeyError):
                 self.verified.discard((name, row))  # the damage is named by the checked read below
-        block = read_block(self.path, self._data[name], name, row, start, length, int(self.index[row]), self.checksums)
+        block = read_block(self.path, self._channel(name), name, row, start, length, int(self.index[row]), self.checksums)
         self.verified.add((name, row))
-        return block
+        return block[::step]
+
+    def _channel(self, name: str) -> h5py.Dataset:
+        """``/data/name``, looked up once (a group lookup costs more than a small read)."""
+        if name not in self._channels:
+            self._channels[name] = self._data[name]
+        return self._channels[name]
 
 
 def bulk_reader(path: str | os.PathLike, identity: tuple | None = None) -> Bulk:

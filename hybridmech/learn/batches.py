@@ -49,6 +49,8 @@ class Batch(TypedDict, total=False):
     meta: torch.Tensor  # (B, 4) file slot, global configuration, episode row in its file, t
     q_hist: torch.Tensor  # (B, T, J) raw measured angles (models with ``needs_q_hist``)
     cmd: torch.Tensor  # (B, H, J) commanded track: normalized reference angles q_ref of the future frames
+    ref: torch.Tensor  # (B, H+1, J) commanded track: the raw reference q_ref [rad] at t and the future frames (0 on passive joints)
+    actuated: torch.Tensor  # (B, J) commanded track: the joints a motor drives (the ones q_ref names)
     times: torch.Tensor  # (B, H+1) "physics": s since frame t, with the fieldbus jitter
     tau_bar: torch.Tensor  # (B, H, J) "physics": applied torque over each future frame's stencil
     stencil_weight: torch.Tensor  # (B, H) "physics": ρ of each future frame's stencil
@@ -66,7 +68,7 @@ class Frames:
         self.spec, self.q_hist, self.device = spec, q_hist, torch.device(device)
         J, T, offsets = files.joints, spec.t_in, files.config_offsets
         frames: dict[str, list[np.ndarray]] = {}
-        per_episode: dict[str, list[np.ndarray]] = {"mask": [], "dq_scale": [], "meta": [], "start": []}
+        per_episode: dict[str, list[np.ndarray]] = {"mask": [], "dq_scale": [], "meta": [], "start": [], "actuated": []}
         window_ends, window_episode, window_local = [], [], []
         offset = 0
         for e, (k, row, windows) in enumerate(episodes):
@@ -75,6 +77,7 @@ class Frames:
                 frames.setdefault(name, []).append(value)
             n_j, n = src.joints, len(frames["q"][-1])
             per_episode["mask"].append(np.arange(J) < n_j)
+            per_episode["actuated"].append(np.pad(np.asarray(src.actuated, bool), (0, J - n_j)))
             per_episode["dq_scale"].append(np.pad(norm.arrays()["dq_scale"], (0, J - n_j), constant_values=1))
             per_episode["meta"].append(np.array([files.slot(k), offsets[k] + int(src.episode_config[row]), row], np.int64))
             per_episode["start"].append(np.array(offset, np.int64))
@@ -92,6 +95,7 @@ class Frames:
         self.window_first = tensor(end - (T - 1))  # (N,) flat index of each window's first input frame
         self.window_meta = tensor(np.concatenate([episode_of["meta"][episode], (end - episode_of["start"][episode])[:, None]], 1))  # (N, 4)
         self.window_mask = tensor(episode_of["mask"][episode])  # (N, J)
+        self.window_actuated = tensor(episode_of["actuated"][episode]) if spec.track == "commanded" else None  # (N, J)
         self.window_last = tensor(
             np.stack([flat["q"][end], flat.pop("qd")[end], episode_of["dq_scale"][episode]], 1)
         )  # (N, 3, J): q, qd at t; dq_scale
@@ -103,6 +107,7 @@ class Frames:
     @property
     def bytes(self) -> int:
         tables = [*self.frames.values(), self.window_first, self.window_meta, self.window_mask, self.window_last]
+        tables += [self.window_actuated] if self.window_actuated is not None else []
         return sum(t.numel() * t.element_size() for t in tables)
 
     def ids(self, stride: int = 1, phase: int = 0) -> np.ndarray:
@@ -137,6 +142,8 @@ class Frames:
             batch["q_hist"] = runs("q", first, T)
         if "cmd" in self.frames:
             batch["cmd"] = runs("cmd", first, H, T)
+            batch["ref"] = runs("ref", first, H + 1, T - 1)  # the last input frame's reference and the future's
+            batch["actuated"] = torch.index_select(self.window_actuated, 0, ids)
         if "time" in self.frames:
             stencil = runs("time", first, H + 1, T - 1)  # (B, H+1): the last input frame's time and the future's
             batch["times"] = (stencil - stencil[:, :1]).float()
@@ -155,13 +162,14 @@ def _padded(ep: dict[str, np.ndarray], norm, J: int) -> dict[str, np.ndarray]:
     inputs and reference normalized."""
     n, n_j = ep["q"].shape
     a = norm.arrays()
-    pad = lambda v: np.pad(v, [(0, 0), (0, J - n_j)] + [(0, 0)] * (v.ndim - 2))  # noqa: E731  joints are axis 1
+    pad = lambda v: v if n_j == J else np.pad(v, [(0, 0), (0, J - n_j)] + [(0, 0)] * (v.ndim - 2))  # noqa: E731  joints are axis 1
     out = {"x": pad(norm.inputs(np.stack([ep[m] for m in MODALITIES], -1)))}  # (n, J, 3)
     for name in ("q", "qd", "q_exact", "tau_bar"):
         if name in ep:
             out[name] = pad(ep[name])
     if "cmd" in ep:
         out["cmd"] = pad((ep["cmd"] - a["cmd_mean"]) / a["cmd_std"])
+        out["ref"] = pad(ep["cmd"])
     if "time" in ep:
         out["time"], out["stencil_weight"] = ep["time"], ep["stencil_weight"]
     if "ee" in ep:
@@ -291,7 +299,7 @@ def loader(windows: Windows, workers: int = 0, pin_memory: bool = False):
 def estimated_bytes(files: Files, spec: WindowSpec, split: str, fields: tuple[str, ...], q_hist: bool = True) -> int:
     """What the memory storage of the split would hold, from the episode lengths alone."""
     J = files.joints
-    per_frame = J * (3 + 1 + q_hist) + (J if spec.track == "commanded" else 0)  # x, q_exact, q (+ cmd: the reference q_ref)
+    per_frame = J * (3 + 1 + q_hist) + (2 * J if spec.track == "commanded" else 0)  # x, q_exact, q (+ the reference q_ref, normalized and raw)
     if "physics" in fields:
         per_frame += J + 3  # tau_bar, time (float64), stencil_weight
     if "kinematics" in fields:

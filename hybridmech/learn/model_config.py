@@ -18,7 +18,7 @@ from hybridmech.core.errors import UserError
 
 @dataclass(frozen=True, kw_only=True)
 class ModelConfig:
-    """What every model may read; the baselines read nothing else."""
+    """What every model may read: the data's fields and the loop closure; the baselines read nothing else."""
 
     joints: int = 1  # the padded joint axis J
     t_in: int = 40
@@ -26,6 +26,12 @@ class ModelConfig:
     rate_hz: float = 100.0
     commanded: bool = False  # the commanded track: the future reference angles are an input
     mjcf: tuple[str, ...] = ()  # each training file's nominal configuration (graph, loop closure)
+    loop_closure: bool = False  # close the predicted passive joints onto the loops (``models.closure``), for any model
+
+
+@dataclass(frozen=True, kw_only=True)
+class ReferenceConfig(ModelConfig):
+    loop_closure: bool = True  # the reference moves the actuated joints; the loops place the passive ones
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -66,6 +72,7 @@ class PhysicsConfig(GraphConfig):
 CONFIGS: dict[str, type[ModelConfig]] = {
     "zero-velocity": ModelConfig,
     "constant-velocity": ModelConfig,
+    "reference": ReferenceConfig,
     "linear": ModelConfig,
     "lstm": LSTMConfig,
     "mamba": MambaConfig,
@@ -75,7 +82,8 @@ CONFIGS: dict[str, type[ModelConfig]] = {
     "full": PhysicsConfig,
 }
 NAMES = tuple(CONFIGS)  # the registry's names, in the ladder's order
-DATA_FIELDS = tuple(f.name for f in dataclasses.fields(ModelConfig))
+COMMANDED_ONLY = ("reference",)  # the models that need the commanded track's reference
+DATA_FIELDS = ("joints", "t_in", "horizon", "rate_hz", "commanded", "mjcf")  # what the data decides, never a recipe
 
 # the range of every integer a recipe may set (the widths and depths of the models)
 RANGES = {
@@ -98,12 +106,14 @@ def check_name(name: str) -> str:
 
 def recipe_fields(name: str) -> list[str]:
     """The fields of model ``name`` that a recipe's [models.NAME] table may set."""
-    return [f.name for f in dataclasses.fields(CONFIGS[check_name(name)]) if f.name not in DATA_FIELDS]
+    own = [f.name for f in dataclasses.fields(CONFIGS[check_name(name)]) if f.name not in DATA_FIELDS and f.name != "loop_closure"]
+    return [*own, "loop_closure"]  # the model's own fields first, then what every model may set
 
 
 def recipe_defaults(name: str) -> dict:
     """Model ``name``'s recipe fields at their defaults."""
-    return {f.name: f.default for f in dataclasses.fields(CONFIGS[check_name(name)]) if f.name not in DATA_FIELDS}
+    defaults = {f.name: f.default for f in dataclasses.fields(CONFIGS[check_name(name)])}
+    return {key: defaults[key] for key in recipe_fields(name)}
 
 
 def check(name: str, args: dict, where: str | None = None) -> None:

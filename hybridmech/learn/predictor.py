@@ -101,10 +101,10 @@ class Predictor:
     def predict(self, q, qd=None, tau=None, future_ref=None):
         """Raw windows of measured angle [rad], velocity [rad/s] and torque [N·m], (T_in, J) or a
         batch (B, T_in, J) -> the next H joint angles, (H, J) or (B, H, J) [rad]. On the commanded
-        track ``future_ref`` is required: the reference angles [rad] of the next H frames (the
-        dataset's ``q_ref`` at those frames), (H, A) or (B, H, A) over the actuated joints in joint
-        order (q_ref's columns), or (H, J) / (B, H, J) over all joints (passive joints' entries
-        are ignored). A batch of ``hybridmech.WindowDataset`` (a dict of tensors, already
+        track ``future_ref`` is required: the reference angles [rad] of the last input frame and the
+        next H frames (the dataset's ``q_ref`` at those frames), (H+1, A) or (B, H+1, A) over the
+        actuated joints in joint order (q_ref's columns), or (H+1, J) / (B, H+1, J) over all joints
+        (passive joints' entries are ignored). A batch of ``hybridmech.WindowDataset`` (a dict of tensors, already
         normalized) may be passed alone: it returns the (B, H, J) tensor of predicted angles."""
         if isinstance(q, Mapping):
             batch = {k: v.to(self.device) for k, v in q.items()}
@@ -145,27 +145,30 @@ class Predictor:
             "meta": torch.zeros(B, 4, dtype=torch.int64),
         }
         if self.spec.track == "commanded":
-            batch["cmd"] = torch.from_numpy(np.pad(self._reference(future_ref, single, B), ((0, 0), (0, 0), (0, Jp - J))).astype(np.float32))
+            cmd, ref = (np.pad(a, ((0, 0), (0, 0), (0, Jp - J))).astype(np.float32) for a in self._reference(future_ref, single, B))
+            batch |= {"cmd": torch.from_numpy(cmd), "ref": torch.from_numpy(ref), "actuated": torch.from_numpy(np.tile(np.pad(self.actuated, (0, Jp - J)), (B, 1)))}
         batch = {k: v.to(self.device) for k, v in batch.items()}
         dq = self.model(batch)[:, :, :J].double().cpu().numpy()
         out = hist[:, -1, None, :, 0] + dq
         return out[0] if single else out
 
-    def _reference(self, future_ref, single: bool, B: int) -> np.ndarray:
-        """``future_ref`` as the commanded track's normalized (B, H, J) input: joint space, 0 on passive joints."""
+    def _reference(self, future_ref, single: bool, B: int) -> tuple[np.ndarray, np.ndarray]:
+        """``future_ref`` (the reference at the last input frame and the next H) as the commanded
+        track's inputs, joint space, 0 on passive joints: the normalized future (B, H, J) and the
+        raw reference (B, H+1, J)."""
         H, J, act = self.horizon, len(self.joint_names), self.actuated
         lead = () if single else (B,)
         shape = np.shape(future_ref) if future_ref is not None else None
-        if shape not in ((*lead, H, int(act.sum())), (*lead, H, J)):
+        if shape not in ((*lead, H + 1, int(act.sum())), (*lead, H + 1, J)):
             got = "none" if shape is None else f"shape {shape}"
             raise UserError(
-                f"this predictor is on the commanded track: pass future_ref, the reference angles of the next {H} frames, of shape {(*lead, H, int(act.sum()))} (actuated joints) or {(*lead, H, J)} (all joints), not {got}"
+                f"this predictor is on the commanded track: pass future_ref, the reference angles of the last input frame and the next {H} frames, of shape {(*lead, H + 1, int(act.sum()))} (actuated joints) or {(*lead, H + 1, J)} (all joints), not {got}"
             )
-        given = np.asarray(future_ref, np.float64).reshape(B, H, shape[-1])
+        given = np.asarray(future_ref, np.float64).reshape(B, H + 1, shape[-1])
         _check_finite("future_ref", given)
-        ref = np.zeros((B, H, J))
+        ref = np.zeros((B, H + 1, J))
         ref[..., act] = given[..., act] if shape[-1] == J else given
-        return ((ref - self.normalizer["cmd_mean"]) / self.normalizer["cmd_std"]) * act
+        return ((ref[:, 1:] - self.normalizer["cmd_mean"]) / self.normalizer["cmd_std"]) * act, ref
 
     def fk(self, q, config: int | str | None = None) -> np.ndarray:
         """End-effector positions (..., 3) [m] of joint angles (..., J), with the kinematics of

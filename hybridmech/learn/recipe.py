@@ -164,7 +164,8 @@ def _fields_table(name: str) -> type:
     """A dataclass of model ``name``'s recipe fields, for the strict TOML loader."""
     cls = registry.CONFIGS[name]
     types = typing.get_type_hints(cls)
-    fields = [(f.name, types[f.name], dataclasses.field(default=f.default)) for f in dataclasses.fields(cls) if f.name in registry.recipe_fields(name)]
+    defaults = {f.name: f.default for f in dataclasses.fields(cls)}
+    fields = [(key, types[key], dataclasses.field(default=defaults[key])) for key in registry.recipe_fields(name)]
     return dataclasses.make_dataclass("ModelFields", fields, kw_only=True)
 
 

@@ -173,8 +173,8 @@ def read_episode(src: Source, row: int, spec: WindowSpec, fields: set[str]) -> d
     length = int(src.episode_length[row])
     step = src.decimation(spec.rate_hz)
     n = (length - 1) // step + 1
-    # each channel's whole episode, checked against its CRC-32 (``reader.read_block``), then decimated
-    decimated = lambda name: f.episode(name, row)[:length][::step][:n]  # noqa: E731  the frames s, s + step, …
+    # the frames s, s + step, … of each channel (its whole episode checked against its CRC-32 on first read)
+    decimated = lambda name: f.episode(name, row, step)  # noqa: E731
     out = {name: decimated(name).astype(np.float32) for name in ("q", "qd", "tau", "q_exact")}
     if spec.track == "commanded":
         # the reference angle the controller tracked at each frame, sampled like q: known in
@@ -210,7 +210,7 @@ class Normalizer:
 
     mean: list[list[float]]  # (3, J) of q, qd, tau
     std: list[list[float]]  # (3, J); 1 where a channel is constant
-    dq_scale: list[float]  # (J,) RMS of q_exact[t+H] − (q[t] + H·Δt·qd[t]) on train: the output scale of every learned model
+    dq_scale: list[float]  # (J,) RMS on train of what ``baseline_motion`` misses at t+H: the output scale of every learned model
     cmd_mean: list[float]  # (J,) of the commanded track's input, the reference angle q_ref (0 on passive joints)
     cmd_std: list[float]  # (J,); 1 where constant (passive joints, and every joint off the commanded track)
     # the channel cmd_mean/cmd_std describe: q_ref; a checkpoint without the field was fit on the
@@ -233,6 +233,9 @@ class Normalizer:
             count += x.shape[1]
             # what constant-velocity extrapolation misses at the last horizon step: the part the models learn
             dq = ep["q_exact"][H:].astype(np.float64) - ep["q"][:-H] - ep["qd"][:-H] * (H / spec.rate_hz)
+            if "cmd" in ep:  # on the commanded track the actuated joints' baseline is the reference's motion
+                act = np.asarray(src.actuated, bool)
+                dq[:, act] = ep["q_exact"][H:, act].astype(np.float64) - ep["q"][:-H, act] - (ep["cmd"][H:, act] - ep["cmd"][:-H, act])
             dq2 += (dq**2).sum(0)
             dq_count += len(dq)
             if "cmd" in ep:

@@ -249,7 +249,7 @@ class _Forecast:
         window = slice(k - self.past, k + 1, self.step)
         future_ref = None
         if self.reference is not None:  # the reference angles of the predicted frames, as in training
-            future_ref = self.reference[k + self.step * np.arange(1, int(self.p.horizon) + 1)]
+            future_ref = self.reference[k + self.step * np.arange(0, int(self.p.horizon) + 1)]  # the last input frame and the horizon
         q_pred = self._predict(self.ep["q"][window], self.ep["qd"][window], self.ep["tau"][window], future_ref)
         ee_pred = self.fk(q_pred)
         truth_idx = np.arange(k + self.step, k + self.future + 1, self.step)

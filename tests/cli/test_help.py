@@ -35,7 +35,7 @@ def test_no_help_shows_bool_or_a_box(command):
 
 def test_train_and_eval_list_their_choices_and_share_the_device_default():
     train, evaluate = help_of("train"), help_of("eval")
-    assert "<zero-velocity|constant-velocity|linear|lstm|mamba|transformer|st|st-dgcn|full>" in re.sub(r"\s+", "", train).replace("--model", "")
+    assert "<zero-velocity|constant-velocity|reference|linear|lstm|mamba|transformer|st|st-dgcn|full>" in re.sub(r"\s+", "", train).replace("--model", "")
     assert "<forecast|commanded>" in train
     assert "<auto|tensorboard|none>" in train
     assert "<auto|cpu|cuda>" in train and "<auto|cpu|cuda>" in evaluate

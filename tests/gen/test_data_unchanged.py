@@ -65,11 +65,11 @@ CPUS = {
     "OpenBLAS free": {"OPENBLAS_CORETYPE": None, "OPENBLAS_L2_SIZE": None},
     "OpenBLAS Prescott": {"OPENBLAS_CORETYPE": "Prescott"},  # SSE3 kernels, which any x86-64 runs
 }
-CASES = [*(("compiled", cpu) for cpu in CPUS), ("numpy", "native"), ("numpy", "numpy baseline")]
+# every kernel setting on dof 8 (two loops, every joint kind); dof 10 natively in both loops
+CASES = [*((8, "compiled", cpu) for cpu in CPUS), (8, "numpy", "native"), (8, "numpy", "numpy baseline"), (10, "compiled", "native"), (10, "numpy", "native")]
 
 
-@pytest.mark.parametrize(("loop", "cpu"), CASES, ids=[f"{loop}-{cpu.replace(' ', '-')}" for loop, cpu in CASES])
-@pytest.mark.parametrize("dof", [8, 10])
+@pytest.mark.parametrize(("dof", "loop", "cpu"), CASES, ids=[f"{dof}-{loop}-{cpu.replace(' ', '-')}" for dof, loop, cpu in CASES])
 def test_gen_writes_the_same_arrays_on_every_cpu(tmp_path, dof, loop, cpu):
     env = {k: v for k, v in os.environ.items() if k != "HYBRIDMECH_LOOP"}
     if loop == "numpy":

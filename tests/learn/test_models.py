@@ -5,6 +5,7 @@ import pytest
 import torch
 
 from hybridmech.learn.batches import Windows
+from hybridmech.learn.model_config import COMMANDED_ONLY
 from hybridmech.learn.models import MODELS, build_model, count_parameters
 from hybridmech.learn.physics_loss import PhysicsPrior
 from hybridmech.learn.train import TrainConfig, masked_mse, model_config
@@ -19,7 +20,8 @@ SMALL_ARGS = {
     "st-dgcn": {"d": 16, "heads": 2},
     "full": {"d": 16, "heads": 2},
 }
-TRAINABLE = [name for name in MODELS if name not in ("zero-velocity", "constant-velocity")]
+FORECAST = [name for name in MODELS if name not in COMMANDED_ONLY]  # SPEC's track
+TRAINABLE = [name for name in FORECAST if name not in ("zero-velocity", "constant-velocity")]
 
 
 @pytest.fixture(scope="module")
@@ -118,7 +120,7 @@ def test_only_the_models_that_say_so_read_q_hist(batches):
     the same without it, and the ones that say they need it do read it."""
     files, batch = batches[6]
     without = {k: v for k, v in batch.items() if k != "q_hist"}
-    for name in MODELS:
+    for name in FORECAST:
         model = _model(name, files).eval()
         for p in model.parameters():  # away from the zero-initialized start, so every part counts
             torch.nn.init.normal_(p, std=0.05) if p.dim() > 1 else None

@@ -26,7 +26,7 @@ def test_data_arguments_go_only_to_the_constructors_that_take_them():
 
 
 def test_a_key_no_constructor_takes_is_refused(tmp_path):
-    with pytest.raises(UserError, match=r"unknown argument 'layerz'; valid ones are d, layers, heads, ffn, patch, dropout"):
+    with pytest.raises(UserError, match=r"unknown argument 'layerz'; valid ones are d, layers, heads, ffn, patch, dropout, loop_closure"):
         build_model("transformer", **ARGS, layerz=1)
     assert not set(recipe_arguments("full")) & set(DATA_ARGUMENTS)
 
@@ -34,9 +34,9 @@ def test_a_key_no_constructor_takes_is_refused(tmp_path):
 @pytest.mark.parametrize(
     "text,words",
     [
-        ("[models.transformer]\nlayerz = 1\n", ["[models.transformer]", "'layerz'", "known keys are d, layers, heads, ffn, patch, dropout"]),
+        ("[models.transformer]\nlayerz = 1\n", ["[models.transformer]", "'layerz'", "known keys are d, layers, heads, ffn, patch, dropout, loop_closure"]),
         ("[models.transformer]\njoints = 3\n", ["'joints'"]),  # the data decides it, not the recipe
-        ("[models.linear]\nd = 3\n", ["'d'", "takes no arguments"]),
+        ("[models.linear]\nd = 3\n", ["'d'", "known keys are loop_closure"]),  # linear has no width: only what every model may set
         ("[models.transfomer]\n", ["[models.transfomer]", "names no model"]),
         ("[train]\nepochz = 1\n", ["[train]", "'epochz'"]),
         ("[train]\nspec = {}\n", ["[train]", "'spec'"]),
@@ -75,5 +75,5 @@ def test_per_model_overrides_win(tmp_path):
         "[train]\nepochs = 3\nlr = 1\n[window]\nhorizon = 5\n[models.lstm]\nd = 8\n[models.lstm.train]\nepochs = 4\n[models.lstm.window]\nhorizon = 7\n"
     )
     config = load_recipe(str(path), "lstm")
-    assert (config.epochs, config.lr, config.spec.horizon, config.model_args) == (4, 1.0, 7, {"d": 8, "layers": 2, "dropout": 0.0})  # the defaults filled in
+    assert (config.epochs, config.lr, config.spec.horizon, config.model_args) == (4, 1.0, 7, {"d": 8, "layers": 2, "dropout": 0.0, "loop_closure": False})  # the defaults filled in
     assert load_recipe(str(path), "full").epochs == 3

@@ -164,16 +164,17 @@ def test_predictor_takes_the_future_reference(data6):
         for i, (_, _, row, t) in enumerate(batch["meta"].numpy()):
             s = ds.episodes.start[row]
             past = slice(s + 10 * (t - spec.t_in + 1), s + 10 * t + 1, 10)
-            future = slice(s + 10 * (t + 1), s + 10 * (t + spec.horizon + 1), 10)
+            future = slice(s + 10 * t, s + 10 * (t + spec.horizon + 1), 10)  # the last input frame and the horizon
             q, qd, tau = (ds.channel(name)[past] for name in ("q", "qd", "tau"))
-            ref = ds.channel("q_ref")[future]  # (H, A): the actuated joints, in joint order
-            full = np.zeros((spec.horizon, ds.joints))
+            ref = ds.channel("q_ref")[future]  # (H+1, A): the actuated joints, in joint order
+            full = np.zeros((spec.horizon + 1, ds.joints))
             full[:, act] = ref
             full[:, ~act] = 123.0  # passive entries are ignored
             by_actuated = predictor.predict(q, qd, tau, future_ref=ref)
             np.testing.assert_allclose(predictor.predict(q, qd, tau, future_ref=full), by_actuated, atol=1e-12)
             np.testing.assert_allclose(by_actuated, predictor.predict(batch)[i].double().numpy(), atol=1e-4)  # the training batch's prediction
-            assert not np.allclose(predictor.predict(q, qd, tau, future_ref=ref + 0.1), by_actuated, atol=1e-6)  # the reference is used
+            later = ref + 0.1 * (np.arange(len(ref)) > 0)[:, None]  # the future reference moved, the present kept
+            assert not np.allclose(predictor.predict(q, qd, tau, future_ref=later), by_actuated, atol=1e-6)  # the reference is used
             batched = predictor.predict(q[None], qd[None], tau[None], future_ref=ref[None])
             np.testing.assert_allclose(batched[0], by_actuated, atol=1e-12)
         for wrong in (None, ref[:-1], ref[:, :-1]):
@@ -183,8 +184,8 @@ def test_predictor_takes_the_future_reference(data6):
             assert (
                 "\n" not in text
                 and "future_ref" in text
-                and f"({spec.horizon}, {int(act.sum())})" in text
-                and f"({spec.horizon}, {ds.joints})" in text
+                and f"({spec.horizon + 1}, {int(act.sum())})" in text
+                and f"({spec.horizon + 1}, {ds.joints})" in text
             )
 
 

@@ -14,15 +14,18 @@ from __future__ import annotations
 
 import dataclasses
 
+import torch
+
 from hybridmech.core.errors import UserError
 from hybridmech.learn.model_config import CONFIGS, DATA_FIELDS, NAMES, ModelConfig, check, check_name, recipe_fields
-from hybridmech.learn.models.baselines import ConstantVelocity, Linear, ZeroVelocity
+from hybridmech.learn.models.baselines import ConstantVelocity, Linear, Reference, ZeroVelocity
 from hybridmech.learn.models.sequence import LSTMForecaster, MambaForecaster
 from hybridmech.learn.models.spatiotemporal import SpatioTemporal, SpatioTemporalGraph, SpatioTemporalPhysics, TemporalTransformer
 
 MODELS = {
     "zero-velocity": ZeroVelocity,
     "constant-velocity": ConstantVelocity,
+    "reference": Reference,
     "linear": Linear,
     "lstm": LSTMForecaster,
     "mamba": MambaForecaster,
@@ -44,7 +47,26 @@ def build_model(name: str, config: ModelConfig | None = None, /, **fields):
             raise UserError(f"model {name}: unknown argument {unknown[0]!r}; valid ones are {', '.join(recipe_fields(name)) or 'none'}")
         check(name, {k: v for k, v in fields.items() if k not in DATA_FIELDS})
         config = CONFIGS[name](**fields)
-    return MODELS[name](config)
+    model = MODELS[name](config)
+    if config.loop_closure and not getattr(model, "closes_loops", False):
+        model = Closed(model, config)
+    return model
+
+
+class Closed(torch.nn.Module):
+    """Any model with its predictions closed onto the loops (``loop_closure = true``)."""
+
+    needs_q_hist = True  # the closure reads the measured history
+
+    def __init__(self, model, config: ModelConfig):
+        super().__init__()
+        from hybridmech.learn.models.closure import LoopClosure
+
+        self.model, self.closure = model, LoopClosure(list(config.mjcf), config.joints)
+        self.uses_physics_loss = model.uses_physics_loss
+
+    def forward(self, batch):
+        return self.closure(self.model(batch), batch)
 
 
 def count_parameters(model) -> int:

@@ -8,6 +8,7 @@ import functools
 import torch
 from torch import nn
 
+from hybridmech.core.errors import UserError
 from hybridmech.learn.model_config import ModelConfig
 
 
@@ -49,10 +50,21 @@ def extrapolate(batch: dict[str, torch.Tensor], steps: torch.Tensor) -> torch.Te
     return batch["qd_last"].unsqueeze(1) * steps[None, :, None]
 
 
+def baseline_motion(batch: dict[str, torch.Tensor], steps: torch.Tensor) -> torch.Tensor:
+    """What every learned model corrects, Δq (B, H, J): constant-velocity extrapolation; on the
+    commanded track, on the actuated joints, the reference's own motion over the horizon (the
+    future reference plus the present tracking offset, ``Reference``)."""
+    dq = extrapolate(batch, steps)
+    if "ref" in batch:
+        ref = batch["ref"]  # (B, H+1, J): the reference at t and the future frames
+        dq = torch.where(batch["actuated"].unsqueeze(1), ref[:, 1:] - ref[:, :1], dq)
+    return dq
+
+
 def learned_output(batch: dict[str, torch.Tensor], correction: torch.Tensor, steps: torch.Tensor) -> torch.Tensor:
-    """The output of every learned model: constant-velocity extrapolation plus a learned
-    correction (B, H, J) in units of ``dq_scale`` (the training RMS of what extrapolation misses)."""
-    return extrapolate(batch, steps) + correction * batch["dq_scale"].unsqueeze(1)
+    """The output of every learned model: ``baseline_motion`` plus a learned correction (B, H, J)
+    in units of ``dq_scale`` (the training RMS of what that baseline misses)."""
+    return baseline_motion(batch, steps) + correction * batch["dq_scale"].unsqueeze(1)
 
 
 def zero_(layer: nn.Linear) -> nn.Linear:
@@ -78,6 +90,24 @@ class ConstantVelocity(nn.Module):
 
     def forward(self, batch):
         return extrapolate(batch, self.steps)  # (B, H, J)
+
+
+class Reference(nn.Module):
+    """The commanded track's baseline: the future reference plus the present tracking offset on the
+    actuated joints, q̂(t+k) = q_ref(t+k) + q(t) − q_ref(t), and the passive joints closed onto the
+    loops (its config's ``loop_closure``, on by default); no parameters."""
+
+    uses_physics_loss = False
+    needs_q_hist = True  # the loop closure reads the measured history
+
+    def __init__(self, config: ModelConfig):
+        super().__init__()
+        if not config.commanded:
+            raise UserError("model reference predicts from the future reference angles: train it on the commanded track (`track` commanded)")
+        self.register_buffer("steps", horizon_steps(config.horizon, config.rate_hz), persistent=False)
+
+    def forward(self, batch):
+        return baseline_motion(batch, self.steps)  # (B, H, J)
 
 
 class Linear(nn.Module):

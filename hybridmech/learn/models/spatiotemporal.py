@@ -168,6 +168,7 @@ class SpatioTemporalPhysics(SpatioTemporalGraph):
     ``loop_closure = false``, the paper's loss-only form)."""
 
     uses_physics_loss = True
+    closes_loops = True  # its own closure (``loop_closure``), not build_model's wrapper
 
     def __init__(self, config: PhysicsConfig):
         super().__init__(config)
