@@ -206,11 +206,11 @@ class Windows(torch.utils.data.IterableDataset):
         self.window_stride, self.epoch, self.skip_batches = window_stride, 0, 0
         self.episodes = split_episodes(files, spec, split)
         self.frames = None
+        if storage == "lazy" or torch.device(device).type == "cpu":
+            resources.keep_freed_memory()  # each chunk of batches (or episode group) reuses freed memory, not fresh pages
         if storage == "memory":
             if not self.episodes:  # nothing to hold: say why in one line (numpy would say "need at least one array to stack")
                 check_windows(files, spec, (split,), "the in-memory data path")
-            if torch.device(device).type == "cpu":
-                resources.keep_freed_memory()  # each chunk of batches reuses freed memory, not fresh pages
             self.frames = Frames(files, spec, self.episodes, device=device, **self.options)
 
     def _phase(self) -> int:
