@@ -22,9 +22,10 @@ from hybridmech.bench import cells as cellmod
 from hybridmech.bench.common import PAPER_FIG3, TRIVIAL, boot_stats, clean, dataset, fmt_ci, paired_difference, pyplot, resamples
 from hybridmech.bench.result import Result
 from hybridmech.bench.settings import AblationSettings, Data
+from hybridmech.learn.model_config import COMMANDED_ONLY
 
 # the ladder's steps, the external baseline and the trivial one: what the paired tests compare (a − b)
-PAIRS = (("st", "transformer"), ("st-dgcn", "st"), ("full", "st-dgcn"), ("full", "lstm"), ("linear", "constant-velocity"))
+PAIRS = (("st", "transformer"), ("st-dgcn", "st"), ("full", "st-dgcn"), ("full", "lstm"), ("linear", "constant-velocity"), ("full", "reference"), ("linear", "reference"))
 
 
 def nominal_data(data: Data) -> Path:
@@ -41,13 +42,14 @@ def _train_episodes(data: Path) -> int:
 def plan(settings: AblationSettings, lrs: dict, n_train: int) -> dict[str, list[tuple]]:
     """Every cell of the suite by section: (horizon, track, model, seed, cell) rows."""
     learned = [m for m in settings.models if m not in TRIVIAL]
+    commanded = [m for m in settings.models if m not in TRIVIAL or m in COMMANDED_ONLY]  # the learned models and the track's own baseline
     rows = {"forecast": [], "commanded": [], "scarce": []}
     for H, n_seeds in zip(settings.horizons, settings.seeds_per_horizon, strict=True):
-        for m in settings.models:
+        for m in (m for m in settings.models if m not in COMMANDED_ONLY):
             for s in range(n_seeds):
                 rows["forecast"].append((H, "forecast", m, s, cellmod.cell(m, H, s, lrs)))
     for H in settings.commanded_horizons:
-        for m in learned:
+        for m in commanded:
             for s in range(settings.commanded_seeds):
                 rows["commanded"].append((H, "commanded", m, s, cellmod.cell(m, H, s, lrs, track="commanded")))
     for n in settings.scarce_episodes:

@@ -35,7 +35,7 @@ PAPER_FIG7_LATENCY_MS = {"transformer": 28.0, "st": 24.9, "st-dgcn": 22.5, "full
 PAPER_FIG10 = {"transformer": (12e6, 10.3), "st": (15e6, 11.8), "st-dgcn": (19e6, 15.4), "full": (20e6, 18.7)}  # (parameters, ms)
 
 TRAINED = ("linear", "lstm", "mamba", "transformer", "st", "st-dgcn", "full")
-TRIVIAL = ("zero-velocity", "constant-velocity")
+TRIVIAL = ("zero-velocity", "constant-velocity", "reference")  # parameter-free: one cell per horizon and track
 
 
 def work_dir() -> Path:
