@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from hybridmech.bench import cells as cellmod
-from hybridmech.bench.common import PAPER_FIG3, TRIVIAL, boot_stats, clean, dataset, fmt_ci, paired_difference, pyplot, resamples
+from hybridmech.bench.common import PAPER_FIG3, TRIVIAL, boot_stats, clean, dataset, fmt_ci, holm, paired_difference, pyplot, resamples
 from hybridmech.bench.result import Result
 from hybridmech.bench.settings import AblationSettings, Data
 from hybridmech.learn.model_config import COMMANDED_ONLY
@@ -84,32 +84,17 @@ def run(settings: AblationSettings, *, out: Path, quick: bool, only: str | None 
     evals = cellmod.evaluate_cells([Path(trained[row[4]]["run"]) for row in every], test, skip, workers)
     view = _View(trained, evals, settings)
 
-    table, summary_rows, paired_rows, paired_summary = [], [], [], []
+    table, summary_rows = [], []
     for (H, track), group in _groups(sections["forecast"] + sections["commanded"]).items():
         stats = {m: view.stats(cells) for m, cells in group.items()}
         for m, cells in group.items():
             summary_rows.append(view.summary_row(m, H, track, cells, stats[m]))
             table.append(view.table_row(m, H, track, cells, stats[m], lrs))
-        for a, b in PAIRS:
-            if a in group and b in group:
-                p = paired_difference(view.sums(group[a]), view.sums(group[b]), settings.bootstrap, settings.bootstrap_seed)
-                paired_summary.append(
-                    {"a": a, "b": b, "horizon": H, "track": track, "diff_mm": p["diff_mm"], "ci": p["ci"], "resolved": p["resolved"]}
-                )
-                paired_rows.append(
-                    {
-                        "a − b": f"{a} − {b}",
-                        "H": H,
-                        "track": track,
-                        "difference [mm]": f"{p['diff_mm']:+.3f}",
-                        "95% CI": fmt_ci(p["ci"]),
-                        "resolved": "yes" if p["resolved"] else "no",
-                    }
-                )
+    paired_rows, paired_summary = _paired(_groups(sections["forecast"] + sections["commanded"]), view, settings)
     scarce_rows, scarce_summary = _scarce(sections, view, settings)
 
     caption, paired_caption, scarce_caption = _captions(settings, int(next(iter(evals.values()))["windows"]))
-    resolved = [p for p in paired_summary if p["resolved"]]
+    resolved = [p for p in paired_summary if p["resolved_holm"]]
     summary = (
         f"Ablation at H = {', '.join(map(str, settings.horizons))} (forecast)"
         + (f" and {', '.join(map(str, settings.commanded_horizons))} (commanded)" if settings.commanded_horizons else "")
@@ -118,7 +103,7 @@ def run(settings: AblationSettings, *, out: Path, quick: bool, only: str | None 
             f"H = {H} {track}: {' < '.join(sorted(group, key=lambda m: view.stats(group[m])['rmse']))}"
             for (H, track), group in _groups(sections["forecast"] + sections["commanded"]).items()
         )
-        + f". Paired differences resolved: {len(resolved)} of {len(paired_summary)}"
+        + f". Paired differences resolved after Holm's correction over the {len(paired_summary)} tests: {len(resolved)}"
         + (
             ""
             if not resolved
@@ -139,6 +124,37 @@ def run(settings: AblationSettings, *, out: Path, quick: bool, only: str | None 
     }
     tables = {caption: table, paired_caption: paired_rows, scarce_caption: scarce_rows}
     return Result("ablation", summary, tables, data_out, plots)
+
+
+def _paired(groups: dict, view, settings: AblationSettings) -> tuple[list[dict], list[dict]]:
+    """The paired tests of every (horizon, track) group: the ladder's and baselines' ``PAIRS`` and
+    the best model against its runner-up, with Holm's correction over the whole family (the
+    number of tests is the number of chances for a false "resolved")."""
+    tests = []
+    for (H, track), group in groups.items():
+        ranked = sorted(group, key=lambda m: view.stats(group[m])["rmse"])
+        pairs = [(a, b) for a, b in PAIRS if a in group and b in group]
+        if len(ranked) > 1 and not {tuple(ranked[:2]), tuple(ranked[1::-1])} & set(pairs):
+            pairs.append((ranked[0], ranked[1]))  # the best against its runner-up
+        for a, b in pairs:
+            p = paired_difference(view.sums(group[a]), view.sums(group[b]), settings.bootstrap, settings.bootstrap_seed)
+            tests.append({"a": a, "b": b, "horizon": H, "track": track, "best_vs_runner_up": (a, b) == tuple(ranked[:2]), **p})
+    for t, adjusted in zip(tests, holm([t["p"] for t in tests]), strict=True):
+        t |= {"p_holm": adjusted, "resolved_holm": bool(adjusted <= 0.05)}
+    rows = [
+        {
+            "a − b": f"{t['a']} − {t['b']}" + (" (best − runner-up)" if t["best_vs_runner_up"] else ""),
+            "H": t["horizon"],
+            "track": t["track"],
+            "difference [mm]": f"{t['diff_mm']:+.3f}",
+            "95% CI": fmt_ci(t["ci"]),
+            "resolved": "yes" if t["resolved"] else "no",
+            "p (Holm)": f"{t['p_holm']:.3g}",
+            "resolved after Holm": "yes" if t["resolved_holm"] else "no",
+        }
+        for t in tests
+    ]
+    return rows, tests
 
 
 def _scarce(sections, view, settings: AblationSettings) -> tuple[list[dict], list[dict]]:
@@ -184,7 +200,9 @@ def _captions(settings: AblationSettings, windows: int) -> tuple[str, str, str]:
     )
     paired_caption = (
         "Paired differences: RMSE of a − RMSE of b (mm) with a 95 % bootstrap CI over seeds × test episodes, resampled together for a and b "
-        "(seed i of a with seed i of b; a parameter-free model pairs with every seed). Resolved: the CI excludes 0."
+        "(seed i of a with seed i of b; a parameter-free model pairs with every seed). Resolved: the CI excludes 0. p (Holm): the bootstrap p-value "
+        "of no difference after Holm's correction over every test of the table (the ladder's steps, the baselines, and each group's best against its runner-up); "
+        "resolved after Holm: p (Holm) ≤ 0.05, the claim to cite."
     )
     scarce_caption = (
         f"Data-scarce (H = {settings.scarce_horizon}, forecast): trained on the first N training episodes only, the same validation and test sets and training rule; "

@@ -317,7 +317,8 @@ def paired_difference(sums_a: list[np.ndarray], sums_b: list[np.ndarray], n_boot
     paired with seed i of b and episodes in the same order; a parameter-free model's single array
     pairs with every seed. Each draw resamples the seeds and the episodes, the same for a and b,
     and takes the mean over the drawn seeds of the per-seed difference, so what a and b share
-    (the hard episodes, the seed's data order) cancels. ``resolved``: the CI excludes 0."""
+    (the hard episodes, the seed's data order) cancels. ``resolved``: the CI excludes 0; ``p``:
+    the two-sided bootstrap p-value of "no difference" (at least one draw in ``n_boot``)."""
     A, B = np.stack(sums_a), np.stack(sums_b)  # (seeds or 1, E, 3)
     seeds = max(len(A), len(B))
     A, B = np.broadcast_to(A, (seeds, *A.shape[1:])), np.broadcast_to(B, (seeds, *B.shape[1:]))
@@ -336,7 +337,19 @@ def paired_difference(sums_a: list[np.ndarray], sums_b: list[np.ndarray], n_boot
     boot = (rmse(picked(A)) - rmse(picked(B))).mean(1)
     point = float(np.mean([rmse_mae(a)[0] - rmse_mae(b)[0] for a, b in zip(A, B, strict=True)]))
     ci = [float(np.percentile(boot, 2.5)), float(np.percentile(boot, 97.5))]
-    return {"diff_mm": point, "ci": ci, "resolved": bool(ci[0] > 0 or ci[1] < 0)}
+    p = min(1.0, 2 * max(min(np.mean(boot <= 0), np.mean(boot >= 0)), 1 / n_boot))
+    return {"diff_mm": point, "ci": ci, "resolved": bool(ci[0] > 0 or ci[1] < 0), "p": float(p)}
+
+
+def holm(p_values: list[float]) -> list[float]:
+    """Holm's step-down adjustment of a family of p-values (in their order): each test resolved at
+    level α when its adjusted p ≤ α controls the chance of any false claim in the family at α."""
+    order = np.argsort(p_values, kind="stable")
+    adjusted, running = [0.0] * len(p_values), 0.0
+    for rank, i in enumerate(order):
+        running = max(running, min(1.0, (len(p_values) - rank) * p_values[i]))  # monotone in rank
+        adjusted[i] = running
+    return adjusted
 
 
 def significant_best(estimates: dict[str, float], cis: dict[str, tuple[float, float]]) -> str | None:

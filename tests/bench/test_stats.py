@@ -93,3 +93,24 @@ def test_a_cell_is_keyed_by_the_code_its_model_depends_on(tmp_path):
         again = {m: code_hash(root, m) for m in before}
         assert all(again[m] != after[m] for m in before), edited.name
         after = again
+
+
+def test_holm_adjusts_a_family_step_down():
+    from hybridmech.bench.common import holm
+
+    assert holm([0.01, 0.04, 0.03, 0.5]) == pytest.approx([0.04, 0.09, 0.09, 0.5])  # 4·0.01, max(3·0.03, ·), 2·0.04 → 0.09 (monotone), 0.5
+    assert holm([0.2]) == [0.2] and holm([]) == []
+    assert holm([0.6, 0.6]) == [1.0, 1.0]  # capped at 1
+
+
+def test_paired_difference_gives_a_p_value_that_agrees_with_its_ci():
+    from hybridmech.bench.common import paired_difference
+
+    rng = np.random.default_rng(3)
+    e = rng.random(1000) + 1.0  # 20 episodes × 50 windows
+    episode = np.repeat(np.arange(20), 50)
+    same = [episode_sums(e, episode)]
+    clearly = paired_difference([episode_sums(e * 1.2, episode)], same, n_boot=2000)
+    assert clearly["resolved"] and clearly["p"] == pytest.approx(2 / 2000)  # every draw on one side: the floor of 1 in n_boot
+    unclear = paired_difference([episode_sums(rng.random(1000) + 1.0, episode)], same, n_boot=2000)  # another draw of the same errors
+    assert not unclear["resolved"] and unclear["p"] > 0.05

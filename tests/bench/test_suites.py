@@ -148,7 +148,9 @@ def test_all_runs_every_suite_and_every_suite_has_both_forms():
     full = load("ablation", quick=False)
     assert dict(zip(full.horizons, full.seeds_per_horizon, strict=True)) == {10: 3, 25: 3, 50: 5}  # issue #19's matrix
     assert full.commanded_horizons == (50,) and len(full.scarce_episodes) >= 3 and len(full.budget.lrs) >= 3
-    assert len(full.models) == 9 and load("ablation", quick=True).horizons == full.horizons
+    from hybridmech.learn.model_config import NAMES
+
+    assert full.models == NAMES and load("ablation", quick=True).horizons == full.horizons  # every registry model
 
 
 def _misspelt(tmp_path: Path, suite: str, old: str, new: str) -> Path:
