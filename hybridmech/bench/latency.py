@@ -57,7 +57,9 @@ def time_forward(model, batch, runs: int, warmup: int, device: str = "cpu") -> d
     batch = {k: v.to(device) for k, v in batch.items()}
     sync = torch.cuda.synchronize if device == "cuda" else (lambda: None)
     times = []
-    with torch.no_grad():
+    from hybridmech.learn import inference
+
+    with torch.no_grad(), inference.numpy_paths():  # as a Predictor runs it
         for _ in range(warmup):
             model(batch)
         sync()

@@ -233,16 +233,17 @@ class Windows(torch.utils.data.IterableDataset):
         ids = self.frames.ids(self.window_stride, self._phase())
         order = np.random.default_rng([self.seed, self.epoch]).permutation(ids) if self.shuffle else ids
         order = torch.from_numpy(order).to(self.frames.device)
-        B, batches = self.batch_size, self._chunk_batches()
+        B, batches = self.batch_size, self._chunk_batches(self.frames)
         for first in range(self.skip_batches, len(self), batches):
             chunk = {name: value.split(B) for name, value in self.frames.gather(order[first * B : (first + batches) * B]).items()}
             for i in range(len(chunk["meta"])):
                 yield {name: parts[i] for name, parts in chunk.items()}
 
-    def _chunk_batches(self) -> int:
-        if len(self.frames.window_first) == 0:
+    def _chunk_batches(self, frames: Frames) -> int:
+        """How many batches one gather takes: ~CHUNK_BYTES of them, at least one."""
+        if len(frames.window_first) == 0:
             return 1
-        one = self.frames.gather(torch.zeros(1, dtype=torch.long, device=self.frames.device))
+        one = frames.gather(torch.zeros(1, dtype=torch.long, device=frames.device))
         return max(1, CHUNK_BYTES // (sum(t.numel() * t.element_size() for t in one.values()) * self.batch_size))
 
     def groups(self) -> list[list[int]]:
@@ -267,30 +268,51 @@ class Windows(torch.utils.data.IterableDataset):
         return batches
 
     def _lazy(self):
+        """This worker's batches of the plan, a group read when the plan reaches it; a run of
+        batches of one group is gathered at once (up to ~CHUNK_BYTES) and handed out in slices."""
         info = torch.utils.data.get_worker_info()
         worker, workers = (info.id, info.num_workers) if info else (0, 1)
         groups, held = self.groups(), {}
-        for b, parts in enumerate(self.plan()):
-            if b < self.skip_batches or (b - self.skip_batches) % workers != worker:  # DataLoader takes the workers in turn from worker 0
-                continue
-            for g in [g for g in held if g not in {g for g, _ in parts}]:  # memory: the groups of this batch only
+
+        def frames_of(g):
+            if g not in held:
+                frames = Frames(self.files, self.spec, [self.episodes[e] for e in groups[g]], **self.options)
+                held[g] = frames, frames.ids(self.window_stride, self._phase())
+            return held[g]
+
+        # DataLoader takes the workers in turn from worker 0
+        mine = [parts for b, parts in enumerate(self.plan()) if b >= self.skip_batches and (b - self.skip_batches) % workers == worker]
+        i, per_chunk = 0, None
+        while i < len(mine):
+            needed = {g for g, _ in mine[i]}
+            for g in [g for g in held if g not in needed]:  # memory: the groups in use only
                 del held[g]
-            pieces = []
-            for g, positions in parts:
-                if g not in held:
-                    frames = Frames(self.files, self.spec, [self.episodes[e] for e in groups[g]], **self.options)
-                    held[g] = frames, frames.ids(self.window_stride, self._phase())
-                frames, ids = held[g]
-                pieces.append(frames.gather(torch.from_numpy(ids[positions])))
-            yield pieces[0] if len(pieces) == 1 else {key: torch.cat([p[key] for p in pieces]) for key in pieces[0]}
+            if len(mine[i]) > 1:  # a batch across groups
+                pieces = [frames_of(g)[0].gather(torch.from_numpy(frames_of(g)[1][positions])) for g, positions in mine[i]]
+                yield {key: torch.cat([p[key] for p in pieces]) for key in pieces[0]}
+                i += 1
+                continue
+            g = mine[i][0][0]
+            frames, ids = frames_of(g)
+            per_chunk = per_chunk or self._chunk_batches(frames)
+            run = [mine[i][0][1]]
+            while i + len(run) < len(mine) and len(run) < per_chunk and len(mine[i + len(run)]) == 1 and mine[i + len(run)][0][0] == g:
+                run.append(mine[i + len(run)][0][1])
+            chunk = frames.gather(torch.from_numpy(ids[np.concatenate(run)]))
+            sizes = [len(positions) for positions in run]
+            parts = {key: value.split(sizes) for key, value in chunk.items()}
+            for k in range(len(run)):
+                yield {key: value[k] for key, value in parts.items()}
+            i += len(run)
 
 
 def loader(windows: Windows, workers: int = 0, pin_memory: bool = False):
-    """What a training epoch iterates: the in-memory batches themselves (already on the training
-    device), or a DataLoader over the lazy ones (they batch themselves; ``pin_memory`` for
-    non-blocking copies to a GPU)."""
-    if windows.storage == "memory":
-        return windows
+    """What a training epoch iterates: the batches themselves (in memory, already on the training
+    device; or lazy, read in this process), or a DataLoader over the lazy ones when ``workers``
+    read them or ``pin_memory`` is asked (they batch themselves; pinned for non-blocking copies
+    to a GPU)."""
+    if windows.storage == "memory" or (workers == 0 and not pin_memory):
+        return windows  # a DataLoader in the same process would only add its per-batch overhead
     return torch.utils.data.DataLoader(
         windows, batch_size=None, num_workers=workers, persistent_workers=False, prefetch_factor=4 if workers else None, pin_memory=pin_memory
     )

@@ -19,7 +19,7 @@ import numpy as np
 import torch
 
 from hybridmech.core.errors import UserError
-from hybridmech.learn import checkpoint
+from hybridmech.learn import checkpoint, inference
 from hybridmech.learn.batches import Windows
 from hybridmech.learn.checks import check_data, check_distinct_episodes, episode_identities
 from hybridmech.learn.kinematics import ForwardKinematics, matrix_to_quat
@@ -78,7 +78,8 @@ def run_model(model, stream, device: torch.device, rate_hz: float, with_physics:
         prior = PhysicsPrior(stream.files, stream.spec, torch.float64).to(device)
     for batch in stream:
         batch = {k: v.to(device) for k, v in batch.items()}
-        q_pred = batch["q_last"].unsqueeze(1) + model(batch)
+        with inference.numpy_paths():  # evaluation: the numpy paths where a model has them
+            q_pred = batch["q_last"].unsqueeze(1) + model(batch)
         if prior is not None and "tau_bar" in batch:
             n = len(q_pred)
             phy_pred += prior.terms(q_pred.double(), batch)[0].item() * n
@@ -206,8 +207,9 @@ def _orientation_metrics(quat_pred: np.ndarray, quat_true: np.ndarray | None) ->
 
 
 @torch.no_grad()
+@inference.numpy_paths()
 def latency_ms(model, batch: dict, repeats: int = 50) -> float:
-    """Median batch-1 latency of the model's forward pass, in ms."""
+    """Median batch-1 latency of the model's forward pass as a Predictor runs it, in ms."""
     one = {k: v[:1] for k, v in batch.items()}
     for _ in range(5):
         model(one)

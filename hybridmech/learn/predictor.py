@@ -27,7 +27,7 @@ import numpy as np
 import torch
 
 from hybridmech.core.errors import UserError
-from hybridmech.learn import checkpoint
+from hybridmech.learn import checkpoint, inference
 from hybridmech.learn.kinematics import ForwardKinematics
 from hybridmech.learn.windows import Normalizer, check_commanded
 
@@ -111,7 +111,8 @@ class Predictor:
             for key in ("x", "q_last", "qd_last", "q_hist", "cmd"):
                 if key in batch and batch[key].is_floating_point() and not bool(torch.isfinite(batch[key]).all()):
                     _check_finite(f"batch[{key!r}]", batch[key].detach().cpu().numpy())
-            return batch["q_last"].unsqueeze(1) + self.model(batch)
+            with inference.numpy_paths():  # a prediction: the numpy paths where a model has them
+                return batch["q_last"].unsqueeze(1) + self.model(batch)
         T, J = self.spec.t_in, len(self.joint_names)
         if qd is None or tau is None:
             raise InputError(f"predict takes q, qd and tau, each of shape ({T}, {J}) or (B, {T}, {J}), or one batch of hybridmech.WindowDataset")
@@ -148,7 +149,8 @@ class Predictor:
             cmd, ref = (np.pad(a, ((0, 0), (0, 0), (0, Jp - J))).astype(np.float32) for a in self._reference(future_ref, single, B))
             batch |= {"cmd": torch.from_numpy(cmd), "ref": torch.from_numpy(ref), "actuated": torch.from_numpy(np.tile(np.pad(self.actuated, (0, Jp - J)), (B, 1)))}
         batch = {k: v.to(self.device) for k, v in batch.items()}
-        dq = self.model(batch)[:, :, :J].double().cpu().numpy()
+        with inference.numpy_paths():
+            dq = self.model(batch)[:, :, :J].double().cpu().numpy()
         out = hist[:, -1, None, :, 0] + dq
         return out[0] if single else out
 

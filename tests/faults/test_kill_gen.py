@@ -131,9 +131,10 @@ def test_kill_the_real_cli_at_seeded_random_moments(tmp_path, reference_kill, se
             moment = f"{lines - 1} chunks journaled + {delay * 1e3:.0f} ms"
             journaled(lines)
             time.sleep(delay)
-        else:  # within the time the first chunks took: seven more are still to run
-            delay = rng.uniform(0, journaled(2))
-            moment = f"{delay:.2f} s after the first chunk"
+        else:  # a moment of the first chunk, once the run has begun: the whole run is still ahead
+            delay = rng.uniform(0, 0.15)  # the eight chunks and the final write take ~0.3 s here
+            moment = f"{delay:.2f} s after the journal's header"
+            journaled(1)
             time.sleep(delay)
         landed = proc.poll() is None
         if landed:

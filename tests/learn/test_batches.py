@@ -81,7 +81,7 @@ def test_a_chunk_is_cut_into_the_epochs_batches(data6, monkeypatch):
     w = Windows(files, SPEC, "train", batch_size=50, shuffle=True, seed=3)
     one = sum(t.numel() * t.element_size() for t in w.frames.gather(torch.arange(50)).values())
     monkeypatch.setattr(batches, "CHUNK_BYTES", 3 * one)
-    assert w._chunk_batches() == 3 and len(w) % 3 != 0
+    assert w._chunk_batches(w.frames) == 3 and len(w) % 3 != 0
     w.epoch = 1
     order = torch.from_numpy(np.random.default_rng([3, 1]).permutation(w.frames.ids()))
     expected = [w.frames.gather(order[b * 50 : (b + 1) * 50]) for b in range(len(w))]

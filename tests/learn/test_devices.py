@@ -8,18 +8,18 @@ import dataclasses
 import pytest
 import torch
 
-from hybridmech.learn import train as train_module
+from hybridmech.learn import distributed
 from hybridmech.learn.recipe import load_recipe
 from hybridmech.learn.train import setup, train_step
 
 
 def test_the_agreement_tensor_is_created_on_the_training_device(monkeypatch):
-    """NCCL broadcasts CUDA tensors only: ``_agree`` must not hand it a CPU tensor."""
+    """NCCL broadcasts CUDA tensors only: ``distributed.agree`` must not hand it a CPU tensor."""
     seen = []
     monkeypatch.setattr(torch.distributed, "broadcast", lambda tensor, src: seen.append(tensor.device))
     for device in ("cpu", "meta"):
         with contextlib.suppress(NotImplementedError, RuntimeError):  # .item() of a meta tensor: the device is what is checked
-            train_module._agree(True, 2, torch.device(device))
+            distributed.agree(True, 2, torch.device(device))
     assert seen == [torch.device("cpu"), torch.device("meta")]
 
 

@@ -4,6 +4,7 @@ nested; the graph follows the state."""
 import pytest
 import torch
 
+from hybridmech.learn import inference
 from hybridmech.learn.batches import Windows
 from hybridmech.learn.model_config import COMMANDED_ONLY
 from hybridmech.learn.models import MODELS, build_model, count_parameters
@@ -93,7 +94,8 @@ def test_learned_models_start_at_constant_velocity(batches):
 @pytest.mark.parametrize("mixed", [False, True], ids=["dof6", "dof6+dof10"])
 def test_a_prediction_without_grad_is_the_same_ordinary_tensor(batches, data6, data10, mixed):
     """Where nothing is differentiated every learned model runs its fast path (inference mode;
-    ``full``'s closure and the graph in MuJoCo and numpy): the same prediction to round-off, also
+    with ``inference.numpy_paths``, as evaluation and the Predictor ask, ``full``'s closure and
+    the graph in MuJoCo and numpy): the same prediction to round-off, also
     for a batch of two mechanisms (padded joints), handed back as an ordinary tensor a caller may
     still use in autograd."""
     files, batch = batches[6]
@@ -105,7 +107,7 @@ def test_a_prediction_without_grad_is_the_same_ordinary_tensor(batches, data6, d
         model = _model(name, files).eval()
         for p in model.parameters():  # away from the zero-initialized start, so every part counts
             torch.nn.init.normal_(p, std=0.05) if p.dim() > 1 else None
-        with torch.no_grad():
+        with torch.no_grad(), inference.numpy_paths():
             fast = model(batch)
         assert not fast.is_inference() and not fast.requires_grad, name
         torch.testing.assert_close(fast, model(batch).detach(), rtol=1e-4, atol=1e-5, msg=name)
@@ -150,8 +152,11 @@ def test_the_graph_follows_the_state(batches):
     # the CPU fast path (MuJoCo's own inertia) is the torch dynamics' inertia
     torch.testing.assert_close(model.graph.mass_matrices(0, q), model.graph.dynamics[0].mass_matrix(q), rtol=1e-5, atol=1e-6)
     A = model.graph.adjacency(q, batch["meta"][:, 0])
-    with torch.no_grad():  # evaluation's numpy path: the same adjacency
-        torch.testing.assert_close(model.graph.adjacency(q, batch["meta"][:, 0]), A.detach(), rtol=1e-6, atol=1e-6)
+    with torch.no_grad(), inference.numpy_paths():  # evaluation's numpy path: the same adjacency
+        numpy_path = model.graph.adjacency(q, batch["meta"][:, 0])
+    torch.testing.assert_close(numpy_path, A.detach(), rtol=1e-6, atol=1e-6)
+    with torch.no_grad():  # without asking: the torch path, bit for bit
+        assert torch.equal(model.graph.adjacency(q, batch["meta"][:, 0]), A.detach())
     assert (A >= 0).all()
     torch.testing.assert_close(A, A.transpose(-1, -2))
     torch.testing.assert_close(A.sum(-1).clamp(max=2), A.sum(-1).clamp(max=2))  # finite everywhere
@@ -250,10 +255,10 @@ def test_loop_closure_closes_the_measured_mechanism(batches, dof):
     assert len(batch["meta"][:, 1].unique()) > 1  # perturbed structures in the batch, not only the nominal one
     before, _ = gap_and_ee(cv)
     after, _ = gap_and_ee(closure(cv, batch))
-    with torch.no_grad():  # MuJoCo's kinematics where nothing is differentiated: the same step to round-off
+    with torch.no_grad(), inference.numpy_paths():  # MuJoCo's kinematics where nothing is differentiated: the same step to round-off
         fast = closure(cv, batch)
     torch.testing.assert_close(fast, closure(cv, batch), rtol=0, atol=1e-5)
-    assert closure.mujoco[0] is not None
+    assert not torch.equal(fast, closure(cv, batch))  # (a path of its own, not the torch one again)
     with torch.autocast("cpu", dtype=torch.bfloat16):  # a bf16 forward leaves the closure in float32
         bf16 = closure(cv, batch)
     torch.testing.assert_close(bf16, closure(cv, batch))

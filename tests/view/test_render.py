@@ -87,15 +87,6 @@ def test_prediction_overlay_draws_paths_and_errors(small_data, tmp_path):
     assert mask(frames[0], MAGENTA, tol=70).sum() == 0  # not before the predictor has its window
 
 
-def learn_ready() -> bool:
-    try:
-        from hybridmech import load_predictor  # noqa: F401
-    except ImportError:
-        return False
-    return True
-
-
-@pytest.mark.skipif(not learn_ready(), reason="hybridmech.load_predictor (the training package) is not there yet: no run for --run to load")
 def test_render_run_overlay_cli(small_data, tmp_path):
     run = tmp_path / "run"
     trained = run_cli("train", small_data, "--model", "constant-velocity", "--out", run)
@@ -106,7 +97,6 @@ def test_render_run_overlay_cli(small_data, tmp_path):
     assert "mm" in proc.stdout and out.stat().st_size > 0
 
 
-@pytest.mark.skipif(not learn_ready(), reason="hybridmech.load_predictor (the training package) is not there yet: no run for --run to load")
 def test_render_run_overlay_of_a_commanded_track_run(small_data, tmp_path):
     """A run trained on the commanded track also needs the future reference angles: render gives
     it the logged q_ref of the predicted frames, as in training, and draws its forecast."""

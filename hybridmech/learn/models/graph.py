@@ -32,6 +32,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from hybridmech.learn import inference
 from hybridmech.learn.kinematics import compile_mjcf
 
 LOOP_EQUALITIES = (int(mujoco.mjtEq.mjEQ_CONNECT), int(mujoco.mjtEq.mjEQ_WELD))
@@ -155,8 +156,8 @@ class DynamicGraph(nn.Module):
 
     def adjacency(self, q: torch.Tensor, files: torch.Tensor) -> torch.Tensor:
         """q (B, N, J) -> normalized adjacency (B, N, J, J) of eq. 5–6."""
-        if q.device.type == "cpu" and not torch.is_grad_enabled():
-            return torch.from_numpy(self._adjacency_numpy(q.numpy(), files.numpy()))
+        if inference.numpy_paths_on() and q.device.type == "cpu" and not torch.is_grad_enabled():
+            return torch.from_numpy(inference.adjacency(self, q.numpy(), files.numpy()))  # evaluation and prediction asked for it
         links = self.topology[0] if len(self.dynamics) == 1 else self.topology[files].unsqueeze(1)
         A = self.coupling(q, files) + F.softplus(self.base) * links
         eye = torch.eye(A.shape[-1], dtype=A.dtype, device=A.device)
@@ -164,15 +165,6 @@ class DynamicGraph(nn.Module):
         A = A * (1 + torch.tanh(self.gain * delta * self.token_rate_hz)) + eye  # modulated, ≥ 0, with self-loops
         scale = A.sum(-1).rsqrt()  # (B, N, J), degree ≥ 1
         return scale.unsqueeze(-1) * A * scale.unsqueeze(-2)
-
-    def _adjacency_numpy(self, q: np.ndarray, files: np.ndarray) -> np.ndarray:
-        """``adjacency`` where nothing is differentiated (evaluation, prediction on a CPU): the same
-        formula in numpy, ~20 array operations at ~1 µs where torch takes ~5 µs each (tests)."""
-        A = self._coupling_numpy(q, files) + float(F.softplus(self.base)) * self.topology_numpy[files][:, None]
-        delta = A - np.concatenate([A[:, :1], A[:, :-1]], 1)
-        A = A * (1 + np.tanh(float(self.gain) * delta * self.token_rate_hz)) + np.eye(A.shape[-1], dtype=A.dtype)
-        scale = 1 / np.sqrt(A.sum(-1))
-        return scale[..., :, None] * A * scale[..., None, :]
 
     def forward(self, h: torch.Tensor, q: torch.Tensor, files: torch.Tensor) -> torch.Tensor:
         """h (B, J, N, d) tokens, q (B, N, J) angles at the tokens' last frames -> (B, J, N, d)."""
