@@ -26,9 +26,9 @@ TARGET = 1.1  # a step with the loader ≤ 1.1 × the step on in-memory tensors
 
 def probe(data: Path, model: str, *args: str) -> dict:
     """``loader_probe`` in a fresh process (so its peak memory is its own): its JSON line."""
-    proc = subprocess.run(
-        [sys.executable, "-m", "hybridmech.bench.loader_probe", str(data), "--model", model, *args], capture_output=True, text=True, check=True
-    )
+    proc = subprocess.run([sys.executable, "-m", "hybridmech.bench.loader_probe", str(data), "--model", model, *args], capture_output=True, text=True)
+    if proc.returncode != 0:  # the probe's own last words, not only its exit status
+        raise RuntimeError(f"loader_probe {model} {' '.join(args)} exited {proc.returncode}: {proc.stderr.strip()[-2000:]}")
     return json.loads(proc.stdout.strip().splitlines()[-1])
 
 
