@@ -306,7 +306,7 @@ def _check_number(where: str, name: str, value, low, high, listed: bool) -> None
 
 
 def _check_models(where: str, name: str, names: tuple) -> None:
-    from hybridmech.learn.models import MODELS
+    from hybridmech.learn.model_config import NAMES as MODELS  # the registry's names, torch-free
 
     if name == "models" and not names:
         raise UserError(f"{where}: models is empty; name at least one of: {', '.join(MODELS)}")
